@@ -1,0 +1,119 @@
+"""The paper's member groups (Section 4) and the Table 1 search space, as data.
+
+Members are written in the authors' notation (``shared/reference/authors-code.md`` section 4):
+``lr_actor/lr_critic activation L1-L2 i<interval> g<discount> rs<reward scale>``. They come from the agent
+YAMLs of ``renata-garcia/wce_ddpg@9b8fbdf``. Member 0 of every ``1good*`` group is the good one, and the
+``best_single`` baseline is that good member alone.
+
+``1good3bad`` is not public: we use the good member plus the first three bad members of ``1good7bad``.
+Swimmer has no public configs at all; it is studied with random ensembles only.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from wqe.rl.config import MemberConfig
+
+#: replay_steps / minibatch per environment, shared by every member of that env's presets.
+ENV_REPLAY: dict[str, tuple[int, int]] = {
+    "pendulum": (64, 16),
+    "cartpole": (128, 64),
+    "halfcheetah": (256, 128),
+}
+
+_GROUPS: dict[str, dict[str, list[str]]] = {
+    "pendulum": {
+        "3good": ["1e-4/1e-3 relu 400-300 i10 g0.99 rs0.1",
+                  "1e-4/1e-3 relu 400-300 i100 g0.99 rs0.1",
+                  "1e-4/1e-4 relu 300-200 i100 g0.99 rs0.01"],
+        "bad7": ["1e-4/1e-3 softmax 400-300 i100 g0.99 rs0.01",
+                 "1e-3/1e-3 softmax 100-50 i100 g0.99 rs1",
+                 "1e-4/1e-4 softmax 100-50 i10 g0.99 rs1",
+                 "1e-4/1e-3 softmax 400-300 i100 g0.98 rs1",
+                 "1e-4/1e-3 softmax 400-300 i100 g0.99 rs1",
+                 "1e-4/1e-3 softmax 100-50 i100 g0.99 rs1",
+                 "1e-4/1e-3 softmax 100-50 i10 g0.99 rs1"],
+        "bad1": ["1e-4/1e-3 softmax 100-50 i10 g0.99 rs1"],
+    },
+    "cartpole": {
+        "3good": ["1e-4/1e-3 relu 400-300 i100 g0.99 rs0.01",
+                  "1e-3/1e-3 relu 300-200 i10 g0.99 rs0.01",
+                  "1e-4/1e-3 relu 400-300 i100 g0.99 rs0.1"],
+        "bad7": ["1e-4/1e-3 softmax 400-300 i100 g0.98 rs1",
+                 "1e-4/1e-3 softmax 400-300 i100 g0.99 rs1",
+                 "1e-4/1e-4 softmax 100-50 i10 g0.99 rs1",
+                 "1e-4/1e-3 softmax 100-50 i10 g0.99 rs1",
+                 "1e-4/1e-3 softmax 100-50 i100 g0.99 rs1",
+                 "1e-3/1e-4 softmax 100-50 i10 g0.99 rs1",
+                 "1e-3/1e-3 softmax 100-50 i100 g0.99 rs1"],
+        "bad1": ["1e-3/1e-3 softmax 100-50 i100 g0.99 rs1"],
+    },
+    "halfcheetah": {
+        "3good": ["1e-4/1e-4 relu 400-200 i1000 g0.99 rs0.1",
+                  "1e-4/1e-4 relu 300-300 i100 g0.99 rs0.01",
+                  "1e-4/1e-4 relu 300-200 i1000 g0.99 rs0.01"],
+        "bad7": ["1e-3/1e-3 relu 300-200 i100 g0.99 rs0.01",
+                 "1e-4/1e-3 softmax 400-300 i1000 g0.98 rs0.1",
+                 "1e-4/1e-3 softmax 400-300 i1000 g0.99 rs0.01",
+                 "1e-4/1e-3 softmax 100-50 i1000 g0.99 rs0.01",
+                 "1e-4/1e-3 softmax 400-300 i1000 g0.98 rs0.01",
+                 "1e-4/1e-4 softmax 100-50 i100 g0.99 rs1",
+                 "1e-3/1e-4 softmax 100-50 i100 g0.99 rs1"],
+        "bad1": ["1e-3/1e-4 softmax 100-50 i100 g0.99 rs1"],
+    },
+}
+
+GROUP_NAMES: tuple[str, ...] = ("3good", "1good1bad", "1good3bad", "1good7bad", "best_single")
+
+
+def parse_member(text: str, replay_steps: int, minibatch: int, **extra: Any) -> MemberConfig:
+    """Parse ``"1e-4/1e-3 relu 400-300 i10 g0.99 rs0.1"`` into a MemberConfig."""
+    lrs, act, layers, interval, gamma, rs = text.split()
+    lr_a, lr_c = (float(x) for x in lrs.split("/"))
+    h1, h2 = (int(x) for x in layers.split("-"))
+    return MemberConfig(lr_actor=lr_a, lr_critic=lr_c, activation=act, hidden1=h1, hidden2=h2,
+                        interval=int(interval[1:]), discount=float(gamma[1:]), reward_scale=float(rs[2:]),
+                        replay_steps=replay_steps, minibatch=minibatch, label=text, **extra)
+
+
+def preset_envs() -> tuple[str, ...]:
+    """Environment keys that have preset groups."""
+    return tuple(_GROUPS)
+
+
+def group(env_key: str, name: str) -> list[MemberConfig]:
+    """The members of preset group ``name`` (see GROUP_NAMES) for env ``env_key``."""
+    if env_key not in _GROUPS:
+        raise ValueError(f"no preset groups for env {env_key!r}: presets exist for {', '.join(_GROUPS)}")
+    if name not in GROUP_NAMES:
+        raise ValueError(f"unknown group {name!r}: choose one of {', '.join(GROUP_NAMES)}")
+    g = _GROUPS[env_key]
+    replay, batch = ENV_REPLAY[env_key]
+    good, bad = g["3good"][0], g["bad7"]
+    if name == "3good":
+        return [parse_member(t, replay, batch, role="good") for t in g["3good"]]
+    if name == "best_single":
+        return [parse_member(good, replay, batch, role="good")]
+    bads = {"1good1bad": g["bad1"], "1good3bad": bad[:3], "1good7bad": bad}[name]
+    return [parse_member(good, replay, batch, role="good")] + [parse_member(t, replay, batch, role="bad") for t in bads]
+
+
+#: Paper Table 1 as data: each hyperparameter's allowed values. Constants have a single value.
+#: "learning_rate" is one entry in the paper; random ensembles draw lr_actor and lr_critic from it separately,
+#: as the authors' configs set them separately.
+SEARCH_SPACE: dict[str, tuple[Any, ...]] = {
+    "discount": (0.99,),
+    "reward_scale": (0.01,),
+    "tau": (0.01,),
+    "interval": (10, 100),
+    "lr_actor": (1e-3, 1e-4),
+    "lr_critic": (1e-3, 1e-4),
+    "replay_steps": (64, 128, 256),
+    "minibatch": (16, 64, 128),
+    "hidden1": (50, 100, 200, 300, 400),
+    "hidden2": (50, 100, 200, 300, 400),
+    "activation": ("relu", "softmax"),
+    "memory_size": (1_000_000,),
+    "observation_steps": (1000,),
+}
