@@ -1,0 +1,116 @@
+"""Stacked actor and critic networks: E members of one architecture as one batched tensor program.
+
+Every weight has a leading member dimension: a layer is ``W [E, in, out]`` and ``b [E, 1, out]``, applied with
+``baddbmm``. A leading run dimension later folds into E (members of R runs stacked), so nothing here assumes
+that E is one ensemble.
+
+Layouts, as the authors built them (``authors-code.md`` 3.1):
+- actor: ``L1 -> L2 -> tanh * action_high``;
+- critic: ``L1(s)``, then the action concatenated, ``-> L2 -> linear``.
+Initialisation is Keras' default, which the authors used: Glorot-uniform kernels, zero biases.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+
+Params = list[torch.Tensor]
+Activation = Callable[[torch.Tensor], torch.Tensor]
+
+
+def activation(name: str) -> Activation:
+    """The hidden activation: ``relu`` or a real softmax over the layer's units (as Keras' ``softmax``)."""
+    if name == "relu":
+        return torch.relu
+    if name == "softmax":
+        return lambda x: torch.softmax(x, dim=-1)
+    raise ValueError(f"unknown activation {name!r}: choose relu or softmax")
+
+
+def glorot_layer(e: int, fan_in: int, fan_out: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """A stacked dense layer with Glorot-uniform kernels ``[e, fan_in, fan_out]`` and zero biases ``[e, 1, fan_out]``."""
+    limit = math.sqrt(6.0 / (fan_in + fan_out))
+    w = (torch.rand(e, fan_in, fan_out, generator=gen, dtype=torch.float32) * 2 - 1) * limit
+    return w, torch.zeros(e, 1, fan_out)
+
+
+def init_actor(e: int, obs_dim: int, act_dim: int, h1: int, h2: int, gen: torch.Generator) -> Params:
+    """Parameters [W1, b1, W2, b2, W3, b3] of e stacked actors."""
+    return [*glorot_layer(e, obs_dim, h1, gen), *glorot_layer(e, h1, h2, gen), *glorot_layer(e, h2, act_dim, gen)]
+
+
+def init_critic(e: int, obs_dim: int, act_dim: int, h1: int, h2: int, gen: torch.Generator) -> Params:
+    """Parameters [W1, b1, W2, b2, W3, b3] of e stacked critics; W2 takes [h1 units, action]."""
+    return [*glorot_layer(e, obs_dim, h1, gen), *glorot_layer(e, h1 + act_dim, h2, gen), *glorot_layer(e, h2, 1, gen)]
+
+
+def dense(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """x @ w + b per member. ``x`` is ``[E, B, in]``, or ``[B, in]`` shared by all members."""
+    if x.dim() == 2:
+        return torch.matmul(x, w) + b  # broadcasts the shared input over members
+    return torch.baddbmm(b, x, w)
+
+
+def actor_forward(p: Params, s: torch.Tensor, act: Activation, action_high: torch.Tensor) -> torch.Tensor:
+    """mu(s) for every member: ``[E, B, act_dim]``."""
+    h = act(dense(s, p[0], p[1]))
+    h = act(dense(h, p[2], p[3]))
+    return torch.tanh(dense(h, p[4], p[5])) * action_high
+
+
+def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation) -> torch.Tensor:
+    """Q(s, a) for every member: ``[E, B]``. ``a`` is ``[E, B, act_dim]`` or ``[B, act_dim]`` shared."""
+    h = act(dense(s, p[0], p[1]))
+    if a.dim() == 2:
+        a = a.unsqueeze(0).expand(h.shape[0], -1, -1)
+    h = act(dense(torch.cat([h, a], dim=-1), p[2], p[3]))
+    return dense(h, p[4], p[5]).squeeze(-1)
+
+
+class BatchedAdam:
+    """Adam over stacked parameters with one learning rate per member (a tensor, broadcast on dim 0).
+
+    The update is torch.optim.Adam's (bias-corrected moments, eps added to the corrected root), so a stacked
+    group of E members steps exactly like E separate Adams.
+    """
+
+    def __init__(self, params: Params, lr: torch.Tensor, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.params = params
+        self.lr = lr.reshape(-1, 1, 1)
+        self.b1, self.b2 = betas
+        self.eps = eps
+        self.t = 0
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+
+    @torch.no_grad()
+    def step(self, grads: Params) -> None:
+        """One Adam step of every member with the given gradients."""
+        self.t += 1
+        bc1 = 1 - self.b1**self.t
+        bc2_sqrt = math.sqrt(1 - self.b2**self.t)
+        torch._foreach_lerp_(self.m, grads, 1 - self.b1)
+        torch._foreach_mul_(self.v, self.b2)
+        torch._foreach_addcmul_(self.v, grads, grads, 1 - self.b2)
+        denom = torch._foreach_sqrt(self.v)
+        torch._foreach_div_(denom, bc2_sqrt)
+        torch._foreach_add_(denom, self.eps)
+        # p -= (lr_i / bc1) * m / denom, with the per-member step size folded into the denominator.
+        inv_step = bc1 / self.lr
+        for d in denom:
+            d.mul_(inv_step)
+        torch._foreach_addcdiv_(self.params, self.m, denom, value=-1.0)
+
+    def state_dict(self) -> dict:
+        """Moments and step count, for exact resume."""
+        return {"t": self.t, "m": [x.clone() for x in self.m], "v": [x.clone() for x in self.v]}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        self.t = state["t"]
+        for dst, src in zip(self.m + self.v, state["m"] + state["v"]):
+            dst.copy_(src)

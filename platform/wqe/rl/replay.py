@@ -1,0 +1,102 @@
+"""The replay buffer shared by all members of an ensemble: preallocated float32 arrays, uniform sampling.
+
+It stores raw (unscaled) rewards; each member scales them at update time. It keeps termination apart from
+time-limit truncation: only a true termination stops bootstrapping, so value targets bootstrap through the
+time limit (none of the paper's four tasks terminates, so in practice every transition bootstraps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Batch:
+    """A minibatch of transitions, each field ``[B, ...]``."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    rew: torch.Tensor
+    next_obs: torch.Tensor
+    not_done: torch.Tensor  # 0 where the transition terminated, else 1
+
+    def head(self, n: int) -> "Batch":
+        """The first n transitions (a uniform sample itself, since rows are drawn independently)."""
+        return Batch(self.obs[:n], self.act[:n], self.rew[:n], self.next_obs[:n], self.not_done[:n])
+
+
+class ReplayBuffer:
+    """A ring buffer of ``capacity`` transitions in preallocated tensors; no Python object per transition."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu") -> None:
+        self.capacity = int(capacity)
+        self.device = torch.device(device)
+        self.obs = torch.empty(self.capacity, obs_dim, dtype=torch.float32, device=self.device)
+        self.next_obs = torch.empty(self.capacity, obs_dim, dtype=torch.float32, device=self.device)
+        self.act = torch.empty(self.capacity, act_dim, dtype=torch.float32, device=self.device)
+        self.rew = torch.empty(self.capacity, dtype=torch.float32, device=self.device)
+        self.not_done = torch.empty(self.capacity, dtype=torch.float32, device=self.device)
+        self.size = 0
+        self.pos = 0
+
+    def __len__(self) -> int:
+        return self.size
+
+    def nbytes(self) -> int:
+        """Bytes held by the preallocated arrays."""
+        return sum(t.element_size() * t.nelement() for t in (self.obs, self.next_obs, self.act, self.rew, self.not_done))
+
+    def add(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray, terminated: bool) -> None:
+        """Store one transition (raw reward; ``terminated`` means a true terminal state, not a time limit)."""
+        i = self.pos
+        self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
+        self.act[i] = torch.as_tensor(act, dtype=torch.float32)
+        self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.rew[i] = float(rew)
+        self.not_done[i] = 0.0 if terminated else 1.0
+        self.pos = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, n: int, gen: torch.Generator) -> Batch:
+        """n transitions drawn uniformly with replacement."""
+        idx = torch.randint(0, self.size, (n,), generator=gen).to(self.device)
+        return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.not_done[idx])
+
+    def state_dict(self) -> dict:
+        """Contents and position, for exact resume."""
+        n = self.size
+        return {"obs": self.obs[:n].cpu(), "act": self.act[:n].cpu(), "rew": self.rew[:n].cpu(),
+                "next_obs": self.next_obs[:n].cpu(), "not_done": self.not_done[:n].cpu(), "pos": self.pos}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        n = state["obs"].shape[0]
+        for name in ("obs", "act", "rew", "next_obs", "not_done"):
+            getattr(self, name)[:n] = state[name].to(self.device)
+        self.size, self.pos = n, state["pos"]
+
+
+class OUNoise:
+    """Ornstein-Uhlenbeck exploration noise, independent per action dimension, in action units.
+
+    ``x <- x - theta * x + sigma * N(0, 1)`` per step (the discrete form GRL and the authors used, theta 0.15,
+    sigma 1), reset to 0 at each episode start.
+    """
+
+    def __init__(self, act_dim: int, theta: float, sigma: float, rng: np.random.Generator) -> None:
+        self.theta, self.sigma, self.rng = theta, sigma, rng
+        self.x = np.zeros(act_dim)
+
+    def reset(self) -> None:
+        """Restart the process at zero (episode start)."""
+        self.x[:] = 0.0
+
+    def sample(self, theta: float | None = None, sigma: float | None = None) -> np.ndarray:
+        """Advance one step and return the noise; theta/sigma override the defaults for this step."""
+        th = self.theta if theta is None else theta
+        sg = self.sigma if sigma is None else sigma
+        self.x = self.x - th * self.x + sg * self.rng.standard_normal(self.x.shape)
+        return self.x.copy()
