@@ -1,0 +1,183 @@
+"""The GRL swing-up tasks against an independent integration, physical invariants and gymnasium's checker."""
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from wqe.envs import CARTPOLE_ID, PENDULUM_ID, make_env, resolve_env
+from wqe.envs.grl import (BatchCartPole, BatchPendulum, PendulumParams, pendulum_derivative, pendulum_energy,
+                          rk4, wrap_angle)
+
+# --- an independent reference: scalar equations typed from authors-code.md section 5, integrated with a
+# --- fine fixed-step midpoint rule (a different method, 200 sub-steps per control step).
+
+
+def ref_pendulum_acc(th, w, u):
+    J, m, g, l, b, K, R = 1.91e-4, 0.055, 9.81, 0.042, 3e-6, 0.0536, 9.5
+    return (m * g * l * math.sin(th) - b * w - (K * K / R) * w + (K / R) * u) / J
+
+
+def ref_cartpole_acc(th, thd, u):
+    g, mc, mp, l = 9.8, 1.0, 0.1, 0.5
+    M = mc + mp
+    temp = (u + mp * l * thd * thd * math.sin(th)) / M
+    thdd = (g * math.sin(th) - math.cos(th) * temp) / (l * (4 / 3 - mp * math.cos(th) ** 2 / M))
+    xdd = temp - mp * l * thdd * math.cos(th) / M
+    return xdd, thdd
+
+
+def midpoint(f, x, dt, n=200):
+    h = dt / n
+    for _ in range(n):
+        k = f(x)
+        x = [xi + h * di for xi, di in zip(x, f([xi + 0.5 * h * ki for xi, ki in zip(x, k)]))]
+    return x
+
+
+def test_pendulum_matches_independent_integration():
+    rng = np.random.default_rng(1)
+    actions = rng.uniform(-3, 3, size=60)
+    env = make_env(PENDULUM_ID)
+    env.reset(seed=0)
+    x = [math.pi, 0.0]
+    total_ref = total = 0.0
+    for u in actions:
+        _, r, term, trunc, _ = env.step(np.array([u], dtype=np.float32))
+        u32 = float(np.float32(u))
+        x = midpoint(lambda s: [s[1], ref_pendulum_acc(s[0], s[1], u32)], x, 0.03)
+        a = math.remainder(x[0], 2 * math.pi)
+        total_ref += -5 * a * a - 0.1 * x[1] ** 2 - u32 * u32
+        total += r
+        assert not term
+    state = env.unwrapped.state
+    assert state[0] == pytest.approx(x[0], abs=1e-5)
+    assert state[1] == pytest.approx(x[1], abs=1e-4)
+    assert total == pytest.approx(total_ref, rel=1e-6)
+
+
+@pytest.mark.parametrize("quirk", [False, True])
+def test_cartpole_matches_independent_integration(quirk):
+    rng = np.random.default_rng(2)
+    actions = rng.uniform(-15, 15, size=40)
+    env = make_env(CARTPOLE_ID, grl_quirk=quirk) if quirk else make_env(CARTPOLE_ID)
+    env.reset(seed=3)
+    s = list(env.unwrapped.state)  # [x, theta, x_dot, theta_dot], theta from upright
+    assert s[0] == 0 and abs(s[1] - math.pi) <= 0.05 and s[2] == 0 and s[3] == 0
+
+    def f(z, u):
+        xdd, thdd = ref_cartpole_acc(z[1], z[1] if quirk else z[3], u)
+        return [z[2], z[3], xdd, thdd]
+
+    for u in actions:
+        env.step(np.array([u], dtype=np.float32))
+        u32 = float(np.float32(u))
+        s = midpoint(lambda z: f(z, u32), s, 0.05)
+        assert max(abs(s[0]), 0) < 2.4, "this action sequence must stay inside the end stops"
+    assert np.allclose(env.unwrapped.state, s, atol=1e-5)
+
+
+def test_cartpole_quirk_changes_dynamics():
+    a, b = BatchCartPole(1), BatchCartPole(1, grl_quirk=True)
+    rng = np.random.default_rng(0)
+    a.reset(np.random.default_rng(5)), b.reset(np.random.default_rng(5))
+    for u in rng.uniform(-15, 15, size=30):
+        a.step(np.array([[u]])), b.step(np.array([[u]]))
+    assert not np.allclose(a.state, b.state)
+
+
+def test_pendulum_energy_conserved_without_friction_and_input():
+    p = PendulumParams()
+    f = pendulum_derivative(p, friction=False, input_on=False)
+    x0 = np.array([[math.pi - 0.3, 0.0], [0.5, 4.0]])  # a small swing and a full rotation
+    e0 = pendulum_energy(p, x0)
+
+    def drift(substeps):
+        x = x0
+        for _ in range(2000):  # 60 s
+            x = rk4(f, x, np.zeros((2, 1)), p.dt, substeps)
+        return np.abs(pendulum_energy(p, x) - e0) / np.abs(e0)
+
+    coarse, fine = drift(p.substeps), drift(2 * p.substeps)
+    assert coarse.max() < 1e-4, coarse
+    # RK4 is 4th order: halving the step divides the energy error by about 2^4 = 16.
+    ratio = coarse / fine
+    assert np.all((ratio > 8) & (ratio < 40)), ratio
+    # With friction on, the unactuated pendulum loses energy.
+    g = pendulum_derivative(p, friction=True, input_on=False)
+    y = np.array([[0.5, 4.0]])
+    e1 = pendulum_energy(p, y)
+    for _ in range(100):
+        y = rk4(g, y, np.zeros((1, 1)), p.dt, p.substeps)
+    assert pendulum_energy(p, y)[0] < e1[0]
+
+
+def test_pendulum_rest_reward_and_clipping():
+    env = make_env(PENDULUM_ID)
+    obs, _ = env.reset(seed=0)
+    assert obs.tolist() == pytest.approx([1.0, 0.0, 0.0], abs=1e-6)  # phi = theta + pi = 0 when hanging
+    _, r, _, _, _ = env.step(np.array([0.0], dtype=np.float32))
+    assert r == pytest.approx(-5 * math.pi**2)  # at rest hanging down, no input
+    a, b = BatchPendulum(1), BatchPendulum(1)
+    a.reset(np.random.default_rng(0)), b.reset(np.random.default_rng(0))
+    _, ra = a.step(np.array([[10.0]]))
+    _, rb = b.step(np.array([[3.0]]))
+    assert np.array_equal(a.state, b.state) and ra == pytest.approx(rb)  # +10 V is applied as +3 V
+    assert rb[0] == pytest.approx(-5 * wrap_angle(b.state[:, 0])[0] ** 2 - 0.1 * b.state[0, 1] ** 2 - 9.0)
+
+
+@pytest.mark.parametrize("env_id,length", [(PENDULUM_ID, 100), (CARTPOLE_ID, 200)])
+def test_episodes_truncate_at_time_limit(env_id, length):
+    env = make_env(env_id)
+    env.reset(seed=0)
+    for t in range(1, length + 1):
+        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        assert not term
+        assert trunc == (t == length)
+
+
+def test_batch_equals_single_steps():
+    rng = np.random.default_rng(0)
+    batch = BatchCartPole(4)
+    batch.reset(np.random.default_rng(9))
+    singles = [BatchCartPole(1) for _ in range(4)]
+    for i, s in enumerate(singles):
+        s.state = batch.state[i:i + 1].copy()
+    for _ in range(20):
+        u = rng.uniform(-20, 20, size=(4, 1))
+        ob, rb = batch.step(u)
+        for i, s in enumerate(singles):
+            o, r = s.step(u[i:i + 1])
+            assert np.allclose(o, ob[i:i + 1], atol=1e-12) and np.allclose(r, rb[i], atol=1e-12)
+
+
+@pytest.mark.parametrize("env_id", [PENDULUM_ID, CARTPOLE_ID])
+def test_check_env(env_id):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unbounded velocity observations and non-unit action ranges are by design
+        check_env(gym.make(env_id).unwrapped, skip_render_check=True)
+
+
+def test_seeded_reset_is_reproducible():
+    e1, e2 = make_env(CARTPOLE_ID), make_env(CARTPOLE_ID)
+    assert np.array_equal(e1.reset(seed=4)[0], e2.reset(seed=4)[0])
+    assert not np.array_equal(e1.reset(seed=4)[0], e1.reset(seed=5)[0])
+
+
+@pytest.mark.parametrize("name,obs_dim,act_dim", [("swimmer", 8, 2), ("halfcheetah", 17, 6)])
+def test_mujoco_tasks(name, obs_dim, act_dim, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working folder
+    env = make_env(name)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (obs_dim,) and env.action_space.shape == (act_dim,)
+    for _ in range(5):
+        obs, r, term, trunc, _ = env.step(env.action_space.sample())
+    assert np.isfinite(obs).all() and not term
+
+
+def test_unknown_env():
+    with pytest.raises(ValueError, match="unknown env 'Walker'"):
+        resolve_env("Walker")

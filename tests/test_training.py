@@ -1,0 +1,102 @@
+"""End-to-end training runs: determinism, both modes, a diverging member, and real learning."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import wqe.rl.trainer as trainer_mod
+from wqe.rl.config import MemberConfig, train_config
+from wqe.rl.trainer import performance, train
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    torch.set_num_threads(1)
+
+
+def small(**kw):
+    base = dict(hidden1=16, hidden2=16, lr_actor=1e-3, lr_critic=1e-3, reward_scale=0.1, observation_steps=200)
+    return MemberConfig(**{**base, **kw})
+
+
+def curves(res):
+    return ([e.ret for e in res.episodes], [t.ret for t in res.tests], [t.weights for t in res.tests],
+            [t.choices for t in res.tests])
+
+
+def test_same_seed_same_curves_and_different_seed_differs():
+    members = [small(), small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32)]
+    cfg = train_config(env="pendulum", steps=600, seed=11, test_interval=2)
+    a, b = train(cfg, members, device="cpu"), train(cfg, members, device="cpu")
+    assert curves(a) == curves(b)
+    c = train(cfg.model_copy(update={"seed": 12}), members, device="cpu")
+    assert curves(c)[0] != curves(a)[0]
+
+
+@pytest.mark.parametrize("mode", ["online", "alternate"])
+def test_run_records_everything(mode):
+    members = [small(), small(lr_actor=1e-4), small(hidden2=8)]
+    cfg = train_config(env="cartpole", steps=1000, seed=0, mode=mode, test_interval=2)
+    res = train(cfg, members, device="cpu")
+    assert [e.episode for e in res.episodes] == [1, 2, 3, 4, 5] and res.steps == 1000
+    assert [t.step for t in res.tests] == [0, 400, 800]
+    for t in res.tests:
+        assert sum(t.choices) == 200 and len(t.weights) == 3 and math.isclose(sum(t.weights), 1.0)
+    assert all(math.isnan(x) for x in res.tests[0].mean_abs_td)  # nothing trained before step 0
+    assert all(math.isfinite(x) and x > 0 for x in res.tests[-1].mean_abs_td)
+    assert not np.allclose(res.tests[-1].weights, 1 / 3)  # W was learned
+    assert res.performance == pytest.approx(np.mean([res.tests[1].ret, res.tests[2].ret]))
+    d = res.to_dict()
+    assert d["config"]["mode"] == mode and len(d["members"]) == 3
+
+
+def test_single_member_is_a_valid_ensemble():
+    res = train(train_config(env="pendulum", steps=300, seed=0, test_interval=1), [small()], device="cpu")
+    assert all(t.weights == [1.0] and t.choices == [100] for t in res.tests)
+
+
+def test_performance_window():
+    P = trainer_mod.TestPoint
+    tests = [P(0, 0, -100.0, [], [], [])] + [P(i, i, float(i), [], [], []) for i in range(1, 6)]
+    assert performance(tests, 2) == pytest.approx(4.5)
+    assert performance(tests[:1], 20) == -100.0
+
+
+class ActionRecorder(gym.Wrapper):
+    seen: list = []
+
+    def step(self, action):
+        ActionRecorder.seen.append(np.array(action))
+        return super().step(action)
+
+
+def test_diverging_member_does_not_crash_or_poison(monkeypatch):
+    make = trainer_mod.make_env
+    monkeypatch.setattr(trainer_mod, "make_env", lambda *a, **k: ActionRecorder(make(*a, **k)))
+    ActionRecorder.seen = []
+    absurd = small(lr_actor=1e8, lr_critic=1e8)
+    cfg = train_config(env="pendulum", aggregation="softmax_tderror", steps=1200, seed=0, test_interval=2)
+    res = train(cfg, [small(), absurd], device="cpu")
+    assert res.steps == 1200 and math.isfinite(res.performance)
+    assert math.isnan(res.tests[-1].mean_abs_td[1]) or res.tests[-1].mean_abs_td[1] > 1e6  # it diverged
+    w_bad = [t.weights[1] for t in res.tests]
+    assert w_bad[-1] < 0.4 and w_bad[-1] < w_bad[2]  # its critic's weight falls under softmax_tderror
+    acts = np.array(ActionRecorder.seen)
+    assert len(acts) > 1200 and np.isfinite(acts).all() and np.all(np.abs(acts) <= 3.0)
+
+
+def test_learns_pendulum_swingup():
+    # Threshold: hanging at rest scores -5 pi^2 * 100 = -4935 per episode, and the untrained policy does about
+    # that (step-0 test). A return above -3000 needs the pole upright for a good part of the episode, which
+    # only a learned swing-up achieves. We require the last 5 tests to average above -3000 and beat the
+    # untrained policy by at least 1500.
+    members = [small(hidden1=64, hidden2=64, interval=1, observation_steps=1000)] * 2
+    cfg = train_config(env="pendulum", aggregation="softmax_tderror", steps=7000, seed=0, test_interval=5)
+    res = train(cfg, members, device="cpu")
+    untrained = res.tests[0].ret
+    late = float(np.mean([t.ret for t in res.tests[-5:]]))
+    assert untrained < -4000
+    assert late > -3000 and late > untrained + 1500, [round(t.ret) for t in res.tests]
