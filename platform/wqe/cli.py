@@ -66,6 +66,7 @@ def train(
     test_interval: int = typer.Option(10, help="training episodes between greedy test episodes"),
     metric_window: int = typer.Option(20, help="last test returns averaged into the performance"),
     td_units: str = typer.Option("scaled", help="TD errors for W: scaled (paper) or env (divided by reward scale)"),
+    weight_lr: float = typer.Option(1e-4, help="Adam learning rate of the critic weights W_raw (Eq. 6)"),
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
     threads: int = typer.Option(1, help="torch CPU threads (1 keeps runs reproducible and parallel-friendly)"),
     out: Optional[Path] = typer.Option(None, help="write curves, W trace and action counts as JSON here"),
@@ -81,7 +82,8 @@ def train(
 
     try:
         cfg = train_config(env=env, aggregation=aggregation, mode=mode, steps=steps, seed=seed,
-                           test_interval=test_interval, metric_window=metric_window, td_units=td_units)
+                           test_interval=test_interval, metric_window=metric_window, td_units=td_units,
+                           weight_lr=weight_lr)
     except (ConfigError, ValueError) as err:
         fail(str(err))
     if members is not None:

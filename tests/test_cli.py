@@ -1,0 +1,77 @@
+"""The ``platform`` command: help, a real tiny training run, and one-line errors for bad input."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from wqe.rl.config import ConfigError, member_from_dict
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "wqe.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          timeout=300)
+
+
+def test_help_lists_commands():
+    out = run("--help")
+    assert out.returncode == 0
+    for cmd in ("train", "envs", "presets"):
+        assert cmd in out.stdout
+
+
+def test_train_writes_json(tmp_path):
+    members = tmp_path / "m.toml"
+    members.write_text('[defaults]\nhidden1 = 8\nhidden2 = 8\nobservation_steps = 100\n'
+                       '[[members]]\nlearning_rate = 1e-3\n[[members]]\nactivation = "softmax"\n')
+    out_file = tmp_path / "run.json"
+    out = run("train", "--env", "pendulum", "--members", str(members), "--steps", "300", "--test-interval", "1",
+              "--aggregation", "tderror", "--out", str(out_file), "--no-progress")
+    assert out.returncode == 0, out.stderr
+    assert "performance" in out.stdout
+    data = json.loads(out_file.read_text())
+    assert data["config"]["aggregation"] == "tderror" and len(data["members"]) == 2
+    assert data["members"][0]["lr_actor"] == data["members"][0]["lr_critic"] == 1e-3
+    assert len(data["tests"]) == 4 and len(data["episodes"]) == 3
+    assert data["performance"] == pytest.approx(sum(t["ret"] for t in data["tests"][1:]) / 3)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--env", "Walker-v9"], "unknown env 'Walker-v9'"),
+    (["--aggregation", "median"], "unknown aggregation 'median'"),
+    (["--mode", "sometimes"], "mode"),
+    (["--group", "2good"], "unknown group '2good'"),
+    (["--env", "swimmer"], "no preset groups for env 'swimmer'"),
+    (["--steps", "0"], "steps"),
+    (["--members", "/nonexistent.toml"], "no such file"),
+])
+def test_bad_input_is_one_line_error(args, message):
+    out = run("train", "--no-progress", *args)
+    assert out.returncode == 2
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+def test_bad_member_file_is_one_line_error(tmp_path):
+    f = tmp_path / "m.toml"
+    f.write_text("[[members]]\ntau = 2.0\n")
+    out = run("train", "--no-progress", "--members", str(f))
+    assert out.returncode == 2 and "tau" in out.stderr and "less than or equal to 1" in out.stderr
+    assert "Traceback" not in out.stderr
+    f.write_text("[[members]\n")
+    out = run("train", "--no-progress", "--members", str(f))
+    assert out.returncode == 2 and "not valid TOML" in out.stderr
+
+
+@pytest.mark.parametrize("field,value,allowed", [
+    ("tau", 0.0, "greater than 0"), ("discount", 1.5, "less than or equal to 1"),
+    ("minibatch", 0, "greater than or equal to 1"), ("activation", "tanh", "'relu' or 'softmax'"),
+    ("lr_actor", float("nan"), "finite"), ("hidden1", 10**6, "less than or equal to 4096"),
+    ("bogus", 1, "unknown field 'bogus'"),
+])
+def test_member_validation_names_field_and_range(field, value, allowed):
+    with pytest.raises(ConfigError) as err:
+        member_from_dict({field: value}, "member 3")
+    msg = str(err.value)
+    assert msg.startswith("member 3: ") and field in msg and allowed in msg and "\n" not in msg
