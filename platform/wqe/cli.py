@@ -145,6 +145,264 @@ def list_presets() -> None:
                 typer.echo(f"    [{m.role or '-':>4}] {m.short()}")
 
 
+study_app = typer.Typer(no_args_is_help=True, help="Create, run, inspect and export hyperparameter studies.")
+app.add_typer(study_app, name="study")
+db_app = typer.Typer(no_args_is_help=True, help="Database schema management.")
+app.add_typer(db_app, name="db")
+
+DB_HELP = "database URL (default: $WQE_DB, else sqlite:///wqe.db)"
+
+
+def _store(db: Optional[str], migrate: bool = False):  # noqa: ANN202
+    """An engine and session factory for ``db``; one-line errors for a bad URL or an unreachable database."""
+    from wqe.store.engine import StoreError, check_schema, make_engine, sessions, upgrade
+
+    try:
+        engine = make_engine(db)
+        if migrate:
+            upgrade(engine)
+        else:
+            check_schema(engine)
+    except StoreError as err:
+        fail(str(err))
+    return engine, sessions(engine)
+
+
+def _get_study(Session, name: str):  # noqa: ANN001, ANN202, N803
+    from wqe.study.queue import QueueError, get_study
+
+    with Session() as s:
+        try:
+            return get_study(s, name)
+        except QueueError as err:
+            fail(str(err))
+
+
+@db_app.command("upgrade")
+def db_upgrade(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Create or migrate the database schema to this version (the one schema owner)."""
+    from wqe.store.engine import current_revision
+
+    engine, _ = _store(db, migrate=True)
+    typer.echo(f"schema at revision {current_revision(engine)}")
+
+
+@study_app.command("create")
+def study_create(
+    spec: str = typer.Argument(..., help="spec name (studies/NAME.toml) or path to a .toml file"),
+    name: Optional[str] = typer.Option(None, help="store the study under this name (default: the spec's)"),
+    steps: Optional[int] = typer.Option(None, min=1, help="override steps per run (every env)"),
+    runs: Optional[int] = typer.Option(None, min=1, help="override runs per cell (every env)"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Expand a study spec into ensembles and runs and store them (sampling random ensembles)."""
+    from wqe.study.queue import QueueError, create_study
+    from wqe.study.spec import SpecError, apply_overrides, find_spec, parse_spec
+
+    try:
+        path = find_spec(spec)
+        text = path.read_text()
+        parsed = apply_overrides(parse_spec(text, str(path)), steps=steps, runs=runs)
+    except SpecError as err:
+        fail(str(err))
+    overrides = {k: v for k, v in (("steps", steps), ("runs", runs), ("name", name)) if v is not None}
+    _, Session = _store(db, migrate=True)  # noqa: N806
+    with Session() as s:
+        try:
+            study = create_study(s, name or path.stem, path.stem, text, parsed, overrides)
+        except QueueError as err:
+            fail(str(err))
+        from wqe.study.queue import counts
+
+        c = counts(s, study.id)
+    typer.echo(f"created study {study.name!r}: {c['total']} runs")
+
+
+@study_app.command("run")
+def study_run(
+    name: str = typer.Argument(..., help="study name"),
+    workers: int = typer.Option(0, min=0, help="worker processes (default: the machine's cores)"),
+    device: str = typer.Option("cpu", help="cpu or cuda for the workers"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Train a study's unfinished runs with a local pool of worker processes, showing live progress."""
+    import os
+    import time
+
+    from rich.live import Live
+    from rich.table import Table
+
+    from wqe.store.engine import database_url
+    from wqe.study import queue
+    from wqe.study.worker import run_pool
+
+    engine, Session = _store(db, migrate=True)  # noqa: N806
+    study = _get_study(Session, name)
+    with Session() as s:
+        queue.reap(s)
+    n_workers = workers or os.cpu_count() or 1
+    history: list[tuple[float, int]] = []
+
+    def render() -> Table:
+        with Session() as s:
+            p = queue.progress(s, study.id)
+        now = time.monotonic()
+        history.append((now, p["steps_done"]))
+        while len(history) > 2 and now - history[0][0] > 60:
+            history.pop(0)
+        (t0, s0), (t1, s1) = history[0], history[-1]
+        rate = (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+        left = p["steps_total"] - p["steps_done"]
+        eta = f"{left / rate / 60:.1f} min" if rate > 0 else "-"
+        c = p["runs"]
+        t = Table(title=f"study {study.name} ({n_workers} workers)")
+        for col in ("done", "running", "failed", "pending", "total", "steps/s", "ETA"):
+            t.add_column(col, justify="right")
+        t.add_row(str(c["done"]), str(c["running"]), str(c["failed"]), str(c["pending"]), str(c["total"]),
+                  f"{rate:.0f}", eta)
+        return t
+
+    with Session() as s:
+        if queue.counts(s, study.id)["pending"] == 0:
+            typer.echo(f"study {study.name!r} has no pending runs")
+            _print_status(Session, study)
+            return
+    try:
+        with Live(render(), refresh_per_second=2, transient=False) as live:
+            run_pool(database_url(db), [study.id], n_workers, device=device,
+                     on_tick=lambda: live.update(render()))
+    except KeyboardInterrupt:
+        typer.echo("stopped: unfinished runs went back to the queue; run this command again to resume")
+        raise typer.Exit(130)
+    _print_status(Session, study)
+
+
+def _status_dict(Session, study) -> dict:  # noqa: ANN001, N803
+    from sqlalchemy import select
+
+    from wqe.store.models import Run
+    from wqe.study import queue
+
+    with Session() as s:
+        p = queue.progress(s, study.id)
+        failed = [{"run_id": r.id, "env": r.env, "group": r.group_name, "aggregation": r.aggregation,
+                   "mode": r.mode, "seed": r.seed, "error": r.error}
+                  for r in s.scalars(select(Run).where(Run.study_id == study.id, Run.status == "failed"))]
+    return {"name": study.name, "spec": study.spec_name, "overrides": study.overrides,
+            "created_at": study.created_at.isoformat(), **p, "failed": failed}
+
+
+def _print_status(Session, study) -> None:  # noqa: ANN001, N803
+    d = _status_dict(Session, study)
+    c = d["runs"]
+    typer.echo(f"{d['name']}: {c['done']} done, {c['running']} running, {c['failed']} failed, "
+               f"{c['pending']} pending of {c['total']} runs; {d['steps_done']}/{d['steps_total']} steps")
+    for f in d["failed"][:10]:
+        typer.echo(f"  failed run {f['run_id']} ({f['env']} {f['group']} {f['aggregation']} {f['mode']} "
+                   f"seed {f['seed']}): {f['error']}")
+
+
+@study_app.command("list")
+def study_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """List the studies in the database with their progress."""
+    from sqlalchemy import select
+
+    from wqe.store.models import Study
+    from wqe.study import queue
+
+    _, Session = _store(db)  # noqa: N806
+    with Session() as s:
+        studies = s.scalars(select(Study).order_by(Study.id)).all()
+        if not studies:
+            typer.echo("no studies")
+        for st in studies:
+            c = queue.counts(s, st.id)
+            typer.echo(f"{st.name:<30} spec {st.spec_name:<20} {c['done']}/{c['total']} done, "
+                       f"{c['running']} running, {c['failed']} failed")
+
+
+@study_app.command("status")
+def study_status(
+    name: str = typer.Argument(..., help="study name"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Show a study's progress and its failed runs."""
+    _, Session = _store(db)  # noqa: N806
+    study = _get_study(Session, name)
+    if as_json:
+        typer.echo(json.dumps(_status_dict(Session, study), indent=1))
+    else:
+        _print_status(Session, study)
+
+
+@study_app.command("export")
+def study_export(
+    name: str = typer.Argument(..., help="study name"),
+    table: str = typer.Option(..., help="regret, final, paired, robust, curves or weights"),
+    out: str = typer.Option(..., help="CSV file to write, or - for stdout"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Export a study table as CSV (column names in docs/studies.md)."""
+    import csv
+
+    from wqe.analysis import tables as T  # noqa: N812
+
+    choices = ("regret", "final", "paired", "robust", "curves", "weights")
+    if table not in choices:
+        fail(f"unknown table {table!r}: choose one of {', '.join(choices)}")
+    _, Session = _store(db)  # noqa: N806
+    study = _get_study(Session, name)
+    with Session() as s:
+        if table in ("curves", "weights"):
+            columns = T.CURVE_COLUMNS if table == "curves" else T.WEIGHT_COLUMNS
+            rows = list((T.curve_rows if table == "curves" else T.weight_rows)(s, study))
+        else:
+            tabs = T.study_tables(s, study)
+            rows = tabs[table]
+            columns = {"final": T.FINAL_COLUMNS, "paired": T.PAIRED_COLUMNS, "robust": T.ROBUST_COLUMNS,
+                       "regret": ["mode", *study.spec["aggregations"]]}[table]
+    fh = sys.stdout if out == "-" else open(out, "w", newline="")
+    try:
+        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: ("" if isinstance(v, float) and v != v else v) for k, v in r.items()})
+    finally:
+        if fh is not sys.stdout:
+            fh.close()
+    if out != "-":
+        typer.echo(f"wrote {len(rows)} rows to {out}")
+
+
+@app.command()
+def worker(
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    processes: int = typer.Option(1, min=1, help="worker processes on this host"),
+    study: Optional[str] = typer.Option(None, help="only this study (default: every study in the database)"),
+    forever: bool = typer.Option(False, help="keep polling for new runs instead of exiting when the queue is empty"),
+    device: str = typer.Option("cpu", help="cpu or cuda"),
+) -> None:
+    """Join the queue of a database from any host and train runs until it is empty."""
+    from wqe.store.engine import database_url
+    from wqe.study.worker import run_pool, work
+
+    _, Session = _store(db)  # noqa: N806
+    ids = [_get_study(Session, study).id] if study else None
+    try:
+        if processes == 1 and not forever:
+            n = work(database_url(db), ids, device=device)
+            typer.echo(f"queue empty: this worker finished {n} runs")
+        elif forever:
+            work(database_url(db), ids, forever=True, device=device)
+        else:
+            run_pool(database_url(db), ids, processes, device=device)
+            typer.echo("queue empty")
+    except KeyboardInterrupt:
+        typer.echo("stopped: the unfinished run went back to the queue")
+        raise typer.Exit(130)
+
+
 def main() -> None:
     """Entry point of the ``platform`` console command."""
     app()

@@ -34,6 +34,8 @@ from wqe.rl.replay import OUNoise, ReplayBuffer
 class TestPoint:
     """One greedy test episode: its return, W, how often each actor was chosen, mean |TD| per critic."""
 
+    __test__ = False  # not a pytest class
+
     step: int
     episode: int
     ret: float

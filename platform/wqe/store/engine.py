@@ -1,0 +1,132 @@
+"""Storage behind one small interface: an SQLAlchemy engine for a URL, the schema owner, sessions.
+
+SQLite (``wqe.db`` in the current folder) by default, or any SQLAlchemy URL (``--db URL`` / ``WQE_DB``), such
+as ``postgresql+psycopg://user@host/db`` for many machines. SQLite connections get WAL mode and a busy timeout
+at connection time, so workers and readers do not trip over each other.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from sqlalchemy import Engine, create_engine, event, inspect, text
+from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+from sqlalchemy.orm import Session, sessionmaker
+
+DEFAULT_URL = "sqlite:///wqe.db"
+MIGRATIONS = Path(__file__).with_name("migrations")
+BUSY_TIMEOUT_MS = 30_000
+
+
+class StoreError(RuntimeError):
+    """The database cannot be used as asked; the message is one line."""
+
+
+def database_url(url: str | None = None) -> str:
+    """The URL to use: the argument, else ``WQE_DB``, else ``sqlite:///wqe.db``."""
+    return url or os.environ.get("WQE_DB") or DEFAULT_URL
+
+
+def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
+    """An engine for ``url``; SQLite gets WAL, a busy timeout and foreign keys on every connection."""
+    url = database_url(url)
+    try:
+        parsed = make_url(url)
+    except ArgumentError:
+        raise StoreError(f"bad database URL {url!r}: expected e.g. sqlite:///wqe.db or "
+                         "postgresql+psycopg://user@host/db") from None
+    kwargs: dict = {}
+    if parsed.get_backend_name() == "sqlite":
+        db = parsed.database
+        if db and db != ":memory:":
+            folder = Path(db).expanduser().resolve().parent
+            if not folder.is_dir():
+                raise StoreError(f"bad database URL {url!r}: folder {folder} does not exist")
+            if read_only:
+                if not Path(db).exists():
+                    raise StoreError(f"no database at {db}")
+                parsed = parsed.set(database=f"file:{Path(db).resolve()}?mode=ro", query={"uri": "true"})
+        kwargs["connect_args"] = {"timeout": BUSY_TIMEOUT_MS / 1000}
+    else:
+        kwargs["pool_pre_ping"] = True
+    try:
+        engine = create_engine(parsed, **kwargs)
+    except (NoSuchModuleError, ModuleNotFoundError, ImportError) as err:
+        raise StoreError(f"bad database URL {url!r}: {err}") from None
+    if parsed.get_backend_name() == "sqlite":
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
+            cur = dbapi_conn.cursor()
+            if not read_only:
+                cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.execute("PRAGMA synchronous=NORMAL")
+            cur.close()
+    return engine
+
+
+def _alembic_config(engine: Engine):  # noqa: ANN202
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    cfg.attributes["engine"] = engine
+    return cfg
+
+
+def head_revision() -> str:
+    """The newest schema revision this code knows."""
+    from alembic.script import ScriptDirectory
+
+    return ScriptDirectory(str(MIGRATIONS)).get_current_head()
+
+
+def current_revision(engine: Engine) -> str | None:
+    """The schema revision the database is at (None for an empty database)."""
+    from alembic.runtime.migration import MigrationContext
+
+    try:
+        with engine.connect() as conn:
+            return MigrationContext.configure(conn).get_current_revision()
+    except Exception as err:  # noqa: BLE001 - any driver error becomes one line
+        raise StoreError(f"cannot open database {engine.url.render_as_string(hide_password=True)}: "
+                         f"{str(err).splitlines()[0]}") from None
+
+
+def upgrade(engine: Engine) -> None:
+    """Bring the schema to the newest revision (the schema owner: ``study create``/``study run``)."""
+    from alembic import command
+
+    current_revision(engine)  # a clear error first if the database is unreachable
+    command.upgrade(_alembic_config(engine), "head")
+
+
+def check_schema(engine: Engine) -> None:
+    """Raise StoreError unless the schema is at this code's revision (workers never migrate)."""
+    rev, head = current_revision(engine), head_revision()
+    if rev != head:
+        what = "has no wqe schema" if rev is None else f"is at schema {rev}, this wqe expects {head}"
+        raise StoreError(f"database {engine.url.render_as_string(hide_password=True)} {what}: "
+                         "run 'platform study create' or 'platform db upgrade' first")
+
+
+def sessions(engine: Engine) -> sessionmaker[Session]:
+    """A session factory bound to ``engine``."""
+    return sessionmaker(engine, expire_on_commit=False)
+
+
+def table_names(engine: Engine) -> list[str]:
+    """The tables present (for diagnostics and tests)."""
+    return inspect(engine).get_table_names()
+
+
+def ping(engine: Engine) -> None:
+    """Raise StoreError if the database does not answer."""
+    try:
+        with engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+    except Exception as err:  # noqa: BLE001
+        raise StoreError(f"database does not answer: {str(err).splitlines()[0]}") from None

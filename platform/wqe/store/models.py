@@ -1,0 +1,117 @@
+"""The store's tables (SQLAlchemy 2.x): studies, ensembles, members, runs (jobs), and per-run series.
+
+Series rows are keyed by (run, index), so a retried run can never double-count a point: a new attempt first
+deletes the old attempt's rows, and the primary key rejects a duplicate within an attempt.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timezone
+from typing import Any, Optional
+
+from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String, Text
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+RUN_STATES = ("pending", "running", "done", "failed")
+
+
+def utcnow() -> datetime:
+    """Timezone-aware now, stored as UTC."""
+    return datetime.now(timezone.utc)
+
+
+class Base(DeclarativeBase):
+    """Declarative base of every wqe table."""
+
+    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class Study(Base):
+    """A named study: its spec as written, the resolved spec, and any command-line overrides."""
+
+    __tablename__ = "studies"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    spec_name: Mapped[str] = mapped_column(String(200))
+    spec_text: Mapped[str] = mapped_column(Text)
+    spec: Mapped[dict[str, Any]] = mapped_column(JSON)
+    overrides: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    ensembles: Mapped[list["Ensemble"]] = relationship(back_populates="study", cascade="all, delete-orphan")
+
+
+class Ensemble(Base):
+    """One ensemble of a study: a preset group or one random draw, for one env."""
+
+    __tablename__ = "ensembles"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    env: Mapped[str] = mapped_column(String(100))
+    group_name: Mapped[str] = mapped_column(String(100))
+    study: Mapped[Study] = relationship(back_populates="ensembles")
+    members: Mapped[list["Member"]] = relationship(back_populates="ensemble", order_by="Member.position",
+                                                   cascade="all, delete-orphan")
+
+
+class Member(Base):
+    """One member's full resolved config, so a study is self-describing and re-runnable."""
+
+    __tablename__ = "members"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    ensemble_id: Mapped[int] = mapped_column(ForeignKey("ensembles.id", ondelete="CASCADE"), index=True)
+    position: Mapped[int] = mapped_column(Integer)
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    ensemble: Mapped[Ensemble] = relationship(back_populates="members")
+
+
+class Run(Base):
+    """One training run of one ensemble in one cell (env, group, aggregation, mode) with one seed: a job."""
+
+    __tablename__ = "runs"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    ensemble_id: Mapped[int] = mapped_column(ForeignKey("ensembles.id", ondelete="CASCADE"))
+    env: Mapped[str] = mapped_column(String(100))
+    group_name: Mapped[str] = mapped_column(String(100))
+    aggregation: Mapped[str] = mapped_column(String(50))
+    mode: Mapped[str] = mapped_column(String(20))
+    seed: Mapped[int] = mapped_column(Integer)
+    replicate: Mapped[int] = mapped_column(Integer)
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    status: Mapped[str] = mapped_column(String(20), default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    worker: Mapped[Optional[str]] = mapped_column(String(200), nullable=True)
+    lease_expires: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True), nullable=True)
+    started_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True), nullable=True)
+    finished_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True), nullable=True)
+    progress_step: Mapped[int] = mapped_column(Integer, default=0)
+    steps_total: Mapped[int] = mapped_column(Integer)
+    performance: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
+    error: Mapped[Optional[str]] = mapped_column(Text, nullable=True)
+    __table_args__ = (Index("ix_runs_study_status", "study_id", "status"),)
+
+
+class EpisodeReturn(Base):
+    """One training episode's return."""
+
+    __tablename__ = "episode_returns"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    episode: Mapped[int] = mapped_column(Integer, primary_key=True)
+    step: Mapped[int] = mapped_column(Integer)
+    ret: Mapped[float] = mapped_column(Float)
+
+
+class TestPoint(Base):
+    """One greedy test episode: return, W, action-choice counts, mean |TD| per critic."""
+
+    __test__ = False  # not a pytest class
+
+    __tablename__ = "test_points"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    idx: Mapped[int] = mapped_column(Integer, primary_key=True)
+    step: Mapped[int] = mapped_column(Integer)
+    episode: Mapped[int] = mapped_column(Integer)
+    ret: Mapped[float] = mapped_column(Float)
+    weights: Mapped[list[Any]] = mapped_column(JSON)
+    choices: Mapped[list[Any]] = mapped_column(JSON)
+    mean_abs_td: Mapped[list[Any]] = mapped_column(JSON)

@@ -1,0 +1,188 @@
+"""The job queue in the store: create a study's runs, claim them atomically, lease, reap, count.
+
+A claim is a conditional UPDATE (``... WHERE id = :id AND status = 'pending'``) that exactly one worker can
+win, on any database. A claim is a lease: the worker renews ``lease_expires`` while it trains; the reaper puts
+runs whose lease expired (or whose local worker process is dead) back in the queue, up to ``max_attempts``,
+after which the run fails with the reason.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
+from typing import Any
+
+from sqlalchemy import delete, func, select, update
+from sqlalchemy.orm import Session
+
+from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint, utcnow
+from wqe.study.spec import StudySpec, expand
+
+LEASE_SECONDS = 120
+MAX_ATTEMPTS = 3
+
+
+class QueueError(RuntimeError):
+    """A queue operation cannot proceed; the message is one line."""
+
+
+def worker_id() -> str:
+    """This process's identity in the queue: ``host:pid``."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def create_study(session: Session, name: str, spec_name: str, spec_text: str, spec: StudySpec,
+                 overrides: dict[str, Any]) -> Study:
+    """Store a study with every ensemble, member and run; fails if the name is taken."""
+    if session.scalar(select(Study.id).where(Study.name == name)) is not None:
+        raise QueueError(f"study {name!r} already exists (use --name to create another copy)")
+    plans, runs = expand(spec)
+    study = Study(name=name, spec_name=spec_name, spec_text=spec_text, spec=spec.model_dump(mode="json"),
+                  overrides=overrides)
+    session.add(study)
+    session.flush()
+    ens_rows = []
+    for plan in plans:
+        ens = Ensemble(study_id=study.id, env=plan.env, group_name=plan.group,
+                       members=[Member(position=i, config=m.model_dump(mode="json")) for i, m in enumerate(plan.members)])
+        session.add(ens)
+        ens_rows.append(ens)
+    session.flush()
+    session.add_all(Run(study_id=study.id, ensemble_id=ens_rows[r.ensemble].id, env=r.env, group_name=r.group,
+                        aggregation=r.aggregation, mode=r.mode, seed=r.seed, replicate=r.replicate,
+                        config=r.config, steps_total=r.config["steps"]) for r in runs)
+    session.commit()
+    return study
+
+
+def get_study(session: Session, name: str) -> Study:
+    """The study called ``name``, or a QueueError listing the known ones."""
+    study = session.scalar(select(Study).where(Study.name == name))
+    if study is None:
+        known = session.scalars(select(Study.name).order_by(Study.id)).all()
+        raise QueueError(f"no study {name!r} in this database (studies: {', '.join(known) or 'none'})")
+    return study
+
+
+@dataclass
+class Claim:
+    """A run this worker holds, with the attempt number that owns its series."""
+
+    run_id: int
+    attempt: int
+
+
+def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> Claim | None:
+    """Atomically take the oldest pending run (of ``study_ids``, or of any study); None if there is none."""
+    for _ in range(20):
+        q = select(Run.id).where(Run.status == "pending").order_by(Run.id).limit(1)
+        if study_ids is not None:
+            q = q.where(Run.study_id.in_(study_ids))
+        run_id = session.scalar(q)
+        if run_id is None:
+            session.rollback()
+            return None
+        now = utcnow()
+        res = session.execute(update(Run).where(Run.id == run_id, Run.status == "pending").values(
+            status="running", worker=worker, attempts=Run.attempts + 1, started_at=now,
+            lease_expires=now + timedelta(seconds=LEASE_SECONDS), progress_step=0, error=None))
+        if res.rowcount == 1:
+            attempt = session.scalar(select(Run.attempts).where(Run.id == run_id))
+            # A new attempt starts clean: drop whatever an earlier attempt stored, in the same transaction.
+            session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id == run_id))
+            session.execute(delete(TestPoint).where(TestPoint.run_id == run_id))
+            session.commit()
+            return Claim(run_id, int(attempt))
+        session.rollback()  # another worker won this one; try the next
+    return None
+
+
+def renew(session: Session, c: Claim, worker: str, progress_step: int) -> bool:
+    """Extend the lease and record progress; False if this worker no longer owns the run."""
+    res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
+                                            Run.status == "running").values(
+        lease_expires=utcnow() + timedelta(seconds=LEASE_SECONDS), progress_step=progress_step))
+    return res.rowcount == 1
+
+
+def finish(session: Session, c: Claim, worker: str, performance: float | None, error: str | None = None) -> bool:
+    """Mark the run done (or failed with ``error``); False if the lease was lost meanwhile."""
+    res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
+                                            Run.status == "running").values(
+        status="failed" if error else "done", performance=performance, error=error, finished_at=utcnow(),
+        lease_expires=None))
+    session.commit()
+    return res.rowcount == 1
+
+
+def release(session: Session, c: Claim, worker: str) -> None:
+    """Give a run back to the queue unfinished (Ctrl-C): it will restart clean, the attempt not counted."""
+    session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
+                                      Run.status == "running").values(
+        status="pending", worker=None, lease_expires=None, attempts=Run.attempts - 1, progress_step=0))
+    session.commit()
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | None = None) -> int:
+    """Return runs with an expired lease, or a dead worker on this host, to the queue; returns how many."""
+    now = now or utcnow()
+    host = socket.gethostname()
+    count = 0
+    for run in session.scalars(select(Run).where(Run.status == "running")).all():
+        expires = run.lease_expires
+        if expires is not None and expires.tzinfo is None:
+            expires = expires.replace(tzinfo=timezone.utc)  # SQLite hands back naive datetimes
+        w_host, _, w_pid = (run.worker or "").rpartition(":")
+        dead_local = w_host == host and w_pid.isdigit() and not _pid_alive(int(w_pid))
+        if not (dead_local or expires is None or expires < now):
+            continue
+        reason = "its worker process died" if dead_local else "its lease expired"
+        if run.attempts >= max_attempts:
+            run.status, run.error, run.finished_at = "failed", f"gave up after {run.attempts} attempts: {reason}", now
+        else:
+            run.status, run.worker, run.lease_expires, run.progress_step = "pending", None, None, 0
+        count += 1
+    session.commit()
+    return count
+
+
+def counts(session: Session, study_id: int) -> dict[str, int]:
+    """Runs per state for a study, plus the total."""
+    rows = session.execute(select(Run.status, func.count()).where(Run.study_id == study_id).group_by(Run.status)).all()
+    out = {s: 0 for s in ("pending", "running", "done", "failed")}
+    out.update({s: int(n) for s, n in rows})
+    out["total"] = sum(out[s] for s in ("pending", "running", "done", "failed"))
+    return out
+
+
+def pending_count(session: Session, study_ids: list[int] | None = None) -> int:
+    """Pending runs of ``study_ids`` (or of every study)."""
+    q = select(func.count()).select_from(Run).where(Run.status == "pending")
+    if study_ids is not None:
+        q = q.where(Run.study_id.in_(study_ids))
+    return int(session.scalar(q))
+
+
+def progress(session: Session, study_id: int) -> dict[str, Any]:
+    """Counts, steps done and total, and started time of a study (for status and the live display)."""
+    c = counts(session, study_id)
+    steps_total = session.scalar(select(func.coalesce(func.sum(Run.steps_total), 0)).where(Run.study_id == study_id))
+    done_steps = session.scalar(select(func.coalesce(func.sum(Run.steps_total), 0)).where(
+        Run.study_id == study_id, Run.status.in_(("done", "failed"))))
+    running_steps = session.scalar(select(func.coalesce(func.sum(Run.progress_step), 0)).where(
+        Run.study_id == study_id, Run.status == "running"))
+    started = session.scalar(select(func.min(Run.started_at)).where(Run.study_id == study_id))
+    return {"runs": c, "steps_total": int(steps_total), "steps_done": int(done_steps) + int(running_steps),
+            "started_at": started.isoformat() if started else None}

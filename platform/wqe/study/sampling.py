@@ -1,0 +1,54 @@
+"""Random ensembles from the Table 1 space, drawn by Optuna's samplers (seeded, so reproducible).
+
+Every hyperparameter with more than one allowed value becomes an integer index into its value list, so the
+quasi-random samplers (Sobol, Halton) cover the grid evenly; single-valued ones are constants.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+from wqe.rl.config import MemberConfig
+from wqe.rl.presets import SEARCH_SPACE
+
+
+def _sampler(kind: str, seed: int):  # noqa: ANN202
+    import optuna
+
+    if kind == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    if kind in ("sobol", "halton"):
+        return optuna.samplers.QMCSampler(qmc_type=kind, scramble=True, seed=seed,
+                                          warn_independent_sampling=False, warn_asynchronous_seeding=False)
+    raise ValueError(f"unknown sampler {kind!r}: choose random, sobol or halton")
+
+
+def sample_members(n: int, sampler: str = "random", seed: int = 0) -> list[MemberConfig]:
+    """Draw ``n`` member configs from paper Table 1 (``wqe.rl.presets.SEARCH_SPACE``)."""
+    import optuna
+    from optuna.distributions import IntDistribution
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    varying = {k: v for k, v in SEARCH_SPACE.items() if len(v) > 1}
+    constants = {k: v[0] for k, v in SEARCH_SPACE.items() if len(v) == 1}
+    dists = {k: IntDistribution(0, len(v) - 1) for k, v in varying.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        study = optuna.create_study(sampler=_sampler(sampler, seed))
+        if sampler != "random":
+            # QMCSampler infers its search space from a first, independently sampled trial: discard it.
+            study.tell(study.ask(dists), 0.0)
+        out = []
+        for i in range(n):
+            trial = study.ask(dists)
+            params = {k: varying[k][trial.params[k]] for k in varying}
+            out.append(MemberConfig(**constants, **params, label=f"random #{i}"))
+            study.tell(trial, 0.0)
+    return out
+
+
+def sample_ensembles(n_ensembles: int, size: int, sampler: str = "random", seed: int = 0) -> list[list[MemberConfig]]:
+    """``n_ensembles`` ensembles of ``size`` members each, from one seeded sampler stream."""
+    flat = sample_members(n_ensembles * size, sampler, seed)
+    ensembles = [flat[k * size:(k + 1) * size] for k in range(n_ensembles)]
+    return [[m.model_copy(update={"label": f"#{j} {m.short()}"}) for j, m in enumerate(e)] for e in ensembles]

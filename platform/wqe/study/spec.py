@@ -1,0 +1,268 @@
+"""Study specs: one TOML file per named study, validated, expanded into ensembles and runs.
+
+A spec names the env(s), where members come from (preset groups, inline groups, or N random ensembles of M
+members sampled from Table 1), the aggregations, the training modes, runs per cell, steps per run, the test
+interval, the metric window, and whether to add the best-single baseline. ``runs`` and ``steps`` are a number
+or a table per env (``steps = {pendulum = 200000, halfcheetah = 1200000}``).
+
+Seeds: replicate ``r`` of every cell trains with seed ``seed * 100000 + r``, so cells that are compared on the
+same ensemble also share initial weights and random streams (common random numbers), which makes the paired
+comparison between aggregations sharper.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from wqe.aggregation import STRATEGIES
+from wqe.envs import resolve_env
+from wqe.rl import presets
+from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+BEST_SINGLE = "best_single"
+SEED_STRIDE = 100_000
+
+
+class SpecError(ValueError):
+    """A study spec is malformed; the message is one line naming the file, the field and what is allowed."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class PresetMembers(_Strict):
+    """Members from the paper's preset groups (``platform presets``)."""
+
+    source: Literal["presets"]
+    groups: list[Literal["3good", "1good1bad", "1good3bad", "1good7bad"]] = Field(min_length=1)
+
+
+class InlineMembers(_Strict):
+    """Member groups written in the spec: ``[members.groups]`` name -> list of member tables."""
+
+    source: Literal["inline"]
+    groups: dict[str, list[dict[str, Any]]] = Field(min_length=1)
+    defaults: dict[str, Any] = Field(default_factory=dict)
+
+
+class RandomMembers(_Strict):
+    """N random ensembles of M members drawn from the Table 1 space by an Optuna sampler."""
+
+    source: Literal["random"]
+    ensembles: int = Field(ge=1, le=10_000)
+    size: int = Field(ge=1, le=64)
+    sampler: Literal["random", "sobol", "halton"] = "random"
+    seed: int = Field(0, ge=0, lt=2**31)
+
+
+MemberSource = Annotated[Union[PresetMembers, InlineMembers, RandomMembers], Field(discriminator="source")]
+
+
+class StudySpec(_Strict):
+    """A validated study spec."""
+
+    description: str = ""
+    envs: list[str] = Field(min_length=1)
+    members: MemberSource
+    aggregations: list[str] = Field(min_length=1)
+    modes: list[Literal["online", "alternate"]] = Field(min_length=1)
+    runs: Union[int, dict[str, int]] = 1
+    steps: Union[int, dict[str, int]]
+    test_interval: int = Field(10, ge=1)
+    metric_window: int = Field(20, ge=1)
+    best_single: bool = False
+    seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)
+    td_units: Literal["scaled", "env"] = "scaled"
+    weight_lr: float = Field(1e-4, gt=0)
+    env_options: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+    @field_validator("envs")
+    @classmethod
+    def _envs(cls, v: list[str]) -> list[str]:
+        keys = [resolve_env(e).key for e in v]
+        if len(set(keys)) != len(keys):
+            raise ValueError("each env may appear only once")
+        return keys
+
+    @field_validator("aggregations")
+    @classmethod
+    def _aggregations(cls, v: list[str]) -> list[str]:
+        for a in v:
+            if a not in STRATEGIES:
+                raise ValueError(f"unknown aggregation {a!r}: choose from {', '.join(STRATEGIES)}")
+        if len(set(v)) != len(v):
+            raise ValueError("each aggregation may appear only once")
+        return v
+
+    @field_validator("modes")
+    @classmethod
+    def _modes(cls, v: list[str]) -> list[str]:
+        if len(set(v)) != len(v):
+            raise ValueError("each mode may appear only once")
+        return v
+
+    @model_validator(mode="after")
+    def _cross(self) -> "StudySpec":
+        for name in ("runs", "steps"):
+            value = getattr(self, name)
+            per_env = value if isinstance(value, dict) else {e: value for e in self.envs}
+            missing = [e for e in self.envs if e not in per_env]
+            extra = [e for e in per_env if e not in self.envs]
+            if missing or extra:
+                raise ValueError(f"{name} must give a value for exactly the envs {self.envs}"
+                                 f" (missing {missing}, extra {extra})")
+            if any((not isinstance(n, int)) or n < 1 for n in per_env.values()):
+                raise ValueError(f"{name} must be positive integers")
+        if isinstance(self.members, PresetMembers):
+            for e in self.envs:
+                if e not in presets.preset_envs():
+                    raise ValueError(f"env {e!r} has no preset groups (presets exist for "
+                                     f"{', '.join(presets.preset_envs())}): use random or inline members")
+        if self.best_single and not isinstance(self.members, PresetMembers):
+            raise ValueError("best_single needs preset members (it is the preset's good member alone)")
+        bad_opts = [e for e in self.env_options if e not in self.envs]
+        if bad_opts:
+            raise ValueError(f"env_options names envs not in the study: {bad_opts}")
+        return self
+
+    def runs_for(self, env: str) -> int:
+        """Runs (seeds) per cell for ``env``."""
+        return self.runs[env] if isinstance(self.runs, dict) else self.runs
+
+    def steps_for(self, env: str) -> int:
+        """Training steps per run for ``env``."""
+        return self.steps[env] if isinstance(self.steps, dict) else self.steps
+
+
+def parse_spec(text: str, where: str = "study spec") -> StudySpec:
+    """Parse and validate TOML text; any problem is a SpecError with one line."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise SpecError(f"{where}: not valid TOML: {err}") from None
+    return validate_spec(data, where)
+
+
+def validate_spec(data: dict[str, Any], where: str = "study spec") -> StudySpec:
+    """Validate a spec dict (already parsed), including every inline member."""
+    try:
+        spec = StudySpec(**data)
+    except ValidationError as err:
+        raise SpecError(describe_validation_error(err, where)) from None
+    except TypeError as err:
+        raise SpecError(f"{where}: {err}") from None
+    if isinstance(spec.members, InlineMembers):
+        for gname, rows in spec.members.groups.items():
+            if not rows:
+                raise SpecError(f"{where}: field 'members.groups.{gname}': a group needs at least one member")
+            for i, row in enumerate(rows):
+                try:
+                    member_from_dict({**spec.members.defaults, **row}, f"{where}: members.groups.{gname}[{i}]")
+                except ConfigError as err:
+                    raise SpecError(str(err)) from None
+    return spec
+
+
+def apply_overrides(spec: StudySpec, steps: int | None = None, runs: int | None = None) -> StudySpec:
+    """A copy of ``spec`` with ``--steps``/``--runs`` applied to every env."""
+    update: dict[str, Any] = {}
+    if steps is not None:
+        update["steps"] = steps
+    if runs is not None:
+        update["runs"] = runs
+    if not update:
+        return spec
+    return validate_spec({**spec.model_dump(), **update}, "overrides")
+
+
+@dataclass
+class EnsemblePlan:
+    """One ensemble to create: env, group name, resolved members."""
+
+    env: str
+    group: str
+    members: list[MemberConfig]
+
+
+@dataclass
+class RunPlan:
+    """One run to queue."""
+
+    ensemble: int  # index into the ensemble plans
+    env: str
+    group: str
+    aggregation: str
+    mode: str
+    replicate: int
+    seed: int
+    config: dict[str, Any]
+
+
+def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
+    """Resolve every ensemble (sampling random ones) and every run of the study."""
+    from wqe.study.sampling import sample_ensembles
+
+    ensembles: list[EnsemblePlan] = []
+    m = spec.members
+    for env in spec.envs:
+        if isinstance(m, PresetMembers):
+            ensembles += [EnsemblePlan(env, g, presets.group(env, g)) for g in m.groups]
+        elif isinstance(m, InlineMembers):
+            ensembles += [EnsemblePlan(env, g, [MemberConfig(**{**m.defaults, **row}) for row in rows])
+                          for g, rows in m.groups.items()]
+        else:
+            drawn = sample_ensembles(m.ensembles, m.size, m.sampler, m.seed + spec.envs.index(env))
+            width = len(str(m.ensembles))
+            ensembles += [EnsemblePlan(env, f"random-{k:0{width}d}", members) for k, members in enumerate(drawn)]
+    runs: list[RunPlan] = []
+
+    def add(ix: int, plan: EnsemblePlan, aggregation: str, mode: str) -> None:
+        for r in range(spec.runs_for(plan.env)):
+            seed = spec.seed * SEED_STRIDE + r
+            cfg = dict(env=plan.env, aggregation="softmax_tderror" if aggregation == BEST_SINGLE else aggregation,
+                       mode=mode, steps=spec.steps_for(plan.env), seed=seed, test_interval=spec.test_interval,
+                       metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=spec.td_units,
+                       env_options=spec.env_options.get(plan.env, {}))
+            runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
+
+    n_main = len(ensembles)
+    for ix in range(n_main):
+        for aggregation in spec.aggregations:
+            for mode in spec.modes:
+                add(ix, ensembles[ix], aggregation, mode)
+    if spec.best_single:
+        for env in spec.envs:
+            ensembles.append(EnsemblePlan(env, BEST_SINGLE, presets.group(env, BEST_SINGLE)))
+            # One member acts the same in both modes: one set of runs serves every mode's baseline.
+            add(len(ensembles) - 1, ensembles[-1], BEST_SINGLE, "online")
+    return ensembles, runs
+
+
+def find_spec(name: str) -> Path:
+    """Locate a spec: a path, else ``./studies/NAME.toml``, else the specs shipped with wqe."""
+    candidates = [Path(name)] if name.endswith(".toml") else []
+    stem = Path(name).stem if name.endswith(".toml") else name
+    candidates += [Path.cwd() / "studies" / f"{stem}.toml", *(d / f"{stem}.toml" for d in shipped_spec_dirs())]
+    for c in candidates:
+        if c.is_file():
+            return c
+    known = sorted({p.stem for d in [Path.cwd() / "studies", *shipped_spec_dirs()] if d.is_dir()
+                    for p in d.glob("*.toml")})
+    raise SpecError(f"no study spec {name!r}: known specs are {', '.join(known) or 'none'}")
+
+
+def shipped_spec_dirs() -> list[Path]:
+    """Folders holding the specs that come with wqe (the repo's ``studies/``, or the installed copy)."""
+    here = Path(__file__).resolve()
+    return [here.parents[3] / "studies", Path(sys.prefix) / "share" / "wqe" / "studies"]

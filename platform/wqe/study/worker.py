@@ -1,0 +1,202 @@
+"""Workers: claim a run, train it, write its curves as it goes, record done or failed; and the local pool.
+
+Each worker process is torch-single-threaded (two 1-thread processes each keep their solo speed here, which
+beats one 2-thread process). Curves are written in batches (every few seconds and at every test point), each
+batch in one transaction that also renews the lease, so the dashboard sees live progress and a worker that
+lost its lease cannot write into a run that another worker restarted.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+import traceback
+from typing import Any, Callable, TypeVar
+
+from sqlalchemy import select
+from sqlalchemy.exc import DBAPIError, OperationalError
+
+from wqe.rl.config import MemberConfig, TrainConfig
+from wqe.store.engine import check_schema, make_engine, sessions
+from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
+from wqe.study import queue
+
+FLUSH_SECONDS = 2.0
+T = TypeVar("T")
+
+
+class LeaseLost(RuntimeError):
+    """Another worker owns this run now (our lease expired); stop without writing."""
+
+
+def _finite(values: list[float]) -> list[float | None]:
+    # JSON has no NaN (PostgreSQL rejects it): a diverged critic's |TD| is stored as null.
+    return [v if isinstance(v, (int, float)) and math.isfinite(v) else None for v in values]
+
+
+def with_retry(fn: Callable[[], T], what: str, budget_s: float = 120.0) -> T:
+    """Call ``fn``, retrying with exponential backoff while the database is unavailable or locked."""
+    delay, waited = 0.2, 0.0
+    while True:
+        try:
+            return fn()
+        except (OperationalError, DBAPIError) as err:
+            if waited >= budget_s:
+                raise RuntimeError(f"{what}: database unavailable for {waited:.0f} s: {str(err).splitlines()[0]}") from None
+            time.sleep(delay)
+            waited += delay
+            delay = min(delay * 2, 5.0)
+
+
+class StoreWriter:
+    """Trainer callback that batches a run's episodes and test points into the store."""
+
+    def __init__(self, Session, claim: queue.Claim, worker: str) -> None:  # noqa: N803
+        self.Session, self.claim, self.worker = Session, claim, worker
+        self.episodes: list[EpisodeReturn] = []
+        self.tests: list[TestPoint] = []
+        self.n_tests = 0
+        self.step = 0
+        self.last_flush = time.monotonic()
+
+    def on_episode(self, rec: Any) -> None:
+        self.episodes.append(EpisodeReturn(run_id=self.claim.run_id, episode=rec.episode, step=rec.step, ret=rec.ret))
+        self.step = rec.step
+        if time.monotonic() - self.last_flush > FLUSH_SECONDS:
+            self.flush()
+
+    def on_test(self, p: Any) -> None:
+        self.tests.append(TestPoint(run_id=self.claim.run_id, idx=self.n_tests, step=p.step, episode=p.episode,
+                                    ret=p.ret, weights=_finite(p.weights), choices=list(p.choices),
+                                    mean_abs_td=_finite(p.mean_abs_td)))
+        self.n_tests += 1
+        self.flush()
+
+    def flush(self) -> None:
+        """Write what is buffered and renew the lease, in one transaction."""
+        def write() -> None:
+            with self.Session() as s:
+                if not queue.renew(s, self.claim, self.worker, self.step):
+                    s.rollback()
+                    raise LeaseLost(f"run {self.claim.run_id}: lease lost")
+                s.add_all([*self.episodes, *self.tests])
+                s.commit()
+        with_retry(write, f"writing run {self.claim.run_id}")
+        # Fresh objects next time: the committed ones stay attached to their closed session.
+        self.episodes, self.tests = [], []
+        self.last_flush = time.monotonic()
+
+
+def train_claimed(Session, claim: queue.Claim, worker: str, device: str = "cpu") -> None:  # noqa: N803
+    """Train one claimed run and record it done or failed (with its error)."""
+    from wqe.rl.trainer import train
+
+    with Session() as s:
+        run = s.get(Run, claim.run_id)
+        members = [MemberConfig(**m.config) for m in
+                   s.scalars(select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
+        cfg = TrainConfig(**run.config)
+    writer = StoreWriter(Session, claim, worker)
+    try:
+        result = train(cfg, members, device=device, callback=writer)
+        writer.flush()
+    except LeaseLost:
+        return
+    except Exception as err:  # noqa: BLE001 - a run that raises is recorded as failed, the others go on
+        last = traceback.extract_tb(err.__traceback__)[-1]
+        msg = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''} (at {last.filename.rsplit('/', 1)[-1]}:{last.lineno})"
+        with_retry(lambda: _finish(Session, claim, worker, None, msg), "recording a failure")
+        return
+    perf = result.performance if math.isfinite(result.performance) else None
+    with_retry(lambda: _finish(Session, claim, worker, perf, None), f"finishing run {claim.run_id}")
+
+
+def _finish(Session, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
+    with Session() as s:
+        queue.finish(s, claim, worker, perf, error)
+
+
+def work(url: str | None, study_ids: list[int] | None = None, forever: bool = False, device: str = "cpu",
+         poll_s: float = 5.0) -> int:
+    """Claim and train runs until the queue is empty (or forever); returns how many runs this worker ended."""
+    import torch
+
+    torch.set_num_threads(1)
+    engine = make_engine(url)
+    check_schema(engine)
+    Session = sessions(engine)  # noqa: N806
+    me = queue.worker_id()
+    n = 0
+    last_reap = 0.0
+    while True:
+        if time.monotonic() - last_reap > 30:
+            with Session() as s:
+                with_retry(lambda: queue.reap(s), "reaping expired leases")
+            last_reap = time.monotonic()
+        with Session() as s:
+            c = with_retry(lambda: queue.claim(s, me, study_ids), "claiming a run")
+        if c is None:
+            if not forever:
+                return n
+            time.sleep(poll_s)
+            continue
+        try:
+            train_claimed(Session, c, me, device)
+        except KeyboardInterrupt:
+            with Session() as s:
+                queue.release(s, c, me)
+            raise
+        n += 1
+
+
+def _worker_main(url: str, study_ids: list[int] | None, device: str) -> None:
+    try:
+        work(url, study_ids, device=device)
+    except KeyboardInterrupt:
+        pass
+
+
+def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = "cpu",
+             on_tick: Callable[[], None] | None = None, tick_s: float = 1.0) -> None:
+    """Start ``workers`` local worker processes on the studies and wait for the queue to drain.
+
+    ``on_tick`` is called about every ``tick_s`` seconds (the live progress display). A worker that dies is
+    reaped at once (its run goes back to the queue) and replaced while work remains.
+    """
+    ctx = mp.get_context("spawn")
+    engine = make_engine(url)
+    Session = sessions(engine)  # noqa: N806
+
+    def start() -> mp.Process:
+        p = ctx.Process(target=_worker_main, args=(url, study_ids, device), daemon=False)
+        p.start()
+        return p
+
+    procs = [start() for _ in range(workers)]
+    try:
+        while procs:
+            time.sleep(tick_s)
+            if on_tick:
+                on_tick()
+            alive = []
+            for p in procs:
+                if p.is_alive():
+                    alive.append(p)
+                elif p.exitcode not in (0, None):
+                    with Session() as s:
+                        queue.reap(s)
+                        pending = queue.pending_count(s, study_ids)
+                    if pending:
+                        alive.append(start())
+            procs = alive
+    except KeyboardInterrupt:
+        for p in procs:
+            p.join(timeout=30)
+        raise
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        if on_tick:
+            on_tick()
