@@ -272,8 +272,9 @@ def study_run(
             run_pool(database_url(db), [study.id], n_workers, device=device,
                      on_tick=lambda: live.update(render()))
     except KeyboardInterrupt:
-        typer.echo("stopped: unfinished runs went back to the queue; run this command again to resume")
+        typer.echo("\nstopped: unfinished runs went back to the queue; run this command again to resume")
         raise typer.Exit(130)
+    typer.echo("")
     _print_status(Session, study)
 
 

@@ -1,0 +1,236 @@
+"""Studies end to end: specs, sampling, a real tiny study on 2 workers, export, kill and resume."""
+
+import csv
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+import wqe
+from wqe.analysis.stats import mean_ci
+from wqe.store.engine import make_engine, sessions
+from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
+from wqe.study.sampling import sample_ensembles
+from wqe.study.spec import SpecError, expand, find_spec, parse_spec, shipped_spec_dirs
+
+ENV = {**os.environ, "PYTHONPATH": str(Path(wqe.__file__).resolve().parents[1])}
+
+TINY = """
+description = "tiny"
+envs = ["pendulum"]
+aggregations = ["average", "softmax_tderror"]
+modes = ["online", "alternate"]
+runs = {runs}
+steps = {steps}
+test_interval = 1
+metric_window = 2
+
+[members]
+source = "inline"
+defaults = {{ hidden1 = 8, hidden2 = 8, observation_steps = 100 }}
+[members.groups]
+pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax", reward_scale = 1.0 }}]
+"""
+
+
+def cli(*args, cwd, timeout=600):
+    return subprocess.run([sys.executable, "-m", "wqe.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          env=ENV, timeout=timeout)
+
+
+def db_url(tmp_path):
+    return f"sqlite:///{tmp_path / 'wqe.db'}"
+
+
+def recompute_final(url, window):
+    """Final-performance cells recomputed straight from the stored test points (an independent path)."""
+    Session = sessions(make_engine(url))
+    cells = defaultdict(list)
+    with Session() as s:
+        for run in s.scalars(select(Run).where(Run.status == "done")):
+            rets = [tp.ret for tp in s.scalars(select(TestPoint).where(TestPoint.run_id == run.id)
+                                               .order_by(TestPoint.idx)) if tp.step > 0]
+            cells[(run.env, run.group_name, run.aggregation, run.mode)].append(float(np.mean(rets[-window:])))
+    return cells
+
+
+def test_tiny_study_on_two_workers_exports_what_the_curves_say(tmp_path):
+    (tmp_path / "tiny.toml").write_text(TINY.format(steps=300, runs=2))
+    url = db_url(tmp_path)
+    out = cli("study", "create", "tiny.toml", "--db", url, cwd=tmp_path)
+    assert out.returncode == 0 and "8 runs" in out.stdout, out.stderr
+    out = cli("study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    status = cli("study", "status", "tiny", "--json", "--db", url, cwd=tmp_path)
+    import json
+
+    runs = json.loads(status.stdout)["runs"]
+    assert runs == {"total": 8, "pending": 0, "running": 0, "done": 8, "failed": 0}
+
+    with sessions(make_engine(url))() as s:
+        workers = set(s.scalars(select(Run.worker)))
+        assert len(workers) == 2  # both pool processes trained runs
+        # every run stored exactly its 3 episodes and 4 test points (step 0 plus one per episode)
+        assert s.scalar(select(func.count()).select_from(EpisodeReturn)) == 8 * 3
+        assert s.scalar(select(func.count()).select_from(TestPoint)) == 8 * 4
+        stored = {r.id: r.performance for r in s.scalars(select(Run))}
+
+    final_csv = cli("study", "export", "tiny", "--table", "final", "--out", "-", "--db", url, cwd=tmp_path)
+    rows = list(csv.DictReader(io.StringIO(final_csv.stdout)))
+    assert list(rows[0]) == ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
+    cells = recompute_final(url, window=2)
+    assert len(rows) == len(cells) == 4
+    for r in rows:
+        vals = cells[(r["env"], r["group"], r["aggregation"], r["mode"])]
+        est = mean_ci(vals)
+        assert int(r["n"]) == 2
+        assert float(r["mean"]) == pytest.approx(est.mean) and float(r["ci_low"]) == pytest.approx(est.ci_low)
+    # the performance the worker stored equals the recomputation from the curves
+    assert sorted(stored.values()) == pytest.approx(sorted(v for vs in cells.values() for v in vs))
+
+    regret_csv = cli("study", "export", "tiny", "--table", "regret", "--out", str(tmp_path / "r.csv"),
+                     "--db", url, cwd=tmp_path)
+    assert regret_csv.returncode == 0
+    reg = list(csv.DictReader(open(tmp_path / "r.csv")))
+    assert [r["mode"] for r in reg] == ["online", "alternate"] and list(reg[0]) == ["mode", "average", "softmax_tderror"]
+    for r in reg:
+        a = np.mean(cells[("pendulum", "pair", "average", r["mode"])])
+        b = np.mean(cells[("pendulum", "pair", "softmax_tderror", r["mode"])])
+        # with two aggregations, Eq. 7 gives 1 to the worse and 0 to the better (0 each on a tie)
+        exp_a, exp_b = (1.0, 0.0) if a < b else (0.0, 1.0) if b < a else (0.0, 0.0)
+        assert float(r["average"]) == exp_a and float(r["softmax_tderror"]) == exp_b
+
+    curves = list(csv.DictReader(io.StringIO(cli("study", "export", "tiny", "--table", "curves", "--out", "-",
+                                                 "--db", url, cwd=tmp_path).stdout)))
+    assert len(curves) == 8 * 3 + 8 * 4 and {c["kind"] for c in curves} == {"test", "train"}
+    weights = list(csv.DictReader(io.StringIO(cli("study", "export", "tiny", "--table", "weights", "--out", "-",
+                                                  "--db", url, cwd=tmp_path).stdout)))
+    assert len(weights) == 8 * 4 * 2  # test points x members
+    again = cli("study", "run", "tiny", "--db", url, cwd=tmp_path)
+    assert again.returncode == 0 and "no pending runs" in again.stdout
+
+
+def _wait_for(url, pred, timeout=240):
+    Session = sessions(make_engine(url))
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        with Session() as s:
+            state = {st: n for st, n in s.execute(select(Run.status, func.count()).group_by(Run.status))}
+            points = s.scalar(select(func.count()).select_from(EpisodeReturn))
+        if pred(state, points):
+            return state
+        time.sleep(0.3)
+    raise AssertionError(f"timed out waiting, state {state}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
+    (tmp_path / "tiny.toml").write_text(TINY.format(steps=800, runs=1))
+    url = db_url(tmp_path)
+    assert cli("study", "create", "tiny.toml", "--db", url, cwd=tmp_path).returncode == 0
+    proc = subprocess.Popen([sys.executable, "-m", "wqe.cli", "study", "run", "tiny", "--workers", "2", "--db", url],
+                            cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    # kill while runs are in flight with curve points already written
+    _wait_for(url, lambda st, pts: st.get("running", 0) >= 1 and pts >= 3)
+    os.killpg(proc.pid, sig)  # the whole pool: the parent and both workers
+    proc.wait(timeout=60)
+    if sig == signal.SIGINT:
+        assert proc.returncode == 130, proc.stderr.read()
+        with sessions(make_engine(url))() as s:  # Ctrl-C gives the runs back at once
+            assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "running")) == 0
+    out = cli("study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    with sessions(make_engine(url))() as s:
+        assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "done")) == 4
+        for run in s.scalars(select(Run)):
+            eps = s.scalars(select(EpisodeReturn.episode).where(EpisodeReturn.run_id == run.id)
+                            .order_by(EpisodeReturn.episode)).all()
+            idx = s.scalars(select(TestPoint.idx).where(TestPoint.run_id == run.id).order_by(TestPoint.idx)).all()
+            assert eps == list(range(1, 9)) and idx == list(range(9)), run.id  # every point exactly once
+
+
+BAD_SPECS = [
+    ("unknown field", 'envs = ["pendulum"]\nbogus = 1\n', "unknown field 'bogus'"),
+    ("wrong type", 'envs = ["pendulum"]\nruns = "many"\n', "field 'runs"),
+    ("unknown env", 'envs = ["Walker"]\n', "unknown env 'Walker'"),
+    ("unknown aggregation", 'envs = ["pendulum"]\naggregations = ["median"]\n', "unknown aggregation 'median'"),
+    ("empty list", 'envs = []\n', "field 'envs'"),
+    ("not toml", 'envs = [\n', "not valid TOML"),
+    ("bad member", 'envs = ["pendulum"]\n[members]\nsource = "inline"\ngroups = { g = [{ tau = 5 }] }\n', "tau"),
+    ("presets on swimmer", 'envs = ["swimmer"]\n[members]\nsource = "presets"\ngroups = ["3good"]\n',
+     "has no preset groups"),
+]
+BASE = {"envs": None, "aggregations": 'aggregations = ["average"]\n', "modes": 'modes = ["online"]\n',
+        "steps": "steps = 100\n", "members": '[members]\nsource = "presets"\ngroups = ["3good"]\n'}
+
+
+def spec_text(body):
+    text = body
+    for key, line in BASE.items():
+        if line and f"{key} =" not in body and not (key == "members" and "[members]" in body):
+            text = line + text if key != "members" else text + line
+    return text
+
+
+@pytest.mark.parametrize("label,body,message", BAD_SPECS, ids=[b[0] for b in BAD_SPECS])
+def test_malformed_spec_is_one_line_and_exit_2(tmp_path, label, body, message):
+    (tmp_path / "bad.toml").write_text(spec_text(body))
+    out = cli("study", "create", "bad.toml", "--db", db_url(tmp_path), cwd=tmp_path)
+    assert out.returncode == 2, (out.stdout, out.stderr)
+    assert message in out.stderr and "bad.toml" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr, out.stderr
+
+
+def test_unknown_study_and_bad_db_url_are_one_line(tmp_path):
+    out = cli("study", "status", "nope", "--db", db_url(tmp_path), cwd=tmp_path)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+    out = cli("study", "list", "--db", "notadb://x", cwd=tmp_path)
+    assert out.returncode == 2 and "bad database URL" in out.stderr and "Traceback" not in out.stderr
+    out = cli("study", "list", "--db", "sqlite:////no/such/folder/x.db", cwd=tmp_path)
+    assert out.returncode == 2 and "does not exist" in out.stderr
+
+
+def test_same_spec_and_seed_give_same_ensembles():
+    a, b = sample_ensembles(3, 8, "random", 7), sample_ensembles(3, 8, "random", 7)
+    assert a == b and sample_ensembles(3, 8, "random", 8) != a
+    assert sample_ensembles(2, 4, "sobol", 1) == sample_ensembles(2, 4, "sobol", 1)
+    spec = parse_spec(find_spec("swimmer-random30").read_text())
+    (e1, r1), (e2, r2) = expand(spec), expand(spec)
+    assert [e.members for e in e1] == [e.members for e in e2] and len(e1) == 30 and len(r1) == 60
+    assert all(len(e.members) == 8 for e in e1) and len({tuple(e.members) for e in e1}) == 30
+
+
+def test_same_spec_stored_twice_has_identical_members(tmp_path):
+    url = db_url(tmp_path)
+    for name in ("a", "b"):
+        out = cli("study", "create", "swimmer-random30", "--name", name, "--steps", "1000", "--db", url, cwd=tmp_path)
+        assert out.returncode == 0, out.stderr
+    with sessions(make_engine(url))() as s:
+        by_study = defaultdict(list)
+        for m in s.scalars(select(Member).order_by(Member.id)):
+            by_study[m.ensemble.study.name].append(m.config)
+        assert by_study["a"] == by_study["b"] and len(by_study["a"]) == 240
+        assert {r.steps_total for r in s.scalars(select(Run))} == {1000}
+    out = cli("study", "create", "swimmer-random30", "--name", "a", "--db", url, cwd=tmp_path)
+    assert out.returncode == 2 and "already exists" in out.stderr
+
+
+def test_shipped_specs_parse_and_expand():
+    names = sorted(p.stem for p in shipped_spec_dirs()[0].glob("*.toml"))
+    assert {"swimmer-random30", "pendulum-groups", "cartpole-groups", "halfcheetah-groups", "paper-regret",
+            "quickstart"} <= set(names)
+    sizes = {n: len(expand(parse_spec(find_spec(n).read_text(), n))[1]) for n in names}
+    assert sizes["pendulum-groups"] == 4 * 4 * 2 * 30 + 30
+    assert sizes["halfcheetah-groups"] == 4 * 4 * 2 * 10 + 10
+    assert sizes["paper-regret"] == sizes["pendulum-groups"] + sizes["cartpole-groups"] + sizes["halfcheetah-groups"]
+    with pytest.raises(SpecError, match="no study spec 'nope'"):
+        find_spec("nope")
