@@ -234,3 +234,41 @@ def test_shipped_specs_parse_and_expand():
     assert sizes["paper-regret"] == sizes["pendulum-groups"] + sizes["cartpole-groups"] + sizes["halfcheetah-groups"]
     with pytest.raises(SpecError, match="no study spec 'nope'"):
         find_spec("nope")
+
+
+def test_a_run_that_raises_is_recorded_failed_and_the_others_go_on(tmp_path):
+    from wqe.store.engine import upgrade
+    from wqe.study.queue import create_study
+    from wqe.study.worker import work
+
+    url = db_url(tmp_path)
+    engine = make_engine(url)
+    upgrade(engine)
+    spec = parse_spec(TINY.format(steps=200, runs=1))
+    Session = sessions(engine)
+    with Session() as s:
+        study = create_study(s, "tiny", "tiny", "", spec, {})
+        bad = s.scalars(select(Run).order_by(Run.id)).first()
+        bad.config = {**bad.config, "env_options": {"no_such_option": 1}}  # the env constructor will raise
+        s.commit()
+        bad_id = bad.id
+    assert work(url, [study.id]) == 4
+    with Session() as s:
+        runs = {r.id: r for r in s.scalars(select(Run))}
+        assert runs[bad_id].status == "failed" and "TypeError" in runs[bad_id].error
+        assert "\n" not in runs[bad_id].error
+        assert [r.status for i, r in runs.items() if i != bad_id] == ["done"] * 3
+
+
+def test_random_study_pools_ensembles_and_pairs_them():
+    from wqe.analysis.tables import RunPerf, paired_table, pooled_random_rows
+
+    perfs = [RunPerf(i, "swimmer", f"random-{k}", agg, "online", 0, 0, v)
+             for i, (k, agg, v) in enumerate([(0, "average", 10.0), (1, "average", 30.0), (2, "average", 20.0),
+                                              (0, "softmax_tderror", 12.0), (1, "softmax_tderror", 33.0),
+                                              (2, "softmax_tderror", 24.0)])]
+    pooled = {r["aggregation"]: r for r in pooled_random_rows(perfs, ["online"])}
+    assert pooled["average"]["mean"] == 20.0 and pooled["average"]["n"] == 3 and pooled["average"]["group"] == "random"
+    (pair,) = paired_table(perfs, ["softmax_tderror", "average"])
+    assert pair["mean_diff"] == pytest.approx(3.0) and pair["n"] == 3  # differences 2, 3, 4
+    assert pair["ci_low"] > 0  # paired: significant, although the unpaired intervals overlap widely

@@ -3,7 +3,8 @@
 Column names are stable (they are the CSV exports' headers):
 - ``final``: env, group, aggregation, mode, n, mean, ci_low, ci_high (95% t-interval over runs). The
   best-single baseline has aggregation ``best_single``; its one set of runs is listed under every mode of
-  the study, since a single member acts the same in both modes.
+  the study, since a single member acts the same in both modes. Random-ensemble studies add rows with group
+  ``random``: every run of every random ensemble pooled (the paper's Swimmer numbers).
 - ``regret``: mode, then one column per aggregation (Eq. 7 summed over envs and groups), one row per mode.
 - ``paired``: env, mode, a, b, n, mean_diff, ci_low, ci_high: per-ensemble differences a - b, for studies
   where several aggregations ran on the same ensembles and seeds.
@@ -32,6 +33,7 @@ FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "
 PAIRED_COLUMNS = ["env", "mode", "a", "b", "n", "mean_diff", "ci_low", "ci_high"]
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
+RANDOM_POOL = "random"  # the group name of the pooled random-ensemble rows
 WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "weight", "choices",
                   "mean_abs_td"]
 
@@ -82,7 +84,7 @@ def regret_table(final: list[dict[str, Any]], modes: list[str], aggregations: li
     for mode in modes:
         perf: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)
         for r in final:
-            if r["mode"] == mode and r["aggregation"] != BEST_SINGLE:
+            if r["mode"] == mode and r["aggregation"] != BEST_SINGLE and r["group"] != RANDOM_POOL:
                 perf[(r["env"], r["group"])][r["aggregation"]] = r["mean"]
         reg = relative_regret(perf)
         rows.append({"mode": mode, **{a: reg.get(a, float("nan")) for a in aggregations}})
@@ -168,11 +170,21 @@ def weight_rows(session: Session, study: Study) -> Iterator[dict[str, Any]]:
                        mean_abs_td=tp.mean_abs_td[i])
 
 
+
+def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:
+    """Per env, aggregation and mode: mean and CI over all random ensembles (group ``random``)."""
+    pooled = [RunPerf(p.run_id, p.env, RANDOM_POOL, p.aggregation, p.mode, p.seed, p.replicate, p.performance)
+              for p in perfs if p.group.startswith("random-")]
+    return final_table(pooled, modes)
+
+
 def study_tables(session: Session, study: Study) -> dict[str, list[dict[str, Any]]]:
     """final, regret, paired and robust tables of a study."""
     modes = list(study.spec["modes"])
     aggs = list(study.spec["aggregations"])
     perfs = run_performances(session, study)
     final = final_table(perfs, modes)
+    if study.spec["members"]["source"] == "random":
+        final = final + pooled_random_rows(perfs, modes)
     return {"final": final, "regret": regret_table(final, modes, aggs), "paired": paired_table(perfs, aggs),
             "robust": robust_table(perfs, modes, aggs)}
