@@ -404,6 +404,27 @@ def worker(
         raise typer.Exit(130)
 
 
+@app.command()
+def serve(
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    host: str = typer.Option("127.0.0.1", help="interface to bind (localhost unless told otherwise)"),
+    port: int = typer.Option(8000, min=1, max=65535, help="port"),
+) -> None:
+    """Serve the dashboard (read-only on the database) at http://HOST:PORT."""
+    import uvicorn
+
+    from wqe.store.engine import StoreError, check_schema, make_engine
+    from wqe.web.app import create_app
+
+    try:
+        check_schema(make_engine(db, read_only=True))
+        application = create_app(db)
+    except StoreError as err:
+        fail(str(err))
+    typer.echo(f"wqe dashboard at http://{host}:{port}/ (API docs at /docs)")
+    uvicorn.run(application, host=host, port=port, log_level="warning")
+
+
 def main() -> None:
     """Entry point of the ``platform`` console command."""
     app()

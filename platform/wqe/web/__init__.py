@@ -1,0 +1,1 @@
+"""The dashboard: FastAPI app, typed API models."""

@@ -1,0 +1,191 @@
+"""Typed response models of the dashboard's JSON API (they are what /docs shows)."""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+from pydantic import BaseModel
+
+
+class Counts(BaseModel):
+    """Runs per state."""
+
+    total: int
+    pending: int
+    running: int
+    done: int
+    failed: int
+
+
+class StudySummary(BaseModel):
+    """One study in the studies list."""
+
+    name: str
+    spec: str
+    description: str
+    created_at: str
+    started_at: Optional[str]
+    runs: Counts
+    steps_done: int
+    steps_total: int
+    eta_seconds: Optional[float]
+
+
+class FailedRun(BaseModel):
+    """A failed run and why."""
+
+    run_id: int
+    env: str
+    group: str
+    aggregation: str
+    mode: str
+    seed: int
+    error: Optional[str]
+
+
+class MemberInfo(BaseModel):
+    """One member of an ensemble, labelled by its hyperparameters."""
+
+    position: int
+    label: str
+    role: str
+    config: dict[str, Any]
+
+
+class EnsembleInfo(BaseModel):
+    """One ensemble of a study."""
+
+    id: int
+    env: str
+    group: str
+    members: list[MemberInfo]
+
+
+class StudyDetail(BaseModel):
+    """A study: summary, spec, its axes, its ensembles and failed runs."""
+
+    summary: StudySummary
+    spec: dict[str, Any]
+    overrides: dict[str, Any]
+    envs: list[str]
+    groups: list[str]
+    aggregations: list[str]
+    modes: list[str]
+    ensembles: list[EnsembleInfo]
+    failed: list[FailedRun]
+
+
+class Tables(BaseModel):
+    """The analysis tables of a study (column names as in the CSV exports)."""
+
+    final: list[dict[str, Any]]
+    regret: list[dict[str, Any]]
+    paired: list[dict[str, Any]]
+    robust: list[dict[str, Any]]
+
+
+class CellCurve(BaseModel):
+    """Mean test return with a 95% CI band over the runs of one cell, downsampled."""
+
+    env: str
+    group: str
+    aggregation: str
+    mode: str
+    runs: int
+    step: list[int]
+    mean: list[Optional[float]]
+    ci_low: list[Optional[float]]
+    ci_high: list[Optional[float]]
+
+
+class WeightTrace(BaseModel):
+    """Mean W and action-choice fraction per member over training, for one ensemble and cell."""
+
+    ensemble_id: int
+    env: str
+    group: str
+    aggregation: str
+    mode: str
+    runs: int
+    step: list[int]
+    members: list[MemberInfo]
+    weights: list[list[Optional[float]]]  # [member][point]
+    choice_fraction: list[list[Optional[float]]]
+
+
+class PairPoint(BaseModel):
+    """One ensemble's mean performance under two aggregations."""
+
+    group: str
+    a: float
+    b: float
+
+
+class Pairs(BaseModel):
+    """Per-ensemble paired points for two aggregations, with means, CIs and the paired difference."""
+
+    env: str
+    mode: str
+    a: str
+    b: str
+    points: list[PairPoint]
+    mean_a: Optional[float]
+    ci_a: list[Optional[float]]
+    mean_b: Optional[float]
+    ci_b: list[Optional[float]]
+    mean_diff: Optional[float]
+    ci_diff: list[Optional[float]]
+
+
+class RunInfo(BaseModel):
+    """One run: its cell, state, members and error."""
+
+    id: int
+    study: str
+    env: str
+    group: str
+    aggregation: str
+    mode: str
+    seed: int
+    status: str
+    attempts: int
+    worker: Optional[str]
+    progress_step: int
+    steps_total: int
+    performance: Optional[float]
+    error: Optional[str]
+    config: dict[str, Any]
+    members: list[MemberInfo]
+
+
+class TestPointOut(BaseModel):
+    """One test point of a run."""
+
+    __test__ = False  # not a pytest class
+
+    idx: int
+    step: int
+    episode: int
+    ret: float
+    weights: list[Optional[float]]
+    choices: list[int]
+    mean_abs_td: list[Optional[float]]
+
+
+class EpisodeOut(BaseModel):
+    """One training episode of a run."""
+
+    episode: int
+    step: int
+    ret: float
+
+
+class RunPoints(BaseModel):
+    """Points of a run after the given cursors; pass ``next_test``/``next_episode`` back to get only new ones."""
+
+    status: str
+    progress_step: int
+    tests: list[TestPointOut]
+    episodes: list[EpisodeOut]
+    next_test: int
+    next_episode: int
