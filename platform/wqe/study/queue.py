@@ -36,6 +36,8 @@ def worker_id() -> str:
 def create_study(session: Session, name: str, spec_name: str, spec_text: str, spec: StudySpec,
                  overrides: dict[str, Any]) -> Study:
     """Store a study with every ensemble, member and run; fails if the name is taken."""
+    if not name or "/" in name or any(ord(c) < 32 for c in name) or len(name) > 200:
+        raise QueueError(f"bad study name {name!r}: 1-200 characters, no '/' and no control characters")
     if session.scalar(select(Study.id).where(Study.name == name)) is not None:
         raise QueueError(f"study {name!r} already exists (use --name to create another copy)")
     plans, runs = expand(spec)
