@@ -218,3 +218,11 @@ def test_real_browser(filled_db, tmp_path):
     finally:
         server.terminate()
         server.wait(timeout=10)
+
+
+def test_run_and_runs_csv(client):
+    runs = list(csv.DictReader(io.StringIO(client.get(f"/api/studies/{Q}/runs.csv").text)))
+    assert len(runs) == 4 and {r["status"] for r in runs} == {"done"}
+    pts = list(csv.DictReader(io.StringIO(client.get(f"/api/runs/{runs[0]['id']}/points.csv").text)))
+    assert len(pts) == 4 and float(pts[-1]["w0"]) + float(pts[-1]["w1"]) == pytest.approx(1.0)
+    assert int(pts[-1]["choices0"]) + int(pts[-1]["choices1"]) == 100

@@ -3,8 +3,10 @@
 "use strict";
 const wqe = (() => {
   const COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
+  // Plotly's camera saves PNG; the extra button saves SVG.
   const PLOT_CONFIG = { responsive: true, displaylogo: false,
-    toImageButtonOptions: { format: "svg" }, modeBarButtonsToAdd: ["toImage"] };
+    modeBarButtonsToAdd: [{ name: "Download plot as SVG", icon: Plotly.Icons.disk,
+      click: (gd) => Plotly.downloadImage(gd, { format: "svg", filename: "wqe-plot" }) }] };
 
   const esc = (s) => String(s).replace(/&/g, "&amp;").replace(/</g, "&lt;").replace(/>/g, "&gt;");
   const fmt = (x, d = 1) => (x === null || x === undefined || Number.isNaN(x)) ? "-" : Number(x).toFixed(d);
@@ -75,6 +77,7 @@ const wqe = (() => {
     document.getElementById("description").textContent = detail.summary.description;
     for (const t of ["regret", "final", "paired", "robust", "curves", "weights"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;
+    document.getElementById("runs-csv").href = `${base}/runs.csv`;
     const state = { detail, running: true };
 
     const renderProgress = (d) => {
@@ -269,6 +272,7 @@ const wqe = (() => {
       if (p.tests.length || p.episodes.length) draw();
       return p.status;
     };
+    document.getElementById("points-csv").href = `/api/runs/${runId}/points.csv`;
     if (info.error) { const e = document.getElementById("error"); e.hidden = false; e.textContent = info.error; }
     draw();
     let status = await poll();

@@ -61,6 +61,17 @@ def downsample(n: int, max_points: int) -> list[int]:
     return sorted({round(i * step) for i in range(max_points)})
 
 
+def csv_response(rows: list[dict[str, Any]], columns: list[str], filename: str) -> Response:
+    """Rows as a CSV attachment (non-finite numbers as empty cells)."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in filename)
+    return Response(buf.getvalue(), media_type="text/csv", headers={"Content-Disposition": f'attachment; filename="{safe}"'})
+
+
 def create_app(db_url: str | None = None) -> FastAPI:
     """Build the app for one database, opened read-only."""
     engine = make_engine(db_url, read_only=True)
@@ -146,14 +157,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
                     "regret": ["mode", *st.spec["aggregations"]]}[table]
         else:
             raise HTTPException(404, f"no table {table!r}")
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
-        fname = f"{st.name}-{table}.csv".replace('"', "")
-        return Response(buf.getvalue(), media_type="text/csv",
-                        headers={"Content-Disposition": f'attachment; filename="{fname}"'})
+        return csv_response(rows, cols, f"{st.name}-{table}.csv")
 
     def cell_runs(s: Session, st: Study, env: str, group: str, aggregation: str, mode: str) -> list[Run]:
         return s.scalars(select(Run).where(Run.study_id == st.id, Run.env == env, Run.group_name == group,
@@ -279,6 +283,25 @@ def create_app(db_url: str | None = None) -> FastAPI:
                            episodes=[S.EpisodeOut(episode=e.episode, step=e.step, ret=e.ret) for e in eps],
                            next_test=tps[-1].idx if tps else after_test,
                            next_episode=eps[-1].episode if eps else after_episode)
+
+    RUN_COLUMNS = ["id", "env", "group", "aggregation", "mode", "seed", "status", "progress_step", "steps_total",
+                   "performance", "error"]
+
+    @app.get("/api/studies/{name}/runs.csv", response_class=PlainTextResponse, tags=["runs"])
+    def runs_csv(name: str, s: Session = Depends(db)) -> Response:
+        """The runs table as CSV."""
+        return csv_response(list_runs(name, None, s), RUN_COLUMNS, f"{name}-runs.csv")
+
+    @app.get("/api/runs/{run_id}/points.csv", response_class=PlainTextResponse, tags=["runs"])
+    def run_points_csv(run_id: int, s: Session = Depends(db)) -> Response:
+        """A run's test points as CSV (W, choices and |TD| per member as columns)."""
+        p = run_points(run_id, -1, 0, s)
+        n = len(p.tests[0].weights) if p.tests else 0
+        cols = ["step", "episode", "return", *(f"{k}{i}" for k in ("w", "choices", "td") for i in range(n))]
+        rows = [{"step": t.step, "episode": t.episode, "return": t.ret,
+                 **{f"w{i}": t.weights[i] for i in range(n)}, **{f"choices{i}": t.choices[i] for i in range(n)},
+                 **{f"td{i}": t.mean_abs_td[i] for i in range(n)}} for t in p.tests]
+        return csv_response(rows, cols, f"run-{run_id}-points.csv")
 
     @app.get("/api/studies/{name}/runs", tags=["runs"])
     def list_runs(name: str, status: Optional[str] = None, s: Session = Depends(db)) -> list[dict[str, Any]]:
