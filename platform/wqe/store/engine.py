@@ -58,6 +58,8 @@ def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
     if parsed.get_backend_name() == "sqlite":
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
+            # SQLAlchemy emits BEGIN itself (below), so a claim can ask for BEGIN IMMEDIATE.
+            dbapi_conn.isolation_level = None
             cur = dbapi_conn.cursor()
             if not read_only:
                 cur.execute("PRAGMA journal_mode=WAL")
@@ -65,6 +67,18 @@ def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
             cur.execute("PRAGMA foreign_keys=ON")
             cur.execute("PRAGMA synchronous=NORMAL")
             cur.close()
+
+        @event.listens_for(engine, "begin")
+        def _sqlite_begin(conn) -> None:  # noqa: ANN001
+            # A claim takes the write lock up front (BEGIN IMMEDIATE): no two workers read the same pending run.
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("sqlite_immediate") else "BEGIN")
+    elif read_only and parsed.get_backend_name() == "postgresql":
+        @event.listens_for(engine, "connect")
+        def _pg_read_only(dbapi_conn, _record) -> None:  # noqa: ANN001
+            cur = dbapi_conn.cursor()
+            cur.execute("SET SESSION CHARACTERISTICS AS TRANSACTION READ ONLY")
+            cur.close()
+            dbapi_conn.commit()
     return engine
 
 

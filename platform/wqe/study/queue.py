@@ -20,8 +20,9 @@ from sqlalchemy.orm import Session
 from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.spec import StudySpec, expand
 
-LEASE_SECONDS = 120
-MAX_ATTEMPTS = 3
+#: Seconds a claim stays valid without renewal (``WQE_LEASE_SECONDS`` overrides; workers renew every quarter).
+LEASE_SECONDS = float(os.environ.get("WQE_LEASE_SECONDS", "120"))
+MAX_ATTEMPTS = int(os.environ.get("WQE_MAX_ATTEMPTS", "3"))
 
 
 class QueueError(RuntimeError):
@@ -77,11 +78,21 @@ class Claim:
 
 
 def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> Claim | None:
-    """Atomically take the oldest pending run (of ``study_ids``, or of any study); None if there is none."""
+    """Atomically take the oldest pending run (of ``study_ids``, or of any study); None if there is none.
+
+    PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent workers pick different rows without
+    waiting. SQLite: the transaction starts with ``BEGIN IMMEDIATE`` (one writer at a time, briefly). Both
+    then update that row conditionally, which stays correct on any other database too.
+    """
+    dialect = session.get_bind().dialect.name
     for _ in range(20):
+        if dialect == "sqlite":
+            session.connection(execution_options={"sqlite_immediate": True})
         q = select(Run.id).where(Run.status == "pending").order_by(Run.id).limit(1)
         if study_ids is not None:
             q = q.where(Run.study_id.in_(study_ids))
+        if dialect == "postgresql":
+            q = q.with_for_update(skip_locked=True)
         run_id = session.scalar(q)
         if run_id is None:
             session.rollback()
@@ -91,21 +102,25 @@ def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> 
             status="running", worker=worker, attempts=Run.attempts + 1, started_at=now,
             lease_expires=now + timedelta(seconds=LEASE_SECONDS), progress_step=0, error=None))
         if res.rowcount == 1:
-            attempt = session.scalar(select(Run.attempts).where(Run.id == run_id))
-            # A new attempt starts clean: drop whatever an earlier attempt stored, in the same transaction.
-            session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id == run_id))
-            session.execute(delete(TestPoint).where(TestPoint.run_id == run_id))
-            session.commit()
-            return Claim(run_id, int(attempt))
-        session.rollback()  # another worker won this one; try the next
-    return None
+            break
+        session.rollback()  # another worker won it (only possible without row locks); try the next
+    else:
+        return None
+    attempt = session.scalar(select(Run.attempts).where(Run.id == run_id))
+    # A new attempt starts clean: drop whatever an earlier attempt stored, in the same transaction.
+    session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id == run_id))
+    session.execute(delete(TestPoint).where(TestPoint.run_id == run_id))
+    session.commit()
+    return Claim(run_id, int(attempt))
 
 
-def renew(session: Session, c: Claim, worker: str, progress_step: int) -> bool:
-    """Extend the lease and record progress; False if this worker no longer owns the run."""
+def renew(session: Session, c: Claim, worker: str, progress_step: int | None = None) -> bool:
+    """Extend the lease (and record progress); False if this worker no longer owns the run."""
+    values: dict[str, Any] = {"lease_expires": utcnow() + timedelta(seconds=LEASE_SECONDS)}
+    if progress_step is not None:
+        values["progress_step"] = progress_step
     res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                            Run.status == "running").values(
-        lease_expires=utcnow() + timedelta(seconds=LEASE_SECONDS), progress_step=progress_step))
+                                            Run.status == "running").values(**values))
     return res.rowcount == 1
 
 

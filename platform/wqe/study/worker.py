@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import threading
 import time
 import traceback
 from typing import Any, Callable, TypeVar
@@ -52,8 +53,8 @@ def with_retry(fn: Callable[[], T], what: str, budget_s: float = 120.0) -> T:
 class StoreWriter:
     """Trainer callback that batches a run's episodes and test points into the store."""
 
-    def __init__(self, Session, claim: queue.Claim, worker: str) -> None:  # noqa: N803
-        self.Session, self.claim, self.worker = Session, claim, worker
+    def __init__(self, Session, claim: queue.Claim, worker: str, beat: "Heartbeat | None" = None) -> None:  # noqa: N803
+        self.Session, self.claim, self.worker, self.beat = Session, claim, worker, beat
         self.episodes: list[EpisodeReturn] = []
         self.tests: list[TestPoint] = []
         self.n_tests = 0
@@ -75,6 +76,9 @@ class StoreWriter:
 
     def flush(self) -> None:
         """Write what is buffered and renew the lease, in one transaction."""
+        if self.beat is not None and self.beat.lost:
+            raise LeaseLost(f"run {self.claim.run_id}: lease lost")
+
         def write() -> None:
             with self.Session() as s:
                 if not queue.renew(s, self.claim, self.worker, self.step):
@@ -88,8 +92,39 @@ class StoreWriter:
         self.last_flush = time.monotonic()
 
 
+class Heartbeat(threading.Thread):
+    """Renews a claim's lease every quarter lease while the run trains, even inside a long episode."""
+
+    def __init__(self, Session, claim: queue.Claim, worker: str) -> None:  # noqa: N803
+        super().__init__(daemon=True)
+        self.Session, self.claim, self.worker = Session, claim, worker
+        self.stop = threading.Event()
+        self.lost = False
+
+    def run(self) -> None:
+        while not self.stop.wait(queue.LEASE_SECONDS / 4):
+            try:
+                with self.Session() as s:
+                    ok = queue.renew(s, self.claim, self.worker)
+                    s.commit()
+                if not ok:
+                    self.lost = True
+                    return
+            except (OperationalError, DBAPIError):
+                continue  # the database is briefly away: try again next beat; the lease has slack
+
+
 def train_claimed(Session, claim: queue.Claim, worker: str, device: str = "cpu") -> None:  # noqa: N803
     """Train one claimed run and record it done or failed (with its error)."""
+    beat = Heartbeat(Session, claim, worker)
+    beat.start()
+    try:
+        _train_claimed(Session, claim, worker, device, beat)
+    finally:
+        beat.stop.set()
+
+
+def _train_claimed(Session, claim: queue.Claim, worker: str, device: str, beat: Heartbeat) -> None:  # noqa: N803
     from wqe.rl.trainer import train
 
     with Session() as s:
@@ -97,7 +132,7 @@ def train_claimed(Session, claim: queue.Claim, worker: str, device: str = "cpu")
         members = [MemberConfig(**m.config) for m in
                    s.scalars(select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
         cfg = TrainConfig(**run.config)
-    writer = StoreWriter(Session, claim, worker)
+    writer = StoreWriter(Session, claim, worker, beat)
     try:
         result = train(cfg, members, device=device, callback=writer)
         writer.flush()
@@ -130,12 +165,18 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
     n = 0
     last_reap = 0.0
     while True:
-        if time.monotonic() - last_reap > 30:
+        if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
             with Session() as s:
                 with_retry(lambda: queue.reap(s), "reaping expired leases")
             last_reap = time.monotonic()
         with Session() as s:
             c = with_retry(lambda: queue.claim(s, me, study_ids), "claiming a run")
+        if c is None:
+            # Before calling the queue empty, return runs of dead workers to it (they may be ours to finish).
+            with Session() as s:
+                if with_retry(lambda: queue.reap(s), "reaping expired leases"):
+                    last_reap = time.monotonic()
+                    continue
         if c is None:
             if not forever:
                 return n
@@ -174,11 +215,16 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
         return p
 
     procs = [start() for _ in range(workers)]
+    last_reap = time.monotonic()
     try:
         while procs:
             time.sleep(tick_s)
             if on_tick:
                 on_tick()
+            if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
+                with Session() as s:
+                    with_retry(lambda: queue.reap(s), "reaping expired leases")
+                last_reap = time.monotonic()
             alive = []
             for p in procs:
                 if p.is_alive():

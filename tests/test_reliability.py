@@ -1,0 +1,321 @@
+"""Scale-out and fault tolerance with real processes, real PostgreSQL (127.0.0.1:5432) and SQLite.
+
+The long scenarios are marked ``slow`` (``.ci/run`` runs them after the default suite). Each records its figures
+(runs, kills survived, points lost) in ``test-output/reliability.txt`` and prints them.
+Without a PostgreSQL server the PostgreSQL tests skip with the reason; under ``CI=true`` they fail instead.
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from sqlalchemy import create_engine, func, select, text
+
+import wqe
+from wqe.store.engine import make_engine, sessions, upgrade
+from wqe.store.models import EpisodeReturn, Run, TestPoint
+from wqe.study import queue
+from wqe.study.queue import create_study
+from wqe.study.spec import parse_spec
+
+PG_ADMIN = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
+ENV = {**os.environ, "PYTHONPATH": str(Path(wqe.__file__).resolve().parents[1])}
+OUT = Path(os.environ.get("WQE_TEST_OUTPUT", "test-output"))
+
+
+def record(capsys, line):
+    OUT.mkdir(exist_ok=True)
+    with open(OUT / "reliability.txt", "a") as fh:
+        fh.write(line + "\n")
+    with capsys.disabled():
+        print(f"\n[reliability] {line}")
+
+
+def _pg_available():
+    try:
+        eng = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
+        with eng.connect() as c:
+            c.execute(text("SELECT 1"))
+        eng.dispose()
+        return True
+    except Exception as err:  # noqa: BLE001
+        return str(err).splitlines()[0]
+
+
+@pytest.fixture
+def pg_url():
+    ok = _pg_available()
+    if ok is not True:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"PostgreSQL on 127.0.0.1:5432 is required under CI and is not answering: {ok}")
+        pytest.skip(f"no PostgreSQL server on 127.0.0.1:5432 ({ok})")
+    name = f"wqe_test_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+@pytest.fixture
+def sqlite_url(tmp_path):
+    return f"sqlite:///{tmp_path / 'wqe.db'}"
+
+
+def spec(runs, steps, hidden=8, observation=100):
+    return parse_spec(f"""
+envs = ["pendulum"]
+aggregations = ["average", "softmax_tderror"]
+modes = ["online", "alternate"]
+runs = {runs}
+steps = {steps}
+test_interval = 1
+metric_window = 2
+[members]
+source = "inline"
+defaults = {{ hidden1 = {hidden}, hidden2 = {hidden}, observation_steps = {observation} }}
+[members.groups]
+pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax" }}]
+""")
+
+
+def new_study(url, runs, steps, **kw):
+    engine = make_engine(url)
+    upgrade(engine)
+    with sessions(engine)() as s:
+        return create_study(s, "s", "s", "", spec(runs, steps, **kw), {}).id
+
+
+def start_worker(url, lease=None, extra=()):
+    env = dict(ENV)
+    if lease:
+        env["WQE_LEASE_SECONDS"] = str(lease)
+    return subprocess.Popen([sys.executable, "-m", "wqe.cli", "worker", "--db", url, *extra], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def check_exactly_once(url, episodes, tests):
+    """Every run done, with episodes 1..episodes and test points 0..tests-1, each exactly once."""
+    with sessions(make_engine(url))() as s:
+        runs = s.scalars(select(Run)).all()
+        assert all(r.status == "done" for r in runs), {r.id: (r.status, r.error) for r in runs if r.status != "done"}
+        lost = dup = 0
+        for r in runs:
+            eps = s.scalars(select(EpisodeReturn.episode).where(EpisodeReturn.run_id == r.id)).all()
+            idx = s.scalars(select(TestPoint.idx).where(TestPoint.run_id == r.id)).all()
+            lost += len(set(range(1, episodes + 1)) - set(eps)) + len(set(range(tests)) - set(idx))
+            dup += len(eps) - len(set(eps)) + len(idx) - len(set(idx))
+            assert sorted(eps) == list(range(1, episodes + 1)) and sorted(idx) == list(range(tests)), r.id
+        return runs, lost, dup
+
+
+# ------------------------------------------------------------------------------------------ default suite
+def test_postgres_claims_skip_locked_rows(pg_url):
+    sid = new_study(pg_url, runs=2, steps=100)
+    S = sessions(make_engine(pg_url))
+    with S() as a, S() as b:
+        # a holds its row lock (transaction open) while b claims: b must get a different run, not wait.
+        a.connection()
+        q = select(Run.id).where(Run.status == "pending").order_by(Run.id).limit(1).with_for_update(skip_locked=True)
+        held = a.scalar(q)
+        c = queue.claim(b, "b:1", [sid])
+        assert c is not None and c.run_id != held
+        a.rollback()
+    with S() as s:
+        assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "running")) == 1
+
+
+def test_expired_lease_is_requeued_then_failed_after_max_attempts(sqlite_url):
+    from datetime import timedelta
+
+    new_study(sqlite_url, runs=1, steps=100)
+    S = sessions(make_engine(sqlite_url))
+    with S() as s:
+        for attempt in range(1, queue.MAX_ATTEMPTS + 1):
+            c = queue.claim(s, "otherhost:1")
+            assert c is not None and c.attempt == attempt
+            s.execute(EpisodeReturn.__table__.insert().values(run_id=c.run_id, episode=1, step=100, ret=-1.0))
+            s.commit()
+            # the worker on another host went silent: after the lease the reaper acts
+            assert queue.reap(s, now=queue.utcnow() + timedelta(seconds=queue.LEASE_SECONDS + 1)) == 1
+        run = s.get(Run, c.run_id)
+        s.refresh(run)
+        assert run.status == "failed" and "gave up after 3 attempts: its lease expired" in run.error
+        # a restarted attempt starts clean: the stale point of the last attempt is still there only until a claim
+        run.status, run.attempts = "pending", 0
+        s.commit()
+        c = queue.claim(s, "me:1")
+        assert s.scalar(select(func.count()).select_from(EpisodeReturn).where(EpisodeReturn.run_id == c.run_id)) == 0
+
+
+def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
+    from wqe.study.worker import LeaseLost, StoreWriter
+    from wqe.rl.trainer import EpisodeRecord
+
+    new_study(sqlite_url, runs=1, steps=100)
+    S = sessions(make_engine(sqlite_url))
+    with S() as s:
+        old = queue.claim(s, "zombie:1")
+        s.execute(Run.__table__.update().values(status="pending"))  # as if reaped
+        s.commit()
+        new = queue.claim(s, "fresh:2")
+    w = StoreWriter(S, old, "zombie:1")
+    w.on_episode(EpisodeRecord(1, 100, -5.0))
+    with pytest.raises(LeaseLost):
+        w.flush()
+    with S() as s:
+        assert s.scalar(select(func.count()).select_from(EpisodeReturn)) == 0 and new.attempt == 2
+
+
+def test_bad_database_url_and_unreachable_server_are_one_line(tmp_path):
+    for url, msg in (("postgresql+psycopg://nobody@127.0.0.1:1/x", "cannot open database"),
+                     ("mysql+nosuchdriver://x/y", "bad database URL")):
+        out = subprocess.run([sys.executable, "-m", "wqe.cli", "worker", "--db", url], env=ENV, capture_output=True,
+                             text=True, timeout=120)
+        assert out.returncode == 2 and msg in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+# ------------------------------------------------------------------------------------------------- slow
+@pytest.mark.slow
+@pytest.mark.parametrize("backend,workers", [("postgresql", 4), ("sqlite", 2)])
+def test_workers_drain_a_queue_exactly_once(backend, workers, request, capsys):
+    url = request.getfixturevalue("pg_url" if backend == "postgresql" else "sqlite_url")
+    new_study(url, runs=75, steps=100)  # 300 one-episode runs
+    t0 = time.time()
+    procs = [start_worker(url) for _ in range(workers)]
+    for p in procs:
+        out, err = p.communicate(timeout=900)
+        assert p.returncode == 0, err
+        assert "locked" not in err
+    runs, lost, dup = check_exactly_once(url, episodes=1, tests=2)
+    assert len(runs) == 300 and all(r.attempts == 1 for r in runs)
+    used = {r.worker for r in runs}
+    assert len(used) == workers  # every worker took part
+    record(capsys, f"drain {backend}: {len(runs)} runs by {workers} workers in {time.time() - t0:.0f} s, "
+                   f"each trained exactly once; lost 0, duplicated {dup}, points lost {lost}")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["postgresql", "sqlite"])
+def test_kill_9_worker_mid_run_is_requeued_and_finishes(backend, request, capsys):
+    url = request.getfixturevalue("pg_url" if backend == "postgresql" else "sqlite_url")
+    new_study(url, runs=1, steps=1200)  # 4 runs of 12 episodes
+    procs = [start_worker(url, lease=4) for _ in range(2)]
+    S = sessions(make_engine(url))
+    victim = None
+    t0 = time.time()
+    while victim is None and time.time() - t0 < 300:
+        with S() as s:
+            for r in s.scalars(select(Run).where(Run.status == "running")):
+                n = s.scalar(select(func.count()).select_from(EpisodeReturn).where(EpisodeReturn.run_id == r.id))
+                if n >= 2:
+                    victim = r
+                    break
+        time.sleep(0.2)
+    assert victim is not None
+    pid = int(victim.worker.rsplit(":", 1)[1])
+    os.kill(pid, signal.SIGKILL)
+    survivors = [p for p in procs if p.pid != pid]
+    survivors.append(start_worker(url, lease=4))  # as a new worker joining later would
+    for p in survivors:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    runs, lost, dup = check_exactly_once(url, episodes=12, tests=13)
+    with S() as s:
+        again = s.get(Run, victim.id)
+        assert again.attempts == 2 and again.worker != victim.worker
+    record(capsys, f"kill -9 {backend}: 1 worker killed mid-run (run {victim.id}), {len(runs)} runs done, "
+                   f"kills survived 1, points lost {lost}, duplicated {dup}")
+
+
+@pytest.mark.slow
+def test_two_writers_and_the_dashboard_share_sqlite_for_a_minute(sqlite_url, capsys):
+    import urllib.request
+
+    new_study(sqlite_url, runs=20, steps=600)  # more work than a minute
+    workers = [start_worker(sqlite_url) for _ in range(2)]
+    port = 18000 + os.getpid() % 1000
+    server = subprocess.Popen([sys.executable, "-m", "wqe.cli", "serve", "--db", sqlite_url, "--port", str(port)],
+                              env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    base = f"http://127.0.0.1:{port}/api/studies"
+    try:
+        t0, ok, bad = time.time(), 0, []
+        while time.time() - t0 < 60:
+            for path in ("", "/s", "/s/tables", "/s/curves", "/s/runs"):
+                try:
+                    with urllib.request.urlopen(base + path, timeout=10) as resp:
+                        ok += resp.status == 200
+                except Exception as err:  # noqa: BLE001 - before the server is up, or a real failure
+                    if time.time() - t0 > 10:
+                        bad.append(f"{path}: {err}")
+            time.sleep(0.1)
+    finally:
+        for w in workers:
+            w.send_signal(signal.SIGINT)
+        errs = [w.communicate(timeout=120)[1] for w in workers]
+        server.terminate()
+        server_out = server.communicate(timeout=30)[0]
+    assert not bad, bad[:5]
+    assert all("locked" not in e for e in errs) and "locked" not in server_out
+    with sessions(make_engine(sqlite_url))() as s:
+        done = s.scalar(select(func.count()).select_from(Run).where(Run.status == "done"))
+        failed = s.scalar(select(func.count()).select_from(Run).where(Run.status == "failed"))
+    assert failed == 0 and done >= 2
+    record(capsys, f"sqlite sharing: 2 writers + dashboard for 60 s, {ok} dashboard requests answered, "
+                   f"{done} runs done meanwhile, 0 'database is locked'")
+
+
+@pytest.mark.slow
+def test_postgres_restart_mid_study(pg_url, capsys):
+    new_study(pg_url, runs=2, steps=600)  # 8 runs
+    procs = [start_worker(pg_url, lease=30) for _ in range(2)]
+    engine = make_engine(pg_url)
+    S = sessions(engine)
+    t0 = time.time()
+    while time.time() - t0 < 300:
+        with S() as s:
+            if s.scalar(select(func.count()).select_from(EpisodeReturn)) >= 3:
+                break
+        time.sleep(0.2)
+    engine.dispose()
+    version = subprocess.run(["ls", "/etc/postgresql"], capture_output=True, text=True).stdout.split()[0]
+    restart = subprocess.run(["pg_ctlcluster", "--skip-systemctl-redirect", version, "main", "restart"],
+                             capture_output=True, text=True, timeout=120)
+    assert restart.returncode == 0, restart.stderr
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    runs, lost, dup = check_exactly_once(pg_url, episodes=6, tests=7)
+    record(capsys, f"postgres restart: server restarted mid-study, {len(runs)} runs done, points lost {lost}, "
+                   f"duplicated {dup}")
+
+
+@pytest.mark.slow
+def test_sqlite_locked_by_another_writer(sqlite_url, capsys):
+    import sqlite3
+
+    new_study(sqlite_url, runs=2, steps=400)
+    procs = [start_worker(sqlite_url) for _ in range(2)]
+    S = sessions(make_engine(sqlite_url))
+    while True:
+        with S() as s:
+            if s.scalar(select(func.count()).select_from(EpisodeReturn)) >= 2:
+                break
+        time.sleep(0.2)
+    con = sqlite3.connect(sqlite_url.replace("sqlite:///", ""), isolation_level=None)
+    con.execute("BEGIN EXCLUSIVE")  # another writer holds the database for 8 seconds
+    time.sleep(8)
+    con.execute("COMMIT")
+    con.close()
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err
+    runs, lost, dup = check_exactly_once(sqlite_url, episodes=4, tests=5)
+    record(capsys, f"sqlite exclusive lock: held 8 s by another writer, {len(runs)} runs done, points lost {lost}")
