@@ -204,7 +204,7 @@ def test_same_spec_and_seed_give_same_ensembles():
     assert a == b and sample_ensembles(3, 8, "random", 8) != a
     assert sample_ensembles(2, 4, "sobol", 1) == sample_ensembles(2, 4, "sobol", 1)
     spec = parse_spec(find_spec("swimmer-random30").read_text())
-    (e1, r1), (e2, r2) = expand(spec), expand(spec)
+    (e1, r1), (e2, _) = expand(spec), expand(spec)
     assert [e.members for e in e1] == [e.members for e in e2] and len(e1) == 30 and len(r1) == 60
     assert all(len(e.members) == 8 for e in e1) and len({tuple(e.members) for e in e1}) == 30
 

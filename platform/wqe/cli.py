@@ -345,30 +345,17 @@ def study_export(
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """Export a study table as CSV (column names in docs/studies.md)."""
-    import csv
-
     from wqe.analysis import tables as T  # noqa: N812
 
-    choices = ("regret", "final", "paired", "robust", "curves", "weights")
-    if table not in choices:
-        fail(f"unknown table {table!r}: choose one of {', '.join(choices)}")
+    if table not in T.EXPORTS:
+        fail(f"unknown table {table!r}: choose one of {', '.join(T.EXPORTS)}")
     _, Session = _store(db)  # noqa: N806
     study = _get_study(Session, name)
     with Session() as s:
-        if table in ("curves", "weights"):
-            columns = T.CURVE_COLUMNS if table == "curves" else T.WEIGHT_COLUMNS
-            rows = list((T.curve_rows if table == "curves" else T.weight_rows)(s, study))
-        else:
-            tabs = T.study_tables(s, study)
-            rows = tabs[table]
-            columns = {"final": T.FINAL_COLUMNS, "paired": T.PAIRED_COLUMNS, "robust": T.ROBUST_COLUMNS,
-                       "regret": ["mode", *study.spec["aggregations"]]}[table]
+        columns, rows = T.export_table(s, study, table)
     fh = sys.stdout if out == "-" else open(out, "w", newline="")
     try:
-        w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if isinstance(v, float) and v != v else v) for k, v in r.items()})
+        T.write_csv(fh, columns, rows)
     finally:
         if fh is not sys.stdout:
             fh.close()

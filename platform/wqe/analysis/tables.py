@@ -16,9 +16,11 @@ A run's performance is the mean return of its last ``metric_window`` tests after
 
 from __future__ import annotations
 
+import csv
+import math
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Any, Iterator
+from typing import IO, Any, Iterator
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -188,3 +190,27 @@ def study_tables(session: Session, study: Study) -> dict[str, list[dict[str, Any
         final = final + pooled_random_rows(perfs, modes)
     return {"final": final, "regret": regret_table(final, modes, aggs), "paired": paired_table(perfs, aggs),
             "robust": robust_table(perfs, modes, aggs)}
+
+
+EXPORTS = ("regret", "final", "paired", "robust", "curves", "weights")
+
+
+def export_table(session: Session, study: Study, table: str) -> tuple[list[str], list[dict[str, Any]]]:
+    """Columns and rows of one exportable table (the CSV exports and the dashboard's downloads)."""
+    if table == "curves":
+        return CURVE_COLUMNS, list(curve_rows(session, study))
+    if table == "weights":
+        return WEIGHT_COLUMNS, list(weight_rows(session, study))
+    if table not in EXPORTS:
+        raise KeyError(f"unknown table {table!r}: choose one of {', '.join(EXPORTS)}")
+    columns = {"final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS,
+               "regret": ["mode", *study.spec["aggregations"]]}[table]
+    return columns, study_tables(session, study)[table]
+
+
+def write_csv(fh: IO[str], columns: list[str], rows: list[dict[str, Any]]) -> None:
+    """Rows as CSV with a header; non-finite numbers become empty cells."""
+    w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})

@@ -6,7 +6,6 @@ served from the installed plotly package, so nothing comes from a CDN.
 
 from __future__ import annotations
 
-import csv
 import io
 import math
 import sys
@@ -64,10 +63,7 @@ def downsample(n: int, max_points: int) -> list[int]:
 def csv_response(rows: list[dict[str, Any]], columns: list[str], filename: str) -> Response:
     """Rows as a CSV attachment (non-finite numbers as empty cells)."""
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=columns, extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
+    T.write_csv(buf, columns, rows)
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in filename)
     return Response(buf.getvalue(), media_type="text/csv", headers={"Content-Disposition": f'attachment; filename="{safe}"'})
 
@@ -148,15 +144,10 @@ def create_app(db_url: str | None = None) -> FastAPI:
     def table_csv(name: str, table: str, s: Session = Depends(db)) -> Response:
         """One analysis table as a CSV download (final, regret, paired, robust, curves, weights)."""
         st = study_or_404(s, name)
-        if table in ("curves", "weights"):
-            cols = T.CURVE_COLUMNS if table == "curves" else T.WEIGHT_COLUMNS
-            rows = list((T.curve_rows if table == "curves" else T.weight_rows)(s, st))
-        elif table in ("final", "regret", "paired", "robust"):
-            rows = T.study_tables(s, st)[table]
-            cols = {"final": T.FINAL_COLUMNS, "paired": T.PAIRED_COLUMNS, "robust": T.ROBUST_COLUMNS,
-                    "regret": ["mode", *st.spec["aggregations"]]}[table]
-        else:
-            raise HTTPException(404, f"no table {table!r}")
+        try:
+            cols, rows = T.export_table(s, st, table)
+        except KeyError:
+            raise HTTPException(404, f"no table {table!r}") from None
         return csv_response(rows, cols, f"{st.name}-{table}.csv")
 
     def cell_runs(s: Session, st: Study, env: str, group: str, aggregation: str, mode: str) -> list[Run]:
