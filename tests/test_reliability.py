@@ -58,7 +58,10 @@ def pg_url():
     admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
     with admin.connect() as c:
         c.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
     yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    # A fresh engine: the server may have been restarted meanwhile.
+    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT", pool_pre_ping=True)
     with admin.connect() as c:
         c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
     admin.dispose()
