@@ -100,3 +100,15 @@ def test_learns_pendulum_swingup():
     late = float(np.mean([t.ret for t in res.tests[-5:]]))
     assert untrained < -4000
     assert late > -3000 and late > untrained + 1500, [round(t.ret) for t in res.tests]
+
+
+def test_training_leaves_the_callers_denormal_setting_alone():
+    from wqe.rl.trainer import denormals_flushed
+
+    torch.set_flush_denormal(False)
+    train(train_config(env="pendulum", steps=100, seed=0), [small(observation_steps=50)], device="cpu")
+    assert not denormals_flushed()
+    torch.set_flush_denormal(True)
+    train(train_config(env="pendulum", steps=100, seed=0), [small(observation_steps=50)], device="cpu")
+    assert denormals_flushed()
+    torch.set_flush_denormal(False)

@@ -108,7 +108,21 @@ def resolve_device(device: str) -> torch.device:
 def train(config: TrainConfig, members: list[MemberConfig], device: str = "auto",
           callback: Callback | None = None) -> RunResult:
     """Train one ensemble as ``config`` says and return its curves and performance."""
+    flushed = denormals_flushed()
     torch.set_flush_denormal(True)  # Adam moments of dead ReLUs go subnormal; flushing gave 1.35-1.7x here
+    try:
+        return _train(config, members, device, callback)
+    finally:
+        torch.set_flush_denormal(flushed)  # the processor flag is global: leave the caller's setting as it was
+
+
+def denormals_flushed() -> bool:
+    """Whether this thread currently flushes subnormal floats to zero."""
+    tiny = torch.tensor([1e-30], dtype=torch.float32)
+    return bool((tiny * 1e-10).item() == 0.0)
+
+
+def _train(config: TrainConfig, members: list[MemberConfig], device: str, callback: Callback | None) -> RunResult:
     dev = resolve_device(device)
     info = resolve_env(config.env)
     seeds = np.random.SeedSequence(config.seed).spawn(6)

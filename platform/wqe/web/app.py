@@ -281,7 +281,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
     @app.get("/api/studies/{name}/runs.csv", response_class=PlainTextResponse, tags=["runs"])
     def runs_csv(name: str, s: Session = Depends(db)) -> Response:
         """The runs table as CSV."""
-        return csv_response(list_runs(name, None, s), RUN_COLUMNS, f"{name}-runs.csv")
+        return csv_response([r.model_dump() for r in list_runs(name, None, s)], RUN_COLUMNS, f"{name}-runs.csv")
 
     @app.get("/api/runs/{run_id}/points.csv", response_class=PlainTextResponse, tags=["runs"])
     def run_points_csv(run_id: int, s: Session = Depends(db)) -> Response:
@@ -294,8 +294,8 @@ def create_app(db_url: str | None = None) -> FastAPI:
                  **{f"td{i}": t.mean_abs_td[i] for i in range(n)}} for t in p.tests]
         return csv_response(rows, cols, f"run-{run_id}-points.csv")
 
-    @app.get("/api/studies/{name}/runs", tags=["runs"])
-    def list_runs(name: str, status: Optional[str] = None, s: Session = Depends(db)) -> list[dict[str, Any]]:
+    @app.get("/api/studies/{name}/runs", response_model=list[S.RunRow], tags=["runs"])
+    def list_runs(name: str, status: Optional[str] = None, s: Session = Depends(db)) -> list[S.RunRow]:
         """The runs of a study (id, cell, seed, state, performance), optionally of one state."""
         st = study_or_404(s, name)
         if status is not None and status not in ("pending", "running", "done", "failed"):
@@ -303,9 +303,9 @@ def create_app(db_url: str | None = None) -> FastAPI:
         q = select(Run).where(Run.study_id == st.id).order_by(Run.id)
         if status:
             q = q.where(Run.status == status)
-        return [dict(id=r.id, env=r.env, group=r.group_name, aggregation=r.aggregation, mode=r.mode, seed=r.seed,
-                     status=r.status, progress_step=r.progress_step, steps_total=r.steps_total,
-                     performance=_f(r.performance), error=r.error) for r in s.scalars(q)]
+        return [S.RunRow(id=r.id, env=r.env, group=r.group_name, aggregation=r.aggregation, mode=r.mode, seed=r.seed,
+                         status=r.status, progress_step=r.progress_step, steps_total=r.steps_total,
+                         performance=_f(r.performance), error=r.error) for r in s.scalars(q)]
 
     # ---------------------------------------------------------------------------------------------- pages
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)

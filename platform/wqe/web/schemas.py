@@ -137,6 +137,22 @@ class Pairs(BaseModel):
     ci_diff: list[Optional[float]]
 
 
+class RunRow(BaseModel):
+    """One run in a study's runs table."""
+
+    id: int
+    env: str
+    group: str
+    aggregation: str
+    mode: str
+    seed: int
+    status: str
+    progress_step: int
+    steps_total: int
+    performance: Optional[float]
+    error: Optional[str]
+
+
 class RunInfo(BaseModel):
     """One run: its cell, state, members and error."""
 
