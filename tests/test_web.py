@@ -226,3 +226,20 @@ def test_run_and_runs_csv(client):
     pts = list(csv.DictReader(io.StringIO(client.get(f"/api/runs/{runs[0]['id']}/points.csv").text)))
     assert len(pts) == 4 and float(pts[-1]["w0"]) + float(pts[-1]["w1"]) == pytest.approx(1.0)
     assert int(pts[-1]["choices0"]) + int(pts[-1]["choices1"]) == 100
+
+
+def test_version_cursor_changes_only_with_the_data(client, filled_db):
+    v1 = client.get(f"/api/studies/{Q}/version").json()["version"]
+    assert client.get(f"/api/studies/{Q}/version").json()["version"] == v1  # nothing changed
+    writer = sessions(make_engine(filled_db))
+    with writer() as s:
+        run = s.scalars(select(Run)).first()
+        s.add(TestPoint(run_id=run.id, idx=99, step=999, episode=99, ret=0.0, weights=[0.5, 0.5], choices=[1, 0],
+                        mean_abs_td=[0.0, 0.0]))
+        s.commit()
+    try:
+        assert client.get(f"/api/studies/{Q}/version").json()["version"] != v1
+    finally:
+        with writer() as s:
+            s.delete(s.get(TestPoint, (run.id, 99)))
+            s.commit()

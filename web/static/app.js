@@ -234,8 +234,14 @@ const wqe = (() => {
     };
     renderProgress(detail);
     await refreshAll();
-    // Live: poll while the study has pending or running runs; the server downsamples long curves.
-    setInterval(async () => { if (state.running) await refreshAll(); }, 5000);
+    // Live: poll a cheap version cursor every 3 s and refetch the (server-downsampled) aggregates only when
+    // the study changed; a finished study stops polling.
+    let version = (await api(`${base}/version`)).version;
+    const timer = setInterval(async () => {
+      const v = (await api(`${base}/version`)).version;
+      if (v !== version) { version = v; await refreshAll(); }
+      if (!state.running) clearInterval(timer);
+    }, 3000);
   }
 
   // ----------------------------------------------------------------------------------------------- run

@@ -18,7 +18,7 @@ from fastapi import Depends, FastAPI, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse, PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from wqe.analysis import tables as T  # noqa: N812
@@ -130,6 +130,16 @@ def create_app(db_url: str | None = None) -> FastAPI:
                              ensembles=[S.EnsembleInfo(id=e.id, env=e.env, group=e.group_name,
                                                        members=member_infos(e)) for e in ens],
                              failed=failed)
+
+    @app.get("/api/studies/{name}/version", response_model=S.StudyVersion, tags=["studies"])
+    def study_version(name: str, s: Session = Depends(db)) -> S.StudyVersion:
+        """Poll this cursor; refetch the study's aggregates only when it changes."""
+        st = study_or_404(s, name)
+        progress = s.scalar(select(func.coalesce(func.sum(Run.progress_step), 0)).where(Run.study_id == st.id))
+        states = ",".join(f"{k}{v}" for k, v in sorted(queue.counts(s, st.id).items()))
+        points = s.scalar(select(func.count()).select_from(TestPoint).join(Run, Run.id == TestPoint.run_id)
+                          .where(Run.study_id == st.id))
+        return S.StudyVersion(version=f"{states};{progress};{points}")
 
     @app.get("/api/studies/{name}/tables", response_model=S.Tables, tags=["analysis"])
     def get_tables(name: str, s: Session = Depends(db)) -> S.Tables:

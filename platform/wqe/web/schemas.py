@@ -31,6 +31,12 @@ class StudySummary(BaseModel):
     eta_seconds: Optional[float]
 
 
+class StudyVersion(BaseModel):
+    """A cheap cursor over a study's data: it changes whenever a run changes state or stores a point."""
+
+    version: str
+
+
 class FailedRun(BaseModel):
     """A failed run and why."""
 
