@@ -16,15 +16,16 @@ from pathlib import Path
 import pytest
 from sqlalchemy import create_engine, func, select, text
 
-import wqe
 from wqe.store.engine import make_engine, sessions, upgrade
 from wqe.store.models import EpisodeReturn, Run, TestPoint
 from wqe.study import queue
 from wqe.study.queue import create_study
 from wqe.study.spec import parse_spec
 
+from helpers import SUBPROCESS_ENV, tiny_spec
+
 PG_ADMIN = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
-ENV = {**os.environ, "PYTHONPATH": str(Path(wqe.__file__).resolve().parents[1])}
+ENV = SUBPROCESS_ENV
 OUT = Path(os.environ.get("WQE_TEST_OUTPUT", "test-output"))
 
 
@@ -72,28 +73,11 @@ def sqlite_url(tmp_path):
     return f"sqlite:///{tmp_path / 'wqe.db'}"
 
 
-def spec(runs, steps, hidden=8, observation=100):
-    return parse_spec(f"""
-envs = ["pendulum"]
-aggregations = ["average", "softmax_tderror"]
-modes = ["online", "alternate"]
-runs = {runs}
-steps = {steps}
-test_interval = 1
-metric_window = 2
-[members]
-source = "inline"
-defaults = {{ hidden1 = {hidden}, hidden2 = {hidden}, observation_steps = {observation} }}
-[members.groups]
-pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax" }}]
-""")
-
-
-def new_study(url, runs, steps, **kw):
+def new_study(url, runs, steps):
     engine = make_engine(url)
     upgrade(engine)
     with sessions(engine)() as s:
-        return create_study(s, "s", "s", "", spec(runs, steps, **kw), {}).id
+        return create_study(s, "s", "s", "", parse_spec(tiny_spec(runs, steps)), {}).id
 
 
 def start_worker(url, lease=None, extra=()):

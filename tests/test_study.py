@@ -8,37 +8,20 @@ import subprocess
 import sys
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-import wqe
 from wqe.analysis.stats import mean_ci
 from wqe.store.engine import make_engine, sessions
 from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
 from wqe.study.sampling import sample_ensembles
 from wqe.study.spec import SpecError, expand, find_spec, parse_spec, shipped_spec_dirs
 
-ENV = {**os.environ, "PYTHONPATH": str(Path(wqe.__file__).resolve().parents[1])}
+from helpers import SUBPROCESS_ENV, tiny_spec
 
-TINY = """
-description = "tiny"
-envs = ["pendulum"]
-aggregations = ["average", "softmax_tderror"]
-modes = ["online", "alternate"]
-runs = {runs}
-steps = {steps}
-test_interval = 1
-metric_window = 2
-
-[members]
-source = "inline"
-defaults = {{ hidden1 = 8, hidden2 = 8, observation_steps = 100 }}
-[members.groups]
-pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax", reward_scale = 1.0 }}]
-"""
+ENV = SUBPROCESS_ENV
 
 
 def cli(*args, cwd, timeout=600):
@@ -63,7 +46,7 @@ def recompute_final(url, window):
 
 
 def test_tiny_study_on_two_workers_exports_what_the_curves_say(tmp_path):
-    (tmp_path / "tiny.toml").write_text(TINY.format(steps=300, runs=2))
+    (tmp_path / "tiny.toml").write_text(tiny_spec(runs=2, steps=300))
     url = db_url(tmp_path)
     out = cli("study", "create", "tiny.toml", "--db", url, cwd=tmp_path)
     assert out.returncode == 0 and "8 runs" in out.stdout, out.stderr
@@ -133,7 +116,7 @@ def _wait_for(url, pred, timeout=240):
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
 def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
-    (tmp_path / "tiny.toml").write_text(TINY.format(steps=800, runs=1))
+    (tmp_path / "tiny.toml").write_text(tiny_spec(runs=1, steps=800))
     url = db_url(tmp_path)
     assert cli("study", "create", "tiny.toml", "--db", url, cwd=tmp_path).returncode == 0
     proc = subprocess.Popen([sys.executable, "-m", "wqe.cli", "study", "run", "tiny", "--workers", "2", "--db", url],
@@ -244,7 +227,7 @@ def test_a_run_that_raises_is_recorded_failed_and_the_others_go_on(tmp_path):
     url = db_url(tmp_path)
     engine = make_engine(url)
     upgrade(engine)
-    spec = parse_spec(TINY.format(steps=200, runs=1))
+    spec = parse_spec(tiny_spec(runs=1, steps=200))
     Session = sessions(engine)
     with Session() as s:
         study = create_study(s, "tiny", "tiny", "", spec, {})

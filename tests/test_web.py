@@ -16,7 +16,6 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-import wqe
 from wqe.analysis import tables as T
 from wqe.store.engine import make_engine, sessions, upgrade
 from wqe.store.models import Run, Study, TestPoint
@@ -24,6 +23,8 @@ from wqe.study.queue import create_study
 from wqe.study.spec import parse_spec
 from wqe.study.worker import work
 from wqe.web.app import create_app, downsample
+
+from helpers import SUBPROCESS_ENV
 
 SPEC = """
 description = "<b>bold</b> & co"
@@ -167,7 +168,7 @@ def test_real_browser(filled_db, tmp_path):
     from playwright.sync_api import sync_playwright
 
     port = _free_port()
-    env = {**os.environ, "PYTHONPATH": str(Path(wqe.__file__).resolve().parents[1])}
+    env = SUBPROCESS_ENV
     server = subprocess.Popen([sys.executable, "-m", "wqe.cli", "serve", "--db", filled_db, "--port", str(port)],
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"

@@ -159,23 +159,12 @@ class RunRow(BaseModel):
     error: Optional[str]
 
 
-class RunInfo(BaseModel):
+class RunInfo(RunRow):
     """One run: its cell, state, members and error."""
 
-    id: int
     study: str
-    env: str
-    group: str
-    aggregation: str
-    mode: str
-    seed: int
-    status: str
     attempts: int
     worker: Optional[str]
-    progress_step: int
-    steps_total: int
-    performance: Optional[float]
-    error: Optional[str]
     config: dict[str, Any]
     members: list[MemberInfo]
 

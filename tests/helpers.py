@@ -1,0 +1,32 @@
+"""Shared by the test modules: the tiny real study they run, and the environment for CLI subprocesses."""
+
+import os
+from pathlib import Path
+
+import wqe
+
+#: Subprocesses import the same wqe as the tests, wherever it is installed from.
+SUBPROCESS_ENV = {**os.environ, "PYTHONPATH": str(Path(wqe.__file__).resolve().parents[1])}
+
+#: A study that trains in seconds: 2 aggregations x 2 modes x ``runs``, 8-unit members, 100 random steps first.
+TINY = """
+description = "tiny"
+envs = ["pendulum"]
+aggregations = ["average", "softmax_tderror"]
+modes = ["online", "alternate"]
+runs = {runs}
+steps = {steps}
+test_interval = 1
+metric_window = 2
+
+[members]
+source = "inline"
+defaults = {{ hidden1 = 8, hidden2 = 8, observation_steps = 100 }}
+[members.groups]
+pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax", reward_scale = 1.0 }}]
+"""
+
+
+def tiny_spec(runs: int, steps: int) -> str:
+    """The tiny study's TOML text."""
+    return TINY.format(runs=runs, steps=steps)
