@@ -153,7 +153,7 @@ def test_full_update_steps_match_reference(td_units):
             tds = []
             for i, ref in enumerate(refs):
                 head = b.head(MEMBERS[i].minibatch)
-                args = (head.obs, head.act, head.rew, head.next_obs, head.not_done)
+                args = (head.obs[0], head.act[0], head.rew[0], head.next_obs[0], head.not_done[0])  # the one run
                 td = ref.td(*args)[:8]
                 if r < due[i]:
                     ref.update(*args)

@@ -17,7 +17,7 @@ def test_ring_wraps_and_keeps_raw_rewards_and_termination():
     for i in range(5):
         buf.add([i], [i], 10.0 * i, [i + 1], terminated=(i == 4))
     assert len(buf) == 3 and buf.pos == 2
-    assert sorted(buf.rew.tolist()) == [20.0, 30.0, 40.0]  # the oldest two were overwritten; raw rewards
+    assert sorted(buf.rew[0].tolist()) == [20.0, 30.0, 40.0]  # the oldest two were overwritten; raw rewards
     assert buf.not_done[buf.rew == 40.0].item() == 0.0 and buf.not_done[buf.rew == 20.0].item() == 1.0
 
 
@@ -25,13 +25,13 @@ def test_sampling_is_uniform_and_seeded():
     buf = ReplayBuffer(10, 1, 1)
     for i in range(10):
         buf.add([i], [0], 0.0, [0], False)
-    counts = np.bincount(buf.sample(20000, torch.Generator().manual_seed(0)).obs[:, 0].long().numpy(), minlength=10)
+    counts = np.bincount(buf.sample(20000, torch.Generator().manual_seed(0)).obs[0, :, 0].long().numpy(), minlength=10)
     # 2000 expected per slot; 5 standard deviations of a binomial(20000, 0.1) is 212
     assert np.all(np.abs(counts - 2000) < 212), counts
     a = buf.sample(8, torch.Generator().manual_seed(3)).obs
     b = buf.sample(8, torch.Generator().manual_seed(3)).obs
     assert torch.equal(a, b)
-    assert torch.equal(buf.sample(8, torch.Generator().manual_seed(3)).head(4).obs, a[:4])
+    assert torch.equal(buf.sample(8, torch.Generator().manual_seed(3)).head(4).obs, a[:, :4])
 
 
 def test_ou_noise_stationary_std_and_reset():

@@ -65,17 +65,18 @@ def test_performance_window():
     assert performance(tests[:1], 20) == -100.0
 
 
-class ActionRecorder(gym.Wrapper):
-    seen: list = []
+class ActionRecorder(trainer_mod.VecEnv):
+    """Every action the trainer sends to an environment (training and test envs alike)."""
 
-    def step(self, action):
-        ActionRecorder.seen.append(np.array(action))
-        return super().step(action)
+    seen = []
+
+    def step(self, actions):
+        ActionRecorder.seen.extend(np.array(actions))
+        return super().step(actions)
 
 
 def test_diverging_member_does_not_crash_or_poison(monkeypatch):
-    make = trainer_mod.make_env
-    monkeypatch.setattr(trainer_mod, "make_env", lambda *a, **k: ActionRecorder(make(*a, **k)))
+    monkeypatch.setattr(trainer_mod, "VecEnv", ActionRecorder)
     ActionRecorder.seen = []
     absurd = small(lr_actor=1e8, lr_critic=1e8)
     cfg = train_config(env="pendulum", aggregation="softmax_tderror", steps=1200, seed=0, test_interval=2)

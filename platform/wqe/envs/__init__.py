@@ -8,8 +8,10 @@ terms, but newer MuJoCo physics, so absolute returns are not comparable with the
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Sequence
 
 import gymnasium as gym
+import numpy as np
 
 PENDULUM_ID = "wqe/PendulumSwingup-v0"
 CARTPOLE_ID = "wqe/CartPoleSwingup-v0"
@@ -57,3 +59,60 @@ def resolve_env(name: str) -> EnvInfo:
 def make_env(name: str, **kwargs: object) -> gym.Env:
     """Create one of the paper's tasks by id or alias; extra kwargs go to the environment."""
     return gym.make(resolve_env(name).env_id, **kwargs)
+
+
+class VecEnv:
+    """R copies of one task stepped together, one per run in a lockstep pack.
+
+    The GRL swing-ups step as one array operation over R (their batched dynamics); MuJoCo tasks as R
+    gymnasium instances. Each copy has its own random stream, seeded like a gymnasium env: ``reset`` with a
+    seed reseeds that copy, ``None`` keeps its stream. Episodes of every task here have a fixed length, so the
+    copies stay in step.
+    """
+
+    def __init__(self, name: str, runs: int, **options: Any) -> None:
+        from gymnasium.utils import seeding
+
+        from wqe.envs.grl import GRLSwingupEnv
+
+        self.info = resolve_env(name)
+        self.runs = runs
+        self._seeding = seeding
+        probe = make_env(self.info.env_id, **options)
+        self.observation_space, self.action_space = probe.observation_space, probe.action_space
+        if isinstance(probe.unwrapped, GRLSwingupEnv):
+            self.batch = type(probe.unwrapped.batch)(runs, **options)
+            self.envs: list[gym.Env] = []
+            self._rngs = [seeding.np_random(None)[0] for _ in range(runs)]
+            self.episode_steps = self.batch.p.episode_steps
+            probe.close()
+        else:
+            self.batch = None
+            self.envs = [probe] + [make_env(self.info.env_id, **options) for _ in range(runs - 1)]
+        self._t = 0
+
+    def reset(self, seeds: Sequence[int | None]) -> np.ndarray:
+        """Start a new episode in every copy; returns observations ``[R, obs]`` (float32)."""
+        if self.batch is not None:
+            for r, seed in enumerate(seeds):
+                if seed is not None:
+                    self._rngs[r] = self._seeding.np_random(seed)[0]
+            self._t = 0
+            return self.batch.reset(self._rngs).astype(np.float32)
+        return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seeds)])
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Apply ``[R, act]`` actions; returns observations, raw rewards, terminated and truncated flags ``[R]``."""
+        if self.batch is not None:
+            obs, rew = self.batch.step(np.asarray(actions, dtype=np.float64))
+            self._t += 1
+            trunc = np.full(self.runs, self._t >= self.episode_steps)
+            return obs.astype(np.float32), np.asarray(rew, dtype=np.float64), np.zeros(self.runs, bool), trunc
+        out = [env.step(a) for env, a in zip(self.envs, actions)]
+        return (np.stack([o[0] for o in out]), np.array([float(o[1]) for o in out]),
+                np.array([bool(o[2]) for o in out]), np.array([bool(o[3]) for o in out]))
+
+    def close(self) -> None:
+        """Close every copy."""
+        for env in self.envs:
+            env.close()

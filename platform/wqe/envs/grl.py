@@ -12,7 +12,7 @@ trigonometric form.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -124,6 +124,15 @@ def cartpole_reward(p: CartPoleParams, next_s: np.ndarray) -> np.ndarray:
     return -2.0 * next_s[..., 0] ** 2 - 0.1 * next_s[..., 2] ** 2 - a**2 - 0.1 * next_s[..., 3] ** 2
 
 
+def _uniform(rng: np.random.Generator | Sequence[np.random.Generator], n: int) -> np.ndarray:
+    """n uniform draws in [0, 1): from one generator, or one draw from each of n generators."""
+    if isinstance(rng, np.random.Generator):
+        return rng.random(n)
+    if len(rng) != n:
+        raise ValueError(f"{len(rng)} generators for {n} rows")
+    return np.array([g.random() for g in rng])
+
+
 class BatchPendulum:
     """R pendulum swing-ups stepped as one array operation; state ``[R, 2] = [theta, theta_dot]``."""
 
@@ -138,11 +147,13 @@ class BatchPendulum:
         self.f = pendulum_derivative(self.p)
         self.state = np.zeros((n, 2))
 
-    def reset(self, rng: np.random.Generator) -> np.ndarray:
-        """Start hanging down at rest (paper); ``random_start`` draws theta uniformly (GRL training)."""
+    def reset(self, rng: np.random.Generator | Sequence[np.random.Generator]) -> np.ndarray:
+        """Start hanging down at rest (paper); ``random_start`` draws theta uniformly (GRL training).
+
+        ``rng`` is one generator for all rows, or one per row (independent runs)."""
         theta = np.full(self.n, np.pi)
         if self.random_start:
-            theta = np.pi + rng.random(self.n) * 2 * np.pi
+            theta = np.pi + _uniform(rng, self.n) * 2 * np.pi
         self.state = np.stack([theta, np.zeros(self.n)], axis=-1)
         return self.observe(self.state)
 
@@ -171,9 +182,9 @@ class BatchCartPole:
         self.f = cartpole_derivative(self.p, grl_quirk)
         self.state = np.zeros((n, 4))
 
-    def reset(self, rng: np.random.Generator) -> np.ndarray:
-        """x = 0, theta = pi + U[-0.05, 0.05), velocities 0 (GRL, train and test alike)."""
-        theta = np.pi + rng.random(self.n) * self.p.start_noise - self.p.start_noise / 2
+    def reset(self, rng: np.random.Generator | Sequence[np.random.Generator]) -> np.ndarray:
+        """x = 0, theta = pi + U[-0.05, 0.05), velocities 0 (GRL, train and test alike); one rng or one per row."""
+        theta = np.pi + _uniform(rng, self.n) * self.p.start_noise - self.p.start_noise / 2
         self.state = np.stack([np.zeros(self.n), theta, np.zeros(self.n), np.zeros(self.n)], axis=-1)
         return self.observe(self.state)
 

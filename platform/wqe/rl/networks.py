@@ -1,8 +1,8 @@
 """Stacked actor and critic networks: E members of one architecture as one batched tensor program.
 
 Every weight has a leading member dimension: a layer is ``W [E, in, out]`` and ``b [E, 1, out]``, applied with
-``baddbmm``. A leading run dimension later folds into E (members of R runs stacked), so nothing here assumes
-that E is one ensemble.
+``baddbmm``. Members of R runs fold into E (run-major), so nothing here assumes that E is one ensemble; an
+input can be one per member or one per run, shared by the run's members.
 
 Layouts, as the authors built them (``authors-code.md`` 3.1):
 - actor: ``L1 -> L2 -> tanh * action_high``;
@@ -47,25 +47,39 @@ def init_critic(e: int, obs_dim: int, act_dim: int, h1: int, h2: int, gen: torch
     return [*glorot_layer(e, obs_dim, h1, gen), *glorot_layer(e, h1 + act_dim, h2, gen), *glorot_layer(e, h2, 1, gen)]
 
 
-def dense(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """x @ w + b per member. ``x`` is ``[E, B, in]``, or ``[B, in]`` shared by all members."""
-    if x.dim() == 2:
-        return torch.matmul(x, w) + b  # broadcasts the shared input over members
-    return torch.baddbmm(b, x, w)
+def dense(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared: bool = False) -> torch.Tensor:
+    """x @ w + b per member, ``[E, B, out]``.
+
+    ``x`` is ``[E, B, in]``, one input per member, or with ``shared`` ``[R, B, in]``: one input per run, shared
+    by that run's ``E / R`` members (members are stored run-major: member k of run r is row ``r * E/R + k``).
+    """
+    if not shared:
+        return torch.baddbmm(b, x, w)
+    return torch.baddbmm(b, per_member(x, w.shape[0] // x.shape[0]), w)
 
 
-def actor_forward(p: Params, s: torch.Tensor, act: Activation, action_high: torch.Tensor) -> torch.Tensor:
-    """mu(s) for every member: ``[E, B, act_dim]``."""
-    h = act(dense(s, p[0], p[1]))
+def per_member(x: torch.Tensor, e: int) -> torch.Tensor:
+    """Repeat a per-run tensor ``[R, ...]`` for each of the run's ``e`` members: ``[R * e, ...]`` run-major."""
+    if e == 1:
+        return x
+    return x.unsqueeze(1).expand(x.shape[0], e, *x.shape[1:]).reshape(x.shape[0] * e, *x.shape[1:])
+
+
+def actor_forward(p: Params, s: torch.Tensor, act: Activation, action_high: torch.Tensor,
+                  shared: bool = False) -> torch.Tensor:
+    """mu(s) for every member: ``[E, B, act_dim]``; ``shared``: ``s`` is per run (see :func:`dense`)."""
+    h = act(dense(s, p[0], p[1], shared))
     h = act(dense(h, p[2], p[3]))
     return torch.tanh(dense(h, p[4], p[5])) * action_high
 
 
-def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation) -> torch.Tensor:
-    """Q(s, a) for every member: ``[E, B]``. ``a`` is ``[E, B, act_dim]`` or ``[B, act_dim]`` shared."""
-    h = act(dense(s, p[0], p[1]))
-    if a.dim() == 2:
-        a = a.unsqueeze(0).expand(h.shape[0], -1, -1)
+def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation, shared_s: bool = False,
+                   shared_a: bool = False) -> torch.Tensor:
+    """Q(s, a) for every member: ``[E, B]``. ``s`` and ``a`` are per member, or per run where flagged shared."""
+    h = act(dense(s, p[0], p[1], shared_s))
+    if shared_a:
+        e = h.shape[0] // a.shape[0]
+        a = a[0].unsqueeze(0).expand(e, -1, -1) if a.shape[0] == 1 else per_member(a, e)
     h = act(dense(torch.cat([h, a], dim=-1), p[2], p[3]))
     return dense(h, p[4], p[5]).squeeze(-1)
 

@@ -8,6 +8,7 @@ time limit (none of the paper's four tasks terminates, so in practice every tran
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -15,7 +16,7 @@ import torch
 
 @dataclass
 class Batch:
-    """A minibatch of transitions, each field ``[B, ...]``."""
+    """A minibatch of transitions per run, each field ``[R, B, ...]``."""
 
     obs: torch.Tensor
     act: torch.Tensor
@@ -24,21 +25,28 @@ class Batch:
     not_done: torch.Tensor  # 0 where the transition terminated, else 1
 
     def head(self, n: int) -> "Batch":
-        """The first n transitions (a uniform sample itself, since rows are drawn independently)."""
-        return Batch(self.obs[:n], self.act[:n], self.rew[:n], self.next_obs[:n], self.not_done[:n])
+        """The first n transitions of every run (a uniform sample itself, since rows are drawn independently)."""
+        return Batch(self.obs[:, :n], self.act[:, :n], self.rew[:, :n], self.next_obs[:, :n], self.not_done[:, :n])
 
 
 class ReplayBuffer:
-    """A ring buffer of ``capacity`` transitions in preallocated tensors; no Python object per transition."""
+    """R runs' ring buffers of ``capacity`` transitions each, in preallocated ``[R, capacity, ...]`` tensors.
 
-    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu") -> None:
-        self.capacity = int(capacity)
+    No Python object per transition. Runs in a lockstep pack add one transition each per step, so all rows
+    have the same size and position; each run samples with its own generator.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu",
+                 runs: int = 1) -> None:
+        self.capacity, self.runs = int(capacity), int(runs)
         self.device = torch.device(device)
-        self.obs = torch.empty(self.capacity, obs_dim, dtype=torch.float32, device=self.device)
-        self.next_obs = torch.empty(self.capacity, obs_dim, dtype=torch.float32, device=self.device)
-        self.act = torch.empty(self.capacity, act_dim, dtype=torch.float32, device=self.device)
-        self.rew = torch.empty(self.capacity, dtype=torch.float32, device=self.device)
-        self.not_done = torch.empty(self.capacity, dtype=torch.float32, device=self.device)
+        shape = (self.runs, self.capacity)
+        self.obs = torch.empty(*shape, obs_dim, dtype=torch.float32, device=self.device)
+        self.next_obs = torch.empty(*shape, obs_dim, dtype=torch.float32, device=self.device)
+        self.act = torch.empty(*shape, act_dim, dtype=torch.float32, device=self.device)
+        self.rew = torch.empty(*shape, dtype=torch.float32, device=self.device)
+        self.not_done = torch.empty(*shape, dtype=torch.float32, device=self.device)
+        self._rows = torch.arange(self.runs, device=self.device).reshape(-1, 1)
         self.size = 0
         self.pos = 0
 
@@ -49,33 +57,40 @@ class ReplayBuffer:
         """Bytes held by the preallocated arrays."""
         return sum(t.element_size() * t.nelement() for t in (self.obs, self.next_obs, self.act, self.rew, self.not_done))
 
-    def add(self, obs: np.ndarray, act: np.ndarray, rew: float, next_obs: np.ndarray, terminated: bool) -> None:
-        """Store one transition (raw reward; ``terminated`` means a true terminal state, not a time limit)."""
-        i = self.pos
-        self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
-        self.act[i] = torch.as_tensor(act, dtype=torch.float32)
-        self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
-        self.rew[i] = float(rew)
-        self.not_done[i] = 0.0 if terminated else 1.0
+    def add(self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray | float, next_obs: np.ndarray,
+            terminated: np.ndarray | bool) -> None:
+        """Store one transition per run (``[R, ...]``, or unbatched for one run); raw rewards; ``terminated``
+        means a true terminal state, not a time limit."""
+        i, r = self.pos, self.runs
+        self.obs[:, i] = torch.as_tensor(np.asarray(obs), dtype=torch.float32).reshape(r, -1)
+        self.act[:, i] = torch.as_tensor(np.asarray(act), dtype=torch.float32).reshape(r, -1)
+        self.next_obs[:, i] = torch.as_tensor(np.asarray(next_obs), dtype=torch.float32).reshape(r, -1)
+        self.rew[:, i] = torch.as_tensor(np.asarray(rew, dtype=np.float64).reshape(r), dtype=torch.float32)
+        self.not_done[:, i] = torch.as_tensor(~np.asarray(terminated, dtype=bool).reshape(r), dtype=torch.float32)
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, n: int, gen: torch.Generator) -> Batch:
-        """n transitions drawn uniformly with replacement."""
-        idx = torch.randint(0, self.size, (n,), generator=gen).to(self.device)
-        return Batch(self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.not_done[idx])
+    def sample(self, n: int, gens: torch.Generator | Sequence[torch.Generator]) -> Batch:
+        """n transitions per run, drawn uniformly with replacement with that run's generator: ``[R, n, ...]``."""
+        gens = [gens] if isinstance(gens, torch.Generator) else list(gens)
+        if len(gens) != self.runs:
+            raise ValueError(f"{len(gens)} generators for {self.runs} runs")
+        idx = torch.stack([torch.randint(0, self.size, (n,), generator=g) for g in gens]).to(self.device)
+        rows = self._rows
+        return Batch(self.obs[rows, idx], self.act[rows, idx], self.rew[rows, idx], self.next_obs[rows, idx],
+                     self.not_done[rows, idx])
 
     def state_dict(self) -> dict:
         """Contents and position, for exact resume."""
         n = self.size
-        return {"obs": self.obs[:n].cpu(), "act": self.act[:n].cpu(), "rew": self.rew[:n].cpu(),
-                "next_obs": self.next_obs[:n].cpu(), "not_done": self.not_done[:n].cpu(), "pos": self.pos}
+        return {"obs": self.obs[:, :n].cpu(), "act": self.act[:, :n].cpu(), "rew": self.rew[:, :n].cpu(),
+                "next_obs": self.next_obs[:, :n].cpu(), "not_done": self.not_done[:, :n].cpu(), "pos": self.pos}
 
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` returned."""
-        n = state["obs"].shape[0]
+        n = state["obs"].shape[1]
         for name in ("obs", "act", "rew", "next_obs", "not_done"):
-            getattr(self, name)[:n] = state[name].to(self.device)
+            getattr(self, name)[:, :n] = state[name].to(self.device)
         self.size, self.pos = n, state["pos"]
 
 

@@ -19,14 +19,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 import torch
 
-from wqe.envs import make_env, resolve_env
+from wqe.envs import VecEnv, resolve_env
 from wqe.rl.config import MemberConfig, TrainConfig
-from wqe.rl.ensemble import Ensemble
+from wqe.rl.ensemble import EnsemblePack, Layout, shape_key
 from wqe.rl.replay import OUNoise, ReplayBuffer
 
 
@@ -105,13 +105,40 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> tuple:
+    """What runs must share to train in one lockstep pack: task, length, test schedule, member shapes.
+
+    Seeds, aggregation, mode, W settings and every member hyperparameter that is not a shape may differ.
+    """
+    return (resolve_env(config.env).env_id, repr(sorted(config.env_options.items())), config.steps,
+            config.test_interval, tuple(shape_key(m) for m in members),
+            max(m.observation_steps for m in members), max(m.memory_size for m in members))
+
+
 def train(config: TrainConfig, members: list[MemberConfig], device: str = "auto",
-          callback: Callback | None = None) -> RunResult:
+          callback: Callback | None = None, layout: Layout = "group") -> RunResult:
     """Train one ensemble as ``config`` says and return its curves and performance."""
+    return train_runs([config], [members], device, [callback], layout)[0]
+
+
+def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[MemberConfig]], device: str = "auto",
+               callbacks: Sequence[Callback | None] | None = None, layout: Layout = "group") -> list[RunResult]:
+    """Train R runs in lockstep in this process (one pack); returns each run's result, in order.
+
+    Every run keeps its own random streams, replay buffer, noise, W and aggregation, so its numbers do not
+    depend on which runs share the pack beyond float rounding. The runs must agree on :func:`pack_key`.
+    """
+    if not configs or len(configs) != len(members):
+        raise ValueError("one member list per run config, and at least one run")
+    keys = {pack_key(c, m) for c, m in zip(configs, members)}
+    if len(keys) > 1:
+        raise ValueError("runs packed together need the same env, steps, test interval, member shapes, "
+                         "observation steps and memory size")
     flushed = denormals_flushed()
     torch.set_flush_denormal(True)  # Adam moments of dead ReLUs go subnormal; flushing gave 1.35-1.7x here
     try:
-        return _train(config, members, device, callback)
+        return _train(list(configs), [list(m) for m in members], device,
+                      list(callbacks) if callbacks is not None else [None] * len(configs), layout)
     finally:
         torch.set_flush_denormal(flushed)  # the processor flag is global: leave the caller's setting as it was
 
@@ -122,83 +149,108 @@ def denormals_flushed() -> bool:
     return bool((tiny * 1e-10).item() == 0.0)
 
 
-def _train(config: TrainConfig, members: list[MemberConfig], device: str, callback: Callback | None) -> RunResult:
-    dev = resolve_device(device)
-    info = resolve_env(config.env)
-    seeds = np.random.SeedSequence(config.seed).spawn(6)
-    s_init, s_replay, s_noise, s_policy, s_env, s_eval = (int(s.generate_state(1, np.uint64)[0] >> 1) for s in seeds)
+def _stream_seeds(seed: int) -> list[int]:
+    # Six independent streams per run: init, replay, noise, random policy, train env, test env.
+    return [int(s.generate_state(1, np.uint64)[0] >> 1) for s in np.random.SeedSequence(seed).spawn(6)]
 
-    env = make_env(info.env_id, **config.env_options)
-    eval_env = make_env(info.env_id, **config.env_options)
+
+def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device: str,
+           callbacks: list[Callback | None], layout: Layout) -> list[RunResult]:
+    dev = resolve_device(device)
+    cfg0, runs = configs[0], len(configs)
+    info = resolve_env(cfg0.env)
+    s_init, s_replay, s_noise, s_policy, s_env, s_eval = zip(*(_stream_seeds(c.seed) for c in configs))
+
+    env = VecEnv(info.env_id, runs, **cfg0.env_options)
+    eval_env = VecEnv(info.env_id, runs, **cfg0.env_options)
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     low = env.action_space.low.astype(np.float64)
     high = env.action_space.high.astype(np.float64)
 
-    ens = Ensemble(members, obs_dim, act_dim, high, strategy=config.aggregation, weight_lr=config.weight_lr,
-                   td_units=config.td_units, seed=s_init, device=dev)
-    buffer = ReplayBuffer(max(m.memory_size for m in members), obs_dim, act_dim, device=dev)
-    replay_gen = torch.Generator().manual_seed(s_replay)
-    policy_rng = np.random.default_rng(s_policy)
-    noise = OUNoise(act_dim, float(np.mean([m.ou_theta for m in members])),
-                    float(np.mean([m.ou_sigma for m in members])), np.random.default_rng(s_noise))
-    observation_steps = max(m.observation_steps for m in members)
+    pack = EnsemblePack(members, obs_dim, act_dim, high, [c.aggregation for c in configs],
+                        [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout)
+    n = pack.n
+    buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
+    replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
+    policy_rngs = [np.random.default_rng(s) for s in s_policy]
+    noises = [OUNoise(act_dim, float(np.mean([m.ou_theta for m in ms])), float(np.mean([m.ou_sigma for m in ms])),
+                      np.random.default_rng(s)) for ms, s in zip(members, s_noise)]
+    observation_steps = max(m.observation_steps for m in members[0])
+    online = np.array([c.mode == "online" for c in configs])
 
-    result = RunResult(config=config.model_dump(), members=[m.model_dump() for m in members])
+    results = [RunResult(config=c.model_dump(), members=[m.model_dump() for m in ms]) for c, ms in zip(configs, members)]
     started = time.perf_counter()
 
-    def test(step: int, episode: int, seed: int | None) -> None:
-        obs, _ = eval_env.reset(seed=seed)
-        ret, choices, done = 0.0, [0] * ens.n, False
+    def test(step: int, episode: int, seeds: list[int | None]) -> None:
+        obs = eval_env.reset(seeds)
+        ret, choices, done = np.zeros(runs), np.zeros((runs, n), dtype=np.int64), False
         while not done:
-            a, k = ens.act(obs)
-            choices[k] += 1
-            obs, r, terminated, truncated, _ = eval_env.step(np.clip(a, low, high).astype(np.float32))
-            ret += float(r)
-            done = terminated or truncated
-        point = TestPoint(step, episode, ret, ens.weights().tolist(), choices, ens.pop_mean_abs_td())
-        result.tests.append(point)
-        if callback:
-            callback.on_test(point)
+            a, k = pack.act(obs)
+            choices[np.arange(runs), k] += 1
+            obs, r, terminated, truncated = eval_env.step(np.clip(a, low, high).astype(np.float32))
+            ret += r
+            done = _lockstep_done(terminated, truncated)
+        weights, tds = pack.weights(), pack.pop_mean_abs_td()
+        for i in range(runs):
+            point = TestPoint(step, episode, float(ret[i]), weights[i].tolist(), choices[i].tolist(), tds[i])
+            results[i].tests.append(point)
+            if callbacks[i]:
+                callbacks[i].on_test(point)
 
-    test(0, 0, s_eval)
+    test(0, 0, list(s_eval))
     step, episode = 0, 0
-    obs, _ = env.reset(seed=s_env)
-    while step < config.steps:
-        noise.reset()
-        actor = episode % ens.n
-        ret, done = 0.0, False
+    obs = env.reset(list(s_env))
+    while step < cfg0.steps:
+        for noise in noises:
+            noise.reset()
+        actor = episode % n
+        ret, done = np.zeros(runs), False
         while not done:
             if len(buffer) < observation_steps:
-                a = policy_rng.uniform(low, high)
+                a = np.stack([rng.uniform(low, high) for rng in policy_rngs])
             else:
-                if config.mode == "online":
-                    a, _ = ens.act(obs)
-                    n = noise.sample()
+                if online.all():
+                    a = pack.act(obs)[0]
+                elif not online.any():
+                    a = pack.member_actions(obs, [actor] * runs)
                 else:
-                    a = ens.member_action(obs, actor)
-                    n = noise.sample(members[actor].ou_theta, members[actor].ou_sigma)
-                a = np.clip(a + n, low, high)
-            next_obs, r, terminated, truncated, _ = env.step(a.astype(np.float32))
+                    a = np.where(online[:, None], pack.act(obs)[0], pack.member_actions(obs, [actor] * runs))
+                noise = np.stack([nz.sample() if on else nz.sample(ms[actor].ou_theta, ms[actor].ou_sigma)
+                                  for nz, on, ms in zip(noises, online, members)])
+                a = np.clip(a + noise, low, high)
+            next_obs, r, terminated, truncated = env.step(a.astype(np.float32))
             buffer.add(obs, a, r, next_obs, terminated)
             obs = next_obs
-            ret += float(r)
+            ret += r
             step += 1
-            done = terminated or truncated
+            done = _lockstep_done(terminated, truncated)
             if len(buffer) >= observation_steps:
-                ens.train_step(buffer, replay_gen)
+                pack.train_step(buffer, replay_gens)
         episode += 1
-        obs, _ = env.reset()
-        rec = EpisodeRecord(episode, step, ret)
-        result.episodes.append(rec)
-        if callback:
-            callback.on_episode(rec)
-        if episode % config.test_interval == 0:
-            test(step, episode, None)
+        obs = env.reset([None] * runs)
+        for i in range(runs):
+            rec = EpisodeRecord(episode, step, float(ret[i]))
+            results[i].episodes.append(rec)
+            if callbacks[i]:
+                callbacks[i].on_episode(rec)
+        if episode % cfg0.test_interval == 0:
+            test(step, episode, [None] * runs)
 
-    result.steps = step
-    result.performance = performance(result.tests, config.metric_window)
-    result.wall_seconds = time.perf_counter() - started
+    wall = time.perf_counter() - started
+    for res, c in zip(results, configs):
+        res.steps = step
+        res.performance = performance(res.tests, c.metric_window)
+        res.wall_seconds = wall
     env.close()
     eval_env.close()
-    return result
+    return results
+
+
+def _lockstep_done(terminated: np.ndarray, truncated: np.ndarray) -> bool:
+    # Every task here ends episodes by time limit only, so the runs of a pack end them together.
+    done = terminated | truncated
+    if done.any() and not done.all():
+        raise RuntimeError("runs of one pack ended an episode at different steps; lockstep packing needs "
+                           "fixed-length episodes")
+    return bool(done.all())

@@ -1,0 +1,112 @@
+"""Runs trained in lockstep in one process (a pack): each run's numbers must not depend on its pack-mates."""
+
+import numpy as np
+import pytest
+import torch
+
+from wqe.rl.config import MemberConfig, train_config
+from wqe.rl.ensemble import Ensemble
+from wqe.rl.replay import ReplayBuffer
+from wqe.rl.trainer import pack_key, train, train_runs
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    torch.set_num_threads(1)
+
+
+def small(**kw):
+    base = dict(hidden1=16, hidden2=16, lr_actor=1e-3, lr_critic=1e-3, reward_scale=0.1, observation_steps=200)
+    return MemberConfig(**{**base, **kw})
+
+
+MEMBERS = [small(), small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32),
+           small(interval=3, tau=0.1, discount=0.9)]
+
+
+def curves(res):
+    return ([e.ret for e in res.episodes], [t.ret for t in res.tests], [t.weights for t in res.tests],
+            [t.choices for t in res.tests], res.performance)
+
+
+@pytest.mark.parametrize("env", ["cartpole", "swimmer"])
+def test_packed_runs_equal_the_same_runs_trained_alone(env):
+    # Different seeds, modes, aggregations and member hyperparameters share one pack; each run must come out
+    # exactly as when it trains alone (every member is its own matrix in the batched products, every run has
+    # its own random streams), so a study's numbers do not depend on how the scheduler packed it.
+    other = [small(lr_actor=1e-4), MEMBERS[1].model_copy(update={"reward_scale": 1.0}), MEMBERS[2]]
+    cfgs = [train_config(env=env, steps=400, seed=s, mode=m, aggregation=a, test_interval=1)
+            for s, m, a in ((1, "online", "softmax_tderror"), (2, "alternate", "average"), (3, "online", "tderror"))]
+    members = [MEMBERS, MEMBERS, other]
+    packed = train_runs(cfgs, members, device="cpu")
+    alone = [train(c, m, device="cpu") for c, m in zip(cfgs, members)]
+    for p, a in zip(packed, alone):
+        assert curves(p) == curves(a)
+    assert curves(packed[0])[0] != curves(packed[2])[0]  # the runs really are different runs
+
+
+def test_one_run_reproduces_the_trainer_before_packing():
+    # Pendulum returns of this exact run, recorded from the single-run trainer before runs could be packed
+    # (commit 72d8687), on this machine kind: packing changed no number of a one-run pack.
+    cfg = train_config(env="pendulum", steps=600, seed=5, mode="online", test_interval=1)
+    res = train(cfg, MEMBERS, device="cpu")
+    assert [e.ret for e in res.episodes][:3] == pytest.approx(
+        [-4193.553817607551, -4433.975406825172, -4057.4306526007904], rel=1e-9)
+    assert [t.ret for t in res.tests] == pytest.approx(
+        [-4624.315653681045, -4624.315653681045, -4689.847781201764, -4579.934392646229, -4534.885137386772,
+         -4677.798359532105, -3895.3572748193674], rel=1e-6)
+    assert res.tests[-1].choices == [100, 0, 0]
+
+
+def test_runs_with_other_shapes_or_lengths_cannot_share_a_pack():
+    cfg = train_config(env="pendulum", steps=300, seed=0)
+    assert pack_key(cfg, MEMBERS) == pack_key(cfg.model_copy(update={"seed": 9, "aggregation": "average"}),
+                                              [small(lr_actor=1e-2), *MEMBERS[1:]])
+    with pytest.raises(ValueError, match="same env, steps"):
+        train_runs([cfg, cfg], [MEMBERS, [small(hidden1=32), *MEMBERS[1:]]], device="cpu")
+    with pytest.raises(ValueError, match="same env, steps"):
+        train_runs([cfg, cfg.model_copy(update={"steps": 400})], [MEMBERS, MEMBERS], device="cpu")
+
+
+def _real(params, h1, h2, obs, act):
+    """The unpadded block of a padded member's [W1, b1, W2, b2, W3, b3] (actor or critic)."""
+    w1, b1, w2, b2, w3, b3 = params
+    if w3.shape[-1] == 1:  # critic: W2 rows are [h1 units, padding, action]
+        w2 = torch.cat([w2[:h1, :h2], w2[w2.shape[0] - act:, :h2]])
+    else:
+        w2 = w2[:h1, :h2]
+    return [w1[:obs, :h1], b1[:, :h1], w2, b2[:, :h2], w3[:h2], b3]
+
+
+def test_padded_layout_trains_like_separate_groups():
+    # ReLU members of one schedule and different widths: zero-padded into one program they must follow the
+    # per-architecture groups up to float rounding, and the padding must stay exactly zero.
+    obs, act, high = 5, 2, np.array([2.0, 0.5])
+    members = [MemberConfig(hidden1=32, hidden2=24, lr_actor=1e-3, lr_critic=3e-3, interval=2, tau=0.05),
+               MemberConfig(hidden1=12, hidden2=8, lr_actor=1e-2, lr_critic=1e-3, interval=1, tau=0.1),
+               MemberConfig(hidden1=20, hidden2=24, lr_actor=1e-4, lr_critic=1e-2, interval=3, tau=0.2)]
+    grouped = Ensemble(members, obs, act, high, seed=4, layout="group")
+    padded = Ensemble(members, obs, act, high, seed=4, layout="pad")
+    assert len(grouped.groups) == 3 and len(padded.groups) == 1
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(500, obs, act)
+    for _ in range(300):
+        buf.add(rng.normal(size=obs), rng.uniform(-1, 1, act) * high, rng.normal() * 10, rng.normal(size=obs), False)
+    g1, g2 = torch.Generator().manual_seed(1), torch.Generator().manual_seed(1)
+    for _ in range(5):
+        grouped.train_step(buf, g1)
+        padded.train_step(buf, g2)
+    pg = padded.groups[0]
+    for i, m in enumerate(members):
+        g = next(g for g in grouped.groups if i in g.indices)
+        e, ep = g.indices.index(i), pg.indices.index(i)
+        for name, ref in g.parameters().items():
+            got = _real([p[ep].detach() for p in pg.parameters()[name]], m.hidden1, m.hidden2, obs, act)
+            for a, b in zip(got, [p[e].detach() for p in ref]):
+                assert torch.allclose(a, b, atol=1e-5), (i, name)
+            total = sum(p[ep].detach().abs().sum() for p in pg.parameters()[name])
+            assert torch.isclose(total, sum(x.abs().sum() for x in got))  # everything outside is exactly 0
+    np.testing.assert_allclose(padded.w_raw, grouped.w_raw, atol=1e-6)
+    s = torch.tensor(rng.normal(size=obs), dtype=torch.float32)
+    torch.testing.assert_close(padded.q_matrix(s, padded.propose(s)), grouped.q_matrix(s, grouped.propose(s)),
+                               atol=1e-5, rtol=1e-5)
