@@ -133,7 +133,7 @@ def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
     out = cli("study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     with sessions(make_engine(url))() as s:
-        assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "done")) == 4
+        assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "done")) == 4, out.stdout
         for run in s.scalars(select(Run)):
             eps = s.scalars(select(EpisodeReturn.episode).where(EpisodeReturn.run_id == run.id)
                             .order_by(EpisodeReturn.episode)).all()
@@ -255,3 +255,82 @@ def test_random_study_pools_ensembles_and_pairs_them():
     (pair,) = paired_table(perfs, ["softmax_tderror", "average"])
     assert pair["mean_diff"] == pytest.approx(3.0) and pair["n"] == 3  # differences 2, 3, 4
     assert pair["ci_low"] > 0  # paired: significant, although the unpaired intervals overlap widely
+
+
+def _tiny_db(tmp_path, name, runs, steps):
+    from wqe.store.engine import upgrade
+    from wqe.study.queue import create_study
+
+    url = f"sqlite:///{tmp_path / name}"
+    engine = make_engine(url)
+    upgrade(engine)
+    with sessions(engine)() as s:
+        study = create_study(s, "tiny", "tiny", "", parse_spec(tiny_spec(runs=runs, steps=steps)), {})
+        return url, study.id
+
+
+def test_claim_pack_takes_compatible_runs_of_one_ensemble_once(tmp_path):
+    from wqe.study.queue import claim_pack
+
+    url, _ = _tiny_db(tmp_path, "q.db", runs=3, steps=100)  # 2 aggregations x 2 modes x 3 seeds, one ensemble
+    Session = sessions(make_engine(url))
+    with Session() as s:
+        odd = s.scalars(select(Run).order_by(Run.id.desc())).first()
+        odd.config = {**odd.config, "steps": 200}  # another length: it cannot train in lockstep with the rest
+        s.commit()
+    taken = []
+    with Session() as s:
+        for size in (5, 5, 5, 5):
+            taken.append([c.run_id for c in claim_pack(s, f"w{len(taken)}", None, size)])
+    assert [len(t) for t in taken] == [5, 5, 1, 1]  # the odd run comes alone, after the 11 that pack together
+    flat = [i for t in taken for i in t]
+    assert len(set(flat)) == 12 and taken[3] == [odd.id]
+    with Session() as s:
+        assert claim_pack(s, "late", None, 5) == []
+        runs = {r.id: r for r in s.scalars(select(Run))}
+    for k, ids in enumerate(taken):
+        assert {runs[i].worker for i in ids} == {f"w{k}"} and all(runs[i].status == "running" for i in ids)
+
+
+def test_a_packed_study_stores_exactly_what_one_run_at_a_time_stores(tmp_path):
+    from wqe.study.worker import work
+
+    def series(url):
+        with sessions(make_engine(url))() as s:
+            key = {r.id: (r.aggregation, r.mode, r.seed) for r in s.scalars(select(Run))}
+            eps = sorted((key[e.run_id], e.episode, e.ret) for e in s.scalars(select(EpisodeReturn)))
+            tps = sorted((key[t.run_id], t.idx, t.ret, tuple(t.weights), tuple(t.choices))
+                         for t in s.scalars(select(TestPoint)))
+            perf = sorted((key[r.id], r.performance, r.status) for r in s.scalars(select(Run)))
+        return eps, tps, perf
+
+    one, sid1 = _tiny_db(tmp_path, "one.db", runs=2, steps=300)
+    packed, sid2 = _tiny_db(tmp_path, "packed.db", runs=2, steps=300)
+    assert work(one, [sid1], pack=1) == 8
+    assert work(packed, [sid2], pack=8) == 8
+    with sessions(make_engine(packed))() as s:
+        assert len({r.started_at for r in s.scalars(select(Run))}) == 1  # all 8 runs were claimed as one pack
+    a, b = series(one), series(packed)
+    assert len(a[0]) == 8 * 3 and len(a[1]) == 8 * 4
+    assert a == b
+
+
+def test_a_lost_lease_stops_only_that_run_of_a_pack(tmp_path):
+    from wqe.study.queue import claim_pack
+    from wqe.study.worker import train_claimed
+
+    url, _ = _tiny_db(tmp_path, "lease.db", runs=1, steps=200)
+    Session = sessions(make_engine(url))
+    with Session() as s:
+        claims = claim_pack(s, "me", None, 4)
+        assert len(claims) == 4
+        stolen = s.get(Run, claims[0].run_id)
+        stolen.worker, stolen.attempts = "other", stolen.attempts + 1  # reaped and claimed by another worker
+        s.commit()
+    train_claimed(Session, claims, "me")
+    with Session() as s:
+        runs = {r.id: r for r in s.scalars(select(Run))}
+        assert runs[claims[0].run_id].status == "running" and runs[claims[0].run_id].worker == "other"
+        assert s.scalar(select(func.count()).select_from(EpisodeReturn).where(
+            EpisodeReturn.run_id == claims[0].run_id)) == 0  # nothing written into the other worker's run
+        assert [runs[c.run_id].status for c in claims[1:]] == ["done"] * 3

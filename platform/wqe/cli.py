@@ -151,6 +151,8 @@ db_app = typer.Typer(no_args_is_help=True, help="Database schema management.")
 app.add_typer(db_app, name="db")
 
 DB_HELP = "database URL (default: $WQE_DB, else sqlite:///wqe.db)"
+PACK_HELP = ("runs of one ensemble a worker trains together in lockstep in one process (1: one at a time); "
+             "each run needs its own replay buffer, e.g. 168 MB for 1M HalfCheetah steps")
 
 
 def _store(db: Optional[str], migrate: bool = False):  # noqa: ANN202
@@ -223,6 +225,7 @@ def study_run(
     name: str = typer.Argument(..., help="study name"),
     workers: int = typer.Option(0, min=0, help="worker processes (default: the machine's cores)"),
     device: str = typer.Option("cpu", help="cpu or cuda for the workers"),
+    pack: int = typer.Option(8, min=1, help=PACK_HELP + "; at most pending runs / workers"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """Train a study's unfinished runs with a local pool of worker processes, showing live progress."""
@@ -241,6 +244,9 @@ def study_run(
     with Session() as s:
         queue.reap(s)
     n_workers = workers or os.cpu_count() or 1
+    with Session() as s:
+        pending = queue.counts(s, study.id)["pending"]
+    pack = max(1, min(pack, -(-pending // n_workers)))  # ceil: no worker idles while another holds a big pack
     history: list[tuple[float, int]] = []
 
     def render() -> Table:
@@ -255,7 +261,7 @@ def study_run(
         left = p["steps_total"] - p["steps_done"]
         eta = f"{left / rate / 60:.1f} min" if rate > 0 else "-"
         c = p["runs"]
-        t = Table(title=f"study {study.name} ({n_workers} workers)")
+        t = Table(title=f"study {study.name} ({n_workers} workers, up to {pack} runs per pack)")
         for col in ("done", "running", "failed", "pending", "total", "steps/s", "ETA"):
             t.add_column(col, justify="right")
         t.add_row(str(c["done"]), str(c["running"]), str(c["failed"]), str(c["pending"]), str(c["total"]),
@@ -270,7 +276,7 @@ def study_run(
     try:
         with Live(render(), refresh_per_second=2, transient=False) as live:
             run_pool(database_url(db), [study.id], n_workers, device=device,
-                     on_tick=lambda: live.update(render()))
+                     on_tick=lambda: live.update(render()), pack=pack)
     except KeyboardInterrupt:
         typer.echo("\nstopped: unfinished runs went back to the queue; run this command again to resume")
         raise typer.Exit(130)
@@ -370,6 +376,7 @@ def worker(
     study: Optional[str] = typer.Option(None, help="only this study (default: every study in the database)"),
     forever: bool = typer.Option(False, help="keep polling for new runs instead of exiting when the queue is empty"),
     device: str = typer.Option("cpu", help="cpu or cuda"),
+    pack: int = typer.Option(8, min=1, help=PACK_HELP),
 ) -> None:
     """Join the queue of a database from any host and train runs until it is empty."""
     from wqe.store.engine import database_url
@@ -379,15 +386,15 @@ def worker(
     ids = [_get_study(Session, study).id] if study else None
     try:
         if processes == 1 and not forever:
-            n = work(database_url(db), ids, device=device)
+            n = work(database_url(db), ids, device=device, pack=pack)
             typer.echo(f"queue empty: this worker finished {n} runs")
         elif forever:
-            work(database_url(db), ids, forever=True, device=device)
+            work(database_url(db), ids, forever=True, device=device, pack=pack)
         else:
-            run_pool(database_url(db), ids, processes, device=device)
+            run_pool(database_url(db), ids, processes, device=device, pack=pack)
             typer.echo("queue empty")
     except KeyboardInterrupt:
-        typer.echo("stopped: the unfinished run went back to the queue")
+        typer.echo("stopped: the unfinished runs went back to the queue")
         raise typer.Exit(130)
 
 

@@ -77,41 +77,71 @@ class Claim:
     attempt: int
 
 
-def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> Claim | None:
-    """Atomically take the oldest pending run (of ``study_ids``, or of any study); None if there is none.
+#: Run config fields that may differ between runs of one pack (everything else must be equal).
+PER_RUN_FIELDS = frozenset({"seed", "aggregation", "mode", "weight_lr", "td_units", "metric_window"})
 
+
+def packable(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    """Whether two run configs of one ensemble can train in one lockstep pack."""
+    return {k: v for k, v in a.items() if k not in PER_RUN_FIELDS} == \
+        {k: v for k, v in b.items() if k not in PER_RUN_FIELDS}
+
+
+def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> Claim | None:
+    """Atomically take the oldest pending run (of ``study_ids``, or of any study); None if there is none."""
+    claims = claim_pack(session, worker, study_ids, 1)
+    return claims[0] if claims else None
+
+
+def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None, size: int = 1) -> list[Claim]:
+    """Atomically take the oldest pending run and up to ``size - 1`` pending runs that can train with it.
+
+    Pack-mates are runs of the same ensemble (same members, so same shapes) whose configs differ only in
+    :data:`PER_RUN_FIELDS`: a cell's seeds, and the ensemble's other aggregations and modes.
     PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent workers pick different rows without
     waiting. SQLite: the transaction starts with ``BEGIN IMMEDIATE`` (one writer at a time, briefly). Both
-    then update that row conditionally, which stays correct on any other database too.
+    then update each row conditionally, which stays correct on any other database too. Returns [] when
+    nothing is pending.
     """
     dialect = session.get_bind().dialect.name
     for _ in range(20):
         if dialect == "sqlite":
             session.connection(execution_options={"sqlite_immediate": True})
-        q = select(Run.id).where(Run.status == "pending").order_by(Run.id).limit(1)
+        q = select(Run.id, Run.ensemble_id, Run.config).where(Run.status == "pending").order_by(Run.id).limit(1)
         if study_ids is not None:
             q = q.where(Run.study_id.in_(study_ids))
         if dialect == "postgresql":
             q = q.with_for_update(skip_locked=True)
-        run_id = session.scalar(q)
-        if run_id is None:
+        first = session.execute(q).first()
+        if first is None:
             session.rollback()
-            return None
+            return []
+        ids = [first.id]
+        if size > 1:
+            q = select(Run.id, Run.config).where(Run.status == "pending", Run.ensemble_id == first.ensemble_id,
+                                                 Run.id != first.id).order_by(Run.id).limit(4 * size)
+            if dialect == "postgresql":
+                q = q.with_for_update(skip_locked=True)
+            ids += [r.id for r in session.execute(q) if packable(r.config, first.config)][:size - 1]
         now = utcnow()
-        res = session.execute(update(Run).where(Run.id == run_id, Run.status == "pending").values(
-            status="running", worker=worker, attempts=Run.attempts + 1, started_at=now,
-            lease_expires=now + timedelta(seconds=LEASE_SECONDS), progress_step=0, error=None))
-        if res.rowcount == 1:
+        won = []
+        for run_id in ids:
+            res = session.execute(update(Run).where(Run.id == run_id, Run.status == "pending").values(
+                status="running", worker=worker, attempts=Run.attempts + 1, started_at=now,
+                lease_expires=now + timedelta(seconds=LEASE_SECONDS), progress_step=0, error=None))
+            if res.rowcount == 1:
+                won.append(run_id)
+        if won:
             break
-        session.rollback()  # another worker won it (only possible without row locks); try the next
+        session.rollback()  # another worker won them (only possible without row locks); try again
     else:
-        return None
-    attempt = session.scalar(select(Run.attempts).where(Run.id == run_id))
+        return []
+    attempts = dict(session.execute(select(Run.id, Run.attempts).where(Run.id.in_(won))).all())
     # A new attempt starts clean: drop whatever an earlier attempt stored, in the same transaction.
-    session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id == run_id))
-    session.execute(delete(TestPoint).where(TestPoint.run_id == run_id))
+    session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id.in_(won)))
+    session.execute(delete(TestPoint).where(TestPoint.run_id.in_(won)))
     session.commit()
-    return Claim(run_id, int(attempt))
+    return [Claim(run_id, int(attempts[run_id])) for run_id in won]
 
 
 def renew(session: Session, c: Claim, worker: str, progress_step: int | None = None) -> bool:
@@ -149,7 +179,11 @@ def _pid_alive(pid: int) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    try:  # a killed worker whose parent died too can stay a zombie (no init reaps it in a container)
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return True
 
 
 def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | None = None) -> int:

@@ -93,58 +93,100 @@ class StoreWriter:
 
 
 class Heartbeat(threading.Thread):
-    """Renews a claim's lease every quarter lease while the run trains, even inside a long episode."""
+    """Renews the leases of a pack's claims every quarter lease while it trains, even inside a long episode."""
 
-    def __init__(self, Session, claim: queue.Claim, worker: str) -> None:  # noqa: N803
+    def __init__(self, Session, claims: list[queue.Claim], worker: str) -> None:  # noqa: N803
         super().__init__(daemon=True)
-        self.Session, self.claim, self.worker = Session, claim, worker
+        self.Session, self.claims, self.worker = Session, claims, worker
         self.stop = threading.Event()
-        self.lost = False
+        self.lost_runs: set[int] = set()
+
+    @property
+    def lost(self) -> bool:
+        """Whether every claim's lease is lost."""
+        return len(self.lost_runs) == len(self.claims)
 
     def run(self) -> None:
         while not self.stop.wait(queue.LEASE_SECONDS / 4):
             try:
                 with self.Session() as s:
-                    ok = queue.renew(s, self.claim, self.worker)
+                    for c in self.claims:
+                        if c.run_id not in self.lost_runs and not queue.renew(s, c, self.worker):
+                            self.lost_runs.add(c.run_id)
                     s.commit()
-                if not ok:
-                    self.lost = True
+                if self.lost:
                     return
             except (OperationalError, DBAPIError):
                 continue  # the database is briefly away: try again next beat; the lease has slack
 
 
-def train_claimed(Session, claim: queue.Claim, worker: str, device: str = "cpu") -> None:  # noqa: N803
-    """Train one claimed run and record it done or failed (with its error)."""
-    beat = Heartbeat(Session, claim, worker)
+class _RunGuard:
+    """One run's callback inside a pack: a lost lease silences this run only; its pack-mates go on."""
+
+    def __init__(self, writer: StoreWriter, beat: Heartbeat) -> None:
+        self.writer, self.beat = writer, beat
+        self.lost = False
+
+    def _call(self, fn: Callable[[], None]) -> None:
+        if self.lost:
+            return
+        if self.writer.claim.run_id in self.beat.lost_runs:
+            self.lost = True
+            return
+        try:
+            fn()
+        except LeaseLost:
+            self.lost = True
+
+    def on_episode(self, rec: Any) -> None:
+        self._call(lambda: self.writer.on_episode(rec))
+
+    def on_test(self, p: Any) -> None:
+        self._call(lambda: self.writer.on_test(p))
+
+    def flush(self) -> None:
+        """Write what is left (unless the lease was lost)."""
+        self._call(self.writer.flush)
+
+
+def train_claimed(Session, claims: queue.Claim | list[queue.Claim], worker: str, device: str = "cpu") -> None:  # noqa: N803
+    """Train claimed runs as one lockstep pack and record each done or failed (with its error)."""
+    claims = [claims] if isinstance(claims, queue.Claim) else list(claims)
+    beat = Heartbeat(Session, claims, worker)
     beat.start()
     try:
-        _train_claimed(Session, claim, worker, device, beat)
+        _train_claimed(Session, claims, worker, device, beat)
     finally:
         beat.stop.set()
 
 
-def _train_claimed(Session, claim: queue.Claim, worker: str, device: str, beat: Heartbeat) -> None:  # noqa: N803
-    from wqe.rl.trainer import train
+def _train_claimed(Session, claims: list[queue.Claim], worker: str, device: str, beat: Heartbeat) -> None:  # noqa: N803
+    from wqe.rl.trainer import train_runs
 
+    cfgs, members = [], []
     with Session() as s:
-        run = s.get(Run, claim.run_id)
-        members = [MemberConfig(**m.config) for m in
-                   s.scalars(select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
-        cfg = TrainConfig(**run.config)
-    writer = StoreWriter(Session, claim, worker, beat)
+        for c in claims:
+            run = s.get(Run, c.run_id)
+            members.append([MemberConfig(**m.config) for m in s.scalars(
+                select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))])
+            cfgs.append(TrainConfig(**run.config))
+    guards = [_RunGuard(StoreWriter(Session, c, worker), beat) for c in claims]
     try:
-        result = train(cfg, members, device=device, callback=writer)
-        writer.flush()
-    except LeaseLost:
-        return
-    except Exception as err:  # noqa: BLE001 - a run that raises is recorded as failed, the others go on
+        results = train_runs(cfgs, members, device=device, callbacks=guards)
+        for g in guards:
+            g.flush()
+    except Exception as err:  # noqa: BLE001 - a pack that raises is recorded as failed, the queue goes on
         last = traceback.extract_tb(err.__traceback__)[-1]
         msg = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''} (at {last.filename.rsplit('/', 1)[-1]}:{last.lineno})"
-        with_retry(lambda: _finish(Session, claim, worker, None, msg), "recording a failure")
+        for c, g in zip(claims, guards):
+            if not g.lost:
+                with_retry(lambda c=c: _finish(Session, c, worker, None, msg), "recording a failure")
         return
-    perf = result.performance if math.isfinite(result.performance) else None
-    with_retry(lambda: _finish(Session, claim, worker, perf, None), f"finishing run {claim.run_id}")
+    for c, g, res in zip(claims, guards, results):
+        if g.lost:
+            continue
+        perf = res.performance if math.isfinite(res.performance) else None
+        with_retry(lambda c=c, perf=perf: _finish(Session, c, worker, perf, None), f"finishing run {c.run_id}")
 
 
 def _finish(Session, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
@@ -153,8 +195,9 @@ def _finish(Session, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
 
 
 def work(url: str | None, study_ids: list[int] | None = None, forever: bool = False, device: str = "cpu",
-         poll_s: float = 5.0) -> int:
-    """Claim and train runs until the queue is empty (or forever); returns how many runs this worker ended."""
+         poll_s: float = 5.0, pack: int = 1) -> int:
+    """Claim and train runs (``pack`` compatible ones at a time, in lockstep) until the queue is empty (or
+    forever); returns how many runs this worker ended."""
     import torch
 
     torch.set_num_threads(1)
@@ -170,36 +213,37 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                 with_retry(lambda: queue.reap(s), "reaping expired leases")
             last_reap = time.monotonic()
         with Session() as s:
-            c = with_retry(lambda: queue.claim(s, me, study_ids), "claiming a run")
-        if c is None:
+            claims = with_retry(lambda: queue.claim_pack(s, me, study_ids, pack), "claiming runs")
+        if not claims:
             # Before calling the queue empty, return runs of dead workers to it (they may be ours to finish).
             with Session() as s:
                 if with_retry(lambda: queue.reap(s), "reaping expired leases"):
                     last_reap = time.monotonic()
                     continue
-        if c is None:
+        if not claims:
             if not forever:
                 return n
             time.sleep(poll_s)
             continue
         try:
-            train_claimed(Session, c, me, device)
+            train_claimed(Session, claims, me, device)
         except KeyboardInterrupt:
             with Session() as s:
-                queue.release(s, c, me)
+                for c in claims:
+                    queue.release(s, c, me)
             raise
-        n += 1
+        n += len(claims)
 
 
-def _worker_main(url: str, study_ids: list[int] | None, device: str) -> None:
+def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1) -> None:
     try:
-        work(url, study_ids, device=device)
+        work(url, study_ids, device=device, pack=pack)
     except KeyboardInterrupt:
         pass
 
 
 def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = "cpu",
-             on_tick: Callable[[], None] | None = None, tick_s: float = 1.0) -> None:
+             on_tick: Callable[[], None] | None = None, tick_s: float = 1.0, pack: int = 1) -> None:
     """Start ``workers`` local worker processes on the studies and wait for the queue to drain.
 
     ``on_tick`` is called about every ``tick_s`` seconds (the live progress display). A worker that dies is
@@ -210,7 +254,7 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
     Session = sessions(engine)  # noqa: N806
 
     def start() -> mp.Process:
-        p = ctx.Process(target=_worker_main, args=(url, study_ids, device), daemon=False)
+        p = ctx.Process(target=_worker_main, args=(url, study_ids, device, pack), daemon=False)
         p.start()
         return p
 
