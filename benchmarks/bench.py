@@ -1,62 +1,121 @@
-"""Side-by-side speed ratios on this machine: stacked ensemble updates vs a per-member loop, action selection.
+"""Issue 6's benchmark table, measured side by side in one run on one torch thread (a worker process's setup).
 
-Usage: python benchmarks/bench.py [--seconds S]
-Prints a table of ratios measured in one run (absolute numbers vary by +-25% on shared machines; the ratios
-within one run are what to read). Everything runs on one torch thread.
+Usage: python benchmarks/bench.py [--seconds S] [--no-sb3] [--no-compile] [--runs 1,8,30]
 
-- peak: float32 matmul GFLOP/s of one thread (2048 x 2048), the limit.
-- updates: ensemble gradient updates per second, (a) the looped reference (one nn.Module and one
-  torch.optim.Adam per member, as the authors did) vs (b) wqe's stacked groups (R = 1 run per process).
-  Useful FLOP per member update = 2 B (4 A + 7 C), A and C the actor's and critic's multiply-adds per sample
-  (target actor + target critic forward, critic forward and backward, actor forward and backward through
-  the critic).
-- select: one ensemble action for 8 members, looped (8 actor calls, 8 critic calls of 8 actions) vs stacked.
+Prints, in one run (absolute numbers vary by +-25% on shared machines; read the ratios):
+- peak: float32 matmul GFLOP/s of one thread (2048 x 2048), the limit;
+- training: env steps per second per run, the speed-up in run-steps per second over the looped reference,
+  and useful FLOP/s as a fraction of the peak, for (a) the looped reference (one nn.Module and one
+  torch.optim.Adam per member, a Python loop, as the authors did), (b) wqe with R = 1, (c) R = 8 and
+  (d) R = 30 runs in lockstep in one process; each measured in the training phase of the real loop (action
+  selection, OU noise, env step, replay insert, every gradient update the schedule asks for, W step);
+- layouts: members of different widths as separate stacked groups vs zero-padded into one (R = 8);
+- action selection latency for 8 members: looped vs batched, and per run inside a pack of 8;
+- torch.compile of the stacked forward passes (compile time and ratio), unless --no-compile;
+- Stable-Baselines3 DDPG with the good member's hyperparameters on the same env, unless --no-sb3 (it is
+  installed into benchmarks/.venv-sb3, never into the project's environment).
+
+Useful FLOP per member update = 2 B (4 A + 7 C), A and C the actor's and critic's multiply-adds per sample
+(target actor + target critic forward, critic forward and backward, actor forward and backward through the
+critic); padding and action selection are not counted as useful.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
+from wqe import aggregation
+from wqe.envs import VecEnv
 from wqe.rl import presets
 from wqe.rl.config import MemberConfig
-from wqe.rl.ensemble import Ensemble
-from wqe.rl.replay import ReplayBuffer
+from wqe.rl.ensemble import EnsemblePack
+from wqe.rl.replay import OUNoise, ReplayBuffer
+from wqe.study.sampling import sample_ensembles
 
-DIMS = {"pendulum": (3, 1, 3.0), "halfcheetah": (17, 6, 1.0)}
+HERE = Path(__file__).resolve().parent
+FILL = 2000  # random transitions in the buffer before timing (the observation phase)
 
 
+def case_members(env: str, group: str) -> list[MemberConfig]:
+    """The paper's preset group, or (``random8``) the first random 8-member ensemble of swimmer-random30."""
+    if group == "random8":
+        return sample_ensembles(1, 8, "random", 30)[0]
+    return presets.group(env, group)
+
+
+def macs(m: MemberConfig, obs: int, act: int) -> tuple[int, int]:
+    """Multiply-adds per sample of one actor and one critic forward pass."""
+    a = obs * m.hidden1 + m.hidden1 * m.hidden2 + m.hidden2 * act
+    c = obs * m.hidden1 + (m.hidden1 + act) * m.hidden2 + m.hidden2
+    return a, c
+
+
+def flop_per_step(members: list[MemberConfig], obs: int, act: int) -> float:
+    """Useful FLOP of the gradient updates one env step of one run asks for."""
+    return sum(m.replay_steps / m.minibatch * 2 * m.minibatch * (4 * a + 7 * c)
+               for m, (a, c) in zip(members, (macs(m, obs, act) for m in members)))
+
+
+def rate(step: Callable[[], None], seconds: float, warm: int = 2) -> float:
+    """Calls per second of ``step`` over about ``seconds`` (at least 3 calls) after ``warm`` calls."""
+    for _ in range(warm):
+        step()
+    n, t0 = 0, time.perf_counter()
+    while n < 3 or time.perf_counter() - t0 < seconds:
+        step()
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def peak_gflops(seconds: float) -> float:
+    """One thread's float32 matmul rate on large matrices."""
+    x, y = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    return rate(lambda: x @ y, seconds) * 2 * 2048**3 / 1e9
+
+
+# ------------------------------------------------------------------------------------ (a) looped reference
 class LoopMember:
     """The authors' structure: separate modules and optimisers per member."""
 
-    def __init__(self, m: MemberConfig, obs: int, act: int, high: float) -> None:
-        a = nn.ReLU() if m.activation == "relu" else nn.Softmax(dim=-1)
-        self.actor = nn.Sequential(nn.Linear(obs, m.hidden1), a, nn.Linear(m.hidden1, m.hidden2), a,
+    def __init__(self, m: MemberConfig, obs: int, act: int, high: np.ndarray) -> None:
+        def a() -> nn.Module:
+            return nn.ReLU() if m.activation == "relu" else nn.Softmax(dim=-1)
+        self.actor = nn.Sequential(nn.Linear(obs, m.hidden1), a(), nn.Linear(m.hidden1, m.hidden2), a(),
                                    nn.Linear(m.hidden2, act), nn.Tanh())
-        self.c1, self.c2 = nn.Sequential(nn.Linear(obs, m.hidden1), a), nn.Sequential(
-            nn.Linear(m.hidden1 + act, m.hidden2), a, nn.Linear(m.hidden2, 1))
-        self.high, self.m = high, m
+        self.c1 = nn.Sequential(nn.Linear(obs, m.hidden1), a())
+        self.c2 = nn.Sequential(nn.Linear(m.hidden1 + act, m.hidden2), a(), nn.Linear(m.hidden2, 1))
+        self.high, self.m = torch.as_tensor(high, dtype=torch.float32), m
         self.actor_t, self.c1_t, self.c2_t = (copy.deepcopy(x) for x in (self.actor, self.c1, self.c2))
         self.oa = torch.optim.Adam(self.actor.parameters(), lr=m.lr_actor)
         self.oc = torch.optim.Adam(list(self.c1.parameters()) + list(self.c2.parameters()), lr=m.lr_critic)
-        self.n = 0
+        self.n, self.credit = 0, 0
 
-    def q(self, c1, c2, s, a):  # noqa: ANN001, ANN201
+    def mu(self, s: torch.Tensor) -> torch.Tensor:
+        return self.actor(s) * self.high
+
+    def q(self, c1: nn.Module, c2: nn.Module, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         return c2(torch.cat([c1(s), a], -1)).squeeze(-1)
 
-    def update(self, s, a, r, s2, nd) -> None:  # noqa: ANN001
+    def update(self, s, a, r, s2, nd) -> torch.Tensor:  # noqa: ANN001
         with torch.no_grad():
             y = r * self.m.reward_scale + self.m.discount * nd * self.q(self.c1_t, self.c2_t, s2, self.actor_t(s2) * self.high)
-        loss = (self.q(self.c1, self.c2, s, a) - y).square().mean()
+        q = self.q(self.c1, self.c2, s, a)
+        loss = (q - y).square().mean()
         self.oc.zero_grad()
         loss.backward()
         self.oc.step()
-        la = -self.q(self.c1, self.c2, s, self.actor(s) * self.high).mean()
+        la = -self.q(self.c1, self.c2, s, self.mu(s)).mean()
         self.oa.zero_grad()
         la.backward()
         self.oa.step()
@@ -64,87 +123,237 @@ class LoopMember:
         if self.n % self.m.interval == 0:
             with torch.no_grad():
                 for net, t in ((self.actor, self.actor_t), (self.c1, self.c1_t), (self.c2, self.c2_t)):
-                    for p, q in zip(net.parameters(), t.parameters()):
-                        q.lerp_(p, self.m.tau)
+                    for p, q_ in zip(net.parameters(), t.parameters()):
+                        q_.lerp_(p, self.m.tau)
+        return (y - q).detach()
 
 
-def macs(m: MemberConfig, obs: int, act: int) -> tuple[int, int]:
-    a = obs * m.hidden1 + m.hidden1 * m.hidden2 + m.hidden2 * act
-    c = obs * m.hidden1 + (m.hidden1 + act) * m.hidden2 + m.hidden2
-    return a, c
+class LoopTrainer:
+    """One run trained the looped way: per-member acting, per-member updates, the same W step as wqe."""
 
+    def __init__(self, env: str, members: list[MemberConfig]) -> None:
+        self.venv = VecEnv(env, 1)
+        obs, act = self.venv.observation_space.shape[0], self.venv.action_space.shape[0]
+        self.low, self.high = self.venv.action_space.low.astype(np.float64), self.venv.action_space.high.astype(np.float64)
+        torch.manual_seed(0)
+        self.members = [LoopMember(m, obs, act, self.high) for m in members]
+        self.buffer = ReplayBuffer(50_000, obs, act)
+        self.gen = torch.Generator().manual_seed(0)
+        self.noise = OUNoise(act, 0.15, 1.0, np.random.default_rng(0))
+        self.w_raw = np.zeros(len(members))
+        self.obs = self.venv.reset([0])
+        self.bmax, self.bmin = max(m.minibatch for m in members), min(m.minibatch for m in members)
+        rng = np.random.default_rng(1)
+        for _ in range(FILL):
+            self._env_step(rng.uniform(self.low, self.high)[None])
 
-def timed(fn, seconds: float) -> float:  # noqa: ANN001
-    """Calls per second of fn over about ``seconds`` after a warm-up."""
-    for _ in range(3):
-        fn()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        fn()
-        n += 1
-    return n / (time.perf_counter() - t0)
-
-
-def peak_gflops(seconds: float) -> float:
-    x, y = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    return timed(lambda: x @ y, seconds) * 2 * 2048**3 / 1e9
-
-
-def buffer(obs: int, act: int) -> ReplayBuffer:
-    rng = np.random.default_rng(0)
-    b = ReplayBuffer(10_000, obs, act)
-    for _ in range(5000):
-        b.add(rng.normal(size=obs), rng.uniform(-1, 1, act), rng.normal(), rng.normal(size=obs), False)
-    return b
-
-
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--seconds", type=float, default=3.0)
-    args = ap.parse_args()
-    torch.set_num_threads(1)
-    torch.set_flush_denormal(True)
-    peak = peak_gflops(args.seconds)
-    print(f"one-thread float32 matmul peak: {peak:.0f} GFLOP/s\n")
-    print(f"{'case':<22} {'B':>4} {'loop upd/s':>10} {'wqe upd/s':>10} {'wqe/loop':>8} {'loop %peak':>10} {'wqe %peak':>10}")
-    for env, group in (("pendulum", "3good"), ("pendulum", "1good7bad"), ("halfcheetah", "3good")):
-        obs, act, high = DIMS[env]
-        members = presets.group(env, group)
-        bsz = members[0].minibatch
-        buf = buffer(obs, act)
-        gen = torch.Generator().manual_seed(0)
-        loop = [LoopMember(m, obs, act, high) for m in members]
-
-        def loop_round() -> None:
-            b = buf.sample(bsz, gen)
-            for lm in loop:
-                lm.update(b.obs, b.act, b.rew, b.next_obs, b.not_done)
-
-        ens = Ensemble(members, obs, act, np.full(act, high), seed=0)
-        for g in ens.groups:  # one update round per call, whatever replay_steps says
-            g.replay_steps = g.batch
-        r_loop = timed(loop_round, args.seconds)
-        r_wqe = timed(lambda: ens.train_step(buf, gen), args.seconds)
-        flop = sum(2 * bsz * (4 * a + 7 * c) for a, c in (macs(m, obs, act) for m in members))
-        print(f"{env + ' ' + group:<22} {bsz:>4} {r_loop:10.1f} {r_wqe:10.1f} {r_wqe / r_loop:8.2f} "
-              f"{100 * r_loop * flop / 1e9 / peak:9.1f}% {100 * r_wqe * flop / 1e9 / peak:9.1f}%")
-
-    members = presets.group("pendulum", "1good7bad")
-    loop = [LoopMember(m, 3, 1, 3.0) for m in members]
-    ens = Ensemble(members, 3, 1, np.array([3.0]), seed=0)
-    obs = np.zeros(3, dtype=np.float32)
+    def _env_step(self, a: np.ndarray) -> None:
+        nxt, r, term, trunc = self.venv.step(a.astype(np.float32))
+        self.buffer.add(self.obs, a, r, nxt, term)
+        self.obs = self.venv.reset([None]) if trunc.all() else nxt
 
     @torch.no_grad()
-    def loop_select() -> int:
-        s = torch.as_tensor(obs).reshape(1, -1)
-        acts = torch.cat([lm.actor(s) * lm.high for lm in loop])
-        q = torch.stack([lm.q(lm.c1, lm.c2, s.expand(8, -1), acts) for lm in loop])
-        return int(torch.argmax(torch.softmax(q.double(), -1).mean(0)))
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        s = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
+        acts = torch.cat([lm.mu(s) for lm in self.members])
+        q = torch.stack([lm.q(lm.c1, lm.c2, s.expand(len(acts), -1), acts) for lm in self.members])
+        k = int(aggregation.choose(q, self.w_raw, "softmax_tderror"))
+        return acts[k].numpy().astype(np.float64)
 
-    t_loop = 1e6 / timed(loop_select, args.seconds)
-    t_wqe = 1e6 / timed(lambda: ens.act(obs), args.seconds)
-    print(f"\naction selection, 8 members (pendulum 1good7bad): loop {t_loop:.0f} us, wqe {t_wqe:.0f} us, "
-          f"ratio {t_loop / t_wqe:.2f}")
+    def step(self) -> None:
+        a = np.clip(self.act(self.obs[0]) + self.noise.sample(), self.low, self.high)
+        self._env_step(a[None])
+        due = []
+        for lm in self.members:
+            lm.credit += lm.m.replay_steps
+            due.append(lm.credit // lm.m.minibatch)
+            lm.credit -= due[-1] * lm.m.minibatch
+        for r in range(max(due)):
+            b = self.buffer.sample(self.bmax, self.gen)
+            tds = []
+            for lm, k in zip(self.members, due):
+                n = lm.m.minibatch
+                args = (b.obs[0, :n], b.act[0, :n], b.rew[0, :n], b.next_obs[0, :n], b.not_done[0, :n])
+                tds.append(lm.update(*args)[:self.bmin] if r < k else torch.zeros(self.bmin))
+            d = torch.stack(tds).double().square().sum(1).numpy()
+            w = aggregation.critic_weights(self.w_raw).numpy()
+            self.w_raw = self.w_raw - 1e-4 * np.sign(w * (d - w @ d))  # an Adam-sized step; cost is what counts
+
+
+# --------------------------------------------------------------------------------------------- (b)-(d) wqe
+class PackTrainer:
+    """R runs of wqe's trainer loop in lockstep (online mode, softmax_tderror): the steps ``train_runs`` takes."""
+
+    def __init__(self, env: str, members: list[MemberConfig], runs: int, layout: str = "group") -> None:
+        self.venv = VecEnv(env, runs)
+        obs, act = self.venv.observation_space.shape[0], self.venv.action_space.shape[0]
+        self.low, self.high = self.venv.action_space.low.astype(np.float64), self.venv.action_space.high.astype(np.float64)
+        self.runs = runs
+        self.pack = EnsemblePack([members] * runs, obs, act, self.high, ["softmax_tderror"] * runs, [1e-4] * runs,
+                                 ["scaled"] * runs, list(range(runs)), "cpu", layout)
+        self.buffer = ReplayBuffer(50_000, obs, act, runs=runs)
+        self.gens = [torch.Generator().manual_seed(r) for r in range(runs)]
+        self.noises = [OUNoise(act, 0.15, 1.0, np.random.default_rng(r)) for r in range(runs)]
+        self.obs = self.venv.reset(list(range(runs)))
+        rng = np.random.default_rng(1)
+        for _ in range(FILL):
+            self._env_step(rng.uniform(self.low, self.high, size=(runs, act)))
+
+    def _env_step(self, a: np.ndarray) -> None:
+        nxt, r, term, trunc = self.venv.step(a.astype(np.float32))
+        self.buffer.add(self.obs, a, r, nxt, term)
+        self.obs = self.venv.reset([None] * self.runs) if trunc.all() else nxt
+
+    def step(self) -> None:
+        a = self.pack.act(self.obs)[0] + np.stack([nz.sample() for nz in self.noises])
+        self._env_step(np.clip(a, self.low, self.high))
+        self.pack.train_step(self.buffer, self.gens)
+
+
+# ----------------------------------------------------------------------------------------- action selection
+def selection_latency(env: str, members: list[MemberConfig], seconds: float) -> tuple[float, float, float]:
+    """Microseconds per ensemble action: looped, batched (one run), and per run in a pack of 8."""
+    loop = LoopTrainer.__new__(LoopTrainer)
+    venv = VecEnv(env, 1)
+    obs_dim, act_dim = venv.observation_space.shape[0], venv.action_space.shape[0]
+    high = venv.action_space.high.astype(np.float64)
+    loop.members = [LoopMember(m, obs_dim, act_dim, high) for m in members]
+    loop.w_raw = np.zeros(len(members))
+    obs = np.random.default_rng(0).normal(size=(8, obs_dim)).astype(np.float32)
+    one = EnsemblePack([members], obs_dim, act_dim, high, ["softmax_tderror"], [1e-4], ["scaled"], [0])
+    eight = EnsemblePack([members] * 8, obs_dim, act_dim, high, ["softmax_tderror"] * 8, [1e-4] * 8,
+                         ["scaled"] * 8, list(range(8)))
+    t_loop = 1e6 / rate(lambda: loop.act(obs[0]), seconds, warm=20)
+    t_one = 1e6 / rate(lambda: one.act(obs[:1]), seconds, warm=20)
+    t_eight = 1e6 / rate(lambda: eight.act(obs), seconds, warm=20) / 8
+    return t_loop, t_one, t_eight
+
+
+# -------------------------------------------------------------------------------------------------- SB3
+SB3_SCRIPT = r"""
+import sys, time, numpy as np, torch, gymnasium as gym
+import wqe.envs  # registers the GRL tasks
+from stable_baselines3 import DDPG
+from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+torch.set_num_threads(1); torch.set_flush_denormal(True)
+env_id, h1, h2, lr_a, lr_c, gamma, batch, grad_steps, tau, steps = sys.argv[1:]
+env = gym.make(env_id)
+act = env.action_space.shape[0]
+# OU sigma 1 in action units per step (the paper's noise), theta 0.15; dt=1 gives x += theta (0 - x) + sigma N.
+noise = OrnsteinUhlenbeckActionNoise(np.zeros(act), np.ones(act), theta=0.15, dt=1.0)
+model = DDPG("MlpPolicy", env, learning_rate=float(lr_c), buffer_size=100_000, learning_starts=1000,
+             batch_size=int(batch), tau=float(tau), gamma=float(gamma), train_freq=1,
+             gradient_steps=int(grad_steps), action_noise=noise, seed=0, device="cpu",
+             policy_kwargs=dict(net_arch=dict(pi=[int(h1), int(h2)], qf=[int(h1), int(h2)])))
+model.learn(1000 + 20)  # the random warm-up phase, and the first updates
+t0 = time.perf_counter()
+model.learn(int(steps), reset_num_timesteps=False)
+print(int(steps) / (time.perf_counter() - t0))
+"""
+
+
+def sb3_rate(env_id: str, m: MemberConfig, steps: int) -> float | None:
+    """Training-phase env steps/s of SB3's DDPG with member m's hyperparameters, in its own venv."""
+    venv = HERE / ".venv-sb3"
+    py = venv / "bin" / "python"
+    if not py.exists():
+        print("installing stable-baselines3 into benchmarks/.venv-sb3 (the benchmark's own environment) ...",
+              flush=True)
+        subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
+        subprocess.run([str(py), "-m", "pip", "install", "-q", "stable-baselines3"], check=True)
+    # SB3's DDPG has one learning rate for actor and critic (it resets both every update): the critic's.
+    args = [env_id, m.hidden1, m.hidden2, m.lr_actor, m.lr_critic, m.discount, m.minibatch,
+            int(m.replay_steps // m.minibatch), m.tau, steps]
+    out = subprocess.run([str(py), "-c", SB3_SCRIPT, *map(str, args)], capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(Path(aggregation.__file__).resolve().parents[1])})
+    if out.returncode != 0:
+        print(f"SB3 failed: {out.stderr.strip().splitlines()[-1] if out.stderr.strip() else out.returncode}")
+        return None
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+# --------------------------------------------------------------------------------------------------- main
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=5.0, help="seconds per measurement")
+    ap.add_argument("--runs", default="1,8,30", help="pack sizes R to measure")
+    ap.add_argument("--cases", default="pendulum:3good,pendulum:1good7bad,halfcheetah:3good,swimmer:random8")
+    ap.add_argument("--no-sb3", action="store_true")
+    ap.add_argument("--no-compile", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)  # as in every training process
+    sizes = [int(x) for x in args.runs.split(",")]
+    cases = [tuple(c.split(":")) for c in args.cases.split(",")]
+    peak = peak_gflops(args.seconds)
+    print(f"one-thread float32 matmul peak: {peak:.1f} GFLOP/s   (torch {torch.__version__}, {args.seconds:g} s "
+          f"per measurement)\n", flush=True)
+
+    print("training phase: env steps/s per run, run-steps/s vs the looped reference, useful FLOP/s % of peak")
+    print(f"{'case':<22} {'variant':<10} {'steps/s/run':>11} {'x loop':>7} {'% peak':>7}")
+    for env, group in cases:
+        members = case_members(env, group)
+        probe = VecEnv(env, 1)
+        obs, act = probe.observation_space.shape[0], probe.action_space.shape[0]
+        flop = flop_per_step(members, obs, act)
+        r_loop = rate(LoopTrainer(env, members).step, args.seconds)
+        rows = [("(a) loop", 1, r_loop)]
+        for r in sizes:
+            rows.append((f"R={r}", r, rate(PackTrainer(env, members, r).step, args.seconds)))
+        for name, r, v in rows:
+            print(f"{env + ' ' + group:<22} {name:<10} {v:11.2f} {r * v / r_loop:7.2f} {100 * r * v * flop / 1e9 / peak:6.1f}%",
+                  flush=True)
+
+    print("\nlayouts at R=8: separate groups per architecture vs ReLU members zero-padded into one program")
+    print(f"{'case':<22} {'programs':>9} {'group steps/s':>13} {'pad steps/s':>11} {'pad/group':>9}")
+    for env, group in cases:
+        members = case_members(env, group)
+        g, p = PackTrainer(env, members, 8, "group"), PackTrainer(env, members, 8, "pad")
+        if len(p.pack.groups) == len(g.pack.groups):
+            print(f"{env + ' ' + group:<22} {len(g.pack.groups):>4} = {len(p.pack.groups):<2} (nothing to pad)")
+            continue
+        rg, rp = rate(g.step, args.seconds), rate(p.step, args.seconds)
+        print(f"{env + ' ' + group:<22} {len(g.pack.groups):>4} > {len(p.pack.groups):<2} {rg:13.2f} {rp:11.2f} {rp / rg:9.2f}",
+              flush=True)
+
+    print("\naction selection, 8 members, us per action (one observation in, one action out)")
+    print(f"{'members':<22} {'loop':>8} {'batched':>8} {'per run, R=8':>13}")
+    for env, group in (("pendulum", "1good7bad"), ("swimmer", "random8")):
+        t = selection_latency(env, case_members(env, group), args.seconds)
+        print(f"{env + ' ' + group:<22} {t[0]:8.0f} {t[1]:8.0f} {t[2]:13.0f}", flush=True)
+
+    if not args.no_compile:
+        import wqe.rl.ensemble as ens_mod
+        import wqe.rl.networks as net_mod
+
+        env, group = "pendulum", "3good"
+        members = case_members(env, group)
+        eager = rate(PackTrainer(env, members, 8).step, args.seconds)
+        torch._dynamo.reset()
+        ens_mod.actor_forward = torch.compile(net_mod.actor_forward, dynamic=False)
+        ens_mod.critic_forward = torch.compile(net_mod.critic_forward, dynamic=False)
+        trainer = PackTrainer(env, members, 8)
+        t0 = time.perf_counter()
+        for _ in range(3):
+            trainer.step()
+        compile_s = time.perf_counter() - t0
+        compiled = rate(trainer.step, args.seconds)
+        ens_mod.actor_forward, ens_mod.critic_forward = net_mod.actor_forward, net_mod.critic_forward
+        print(f"\ntorch.compile of the stacked forward passes, {env} {group}, R=8: eager {eager:.2f}, compiled "
+              f"{compiled:.2f} steps/s ({compiled / eager:.2f}x), first 3 steps with compilation {compile_s:.1f} s")
+
+    if not args.no_sb3:
+        print("\nStable-Baselines3 DDPG, the good member's hyperparameters, one run (training phase)")
+        for env, group in (("pendulum", "3good"), ("halfcheetah", "3good")):
+            m = case_members(env, group)[0]
+            env_id = VecEnv(env, 1).info.env_id
+            v = sb3_rate(env_id, m, 300 if env == "pendulum" else 150)
+            single = rate(PackTrainer(env, [m], 1).step, args.seconds)
+            eight = rate(PackTrainer(env, [m], 8).step, args.seconds)
+            if v is not None:
+                print(f"{env:<12} {m.short():<44} SB3 {v:6.1f} steps/s; wqe best_single R=1 {single:6.1f} "
+                      f"({single / v:.2f}x), R=8 {eight:6.1f} per run ({8 * eight / v:.2f}x in run-steps/s)",
+                      flush=True)
 
 
 if __name__ == "__main__":

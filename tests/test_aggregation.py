@@ -151,3 +151,20 @@ def test_raw_strategies_scale_equivariant(q, c):
     # Raw-Q scores scale with the critics, so the chosen action does not change under a positive scale.
     for strategy in ("average", "tderror"):
         assert torch.allclose(scores(q * c, None, strategy), scores(q, None, strategy) * c, rtol=1e-9, atol=1e-6)
+
+
+@pytest.mark.parametrize("strategy", ["average", "softmax_average", "tderror", "softmax_tderror"])
+def test_fast_finite_path_equals_the_nan_safe_path(strategy):
+    # The per-step fast path (finite input, a few numpy ops) against the general masked implementation.
+    from wqe.aggregation import _scores_finite, _scores_safe
+
+    rng = np.random.default_rng(7)
+    for shape in ((1, 1), (3, 3), (8, 8), (5, 4, 8, 8)):
+        q = rng.normal(size=shape) * rng.choice([0.01, 1.0, 1e3, 1e6])  # including logits that overflow exp
+        w_raw = rng.normal(size=shape[:-1]) * 3
+        fast = _scores_finite(q, w_raw, strategy)
+        assert fast is not None
+        np.testing.assert_allclose(fast, _scores_safe(q, w_raw, strategy).numpy(), rtol=1e-12, atol=1e-12)
+    q = rng.normal(size=(4, 4))
+    q[1, 2] = np.nan
+    assert _scores_finite(q, None, strategy) is None  # non-finite input takes the documented safe path

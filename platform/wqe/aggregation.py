@@ -67,6 +67,13 @@ def scores(
     The ensemble's action is the argmax of the result (Eq. 5).
     """
     check_strategy(strategy)
+    fast = _scores_finite(q, weights_raw, strategy)
+    return torch.from_numpy(fast) if fast is not None else _scores_safe(q, weights_raw, strategy)
+
+
+def _scores_safe(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.ndarray | None,
+                 strategy: str) -> torch.Tensor:
+    """:func:`scores` with the non-finite rules above, for any input."""
     q64 = torch.as_tensor(q, dtype=torch.float64)
     if q64.dim() < 2:
         raise ValueError(f"q must have shape [..., n_critics, n_actions], got {tuple(q64.shape)}")
@@ -101,6 +108,33 @@ def scores(
     # Eq. 4: q_w = W^T Q. A weighted sum with weights summing to one cannot overflow on finite input.
     out = (w.unsqueeze(-1) * per_critic).sum(dim=-2)
     return torch.where(action_ok, out, torch.full_like(out, -torch.inf))
+
+
+def _softmax_np(x: np.ndarray) -> np.ndarray:
+    e = np.exp(x - x.max(axis=-1, keepdims=True))  # log-sum-exp shift: no overflow
+    return e / e.sum(axis=-1, keepdims=True)
+
+
+def _scores_finite(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.ndarray | None,
+                   strategy: str) -> np.ndarray | None:
+    """The same scores in a few numpy operations when every input is finite (the common case, and the
+    one that runs at every environment step); None when anything is non-finite or the shapes are off."""
+    q64 = (q.detach().cpu().numpy() if isinstance(q, torch.Tensor) else np.asarray(q)).astype(np.float64, copy=False)
+    if q64.ndim < 2 or not np.isfinite(q64).all():
+        return None
+    if strategy in WEIGHTED_STRATEGIES:
+        if weights_raw is None:
+            w_raw = np.zeros(q64.shape[:-1])
+        else:
+            w_raw = weights_raw.detach().cpu().numpy() if isinstance(weights_raw, torch.Tensor) else np.asarray(weights_raw)
+            w_raw = w_raw.astype(np.float64, copy=False)
+            if w_raw.shape[-1:] != q64.shape[-2:-1] or not np.isfinite(w_raw).all():
+                return None
+        w = _softmax_np(np.broadcast_to(w_raw, q64.shape[:-1]))
+    else:
+        w = np.full(q64.shape[:-1], 1.0 / q64.shape[-2])
+    per_critic = _softmax_np(q64) if strategy in ("softmax_average", "softmax_tderror") else q64
+    return np.einsum("...i,...ij->...j", w, per_critic)
 
 
 def choose(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.ndarray | None, strategy: str) -> torch.Tensor:

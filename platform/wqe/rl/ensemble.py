@@ -32,8 +32,8 @@ import torch
 
 from wqe import aggregation
 from wqe.rl.config import MemberConfig
-from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, critic_forward, init_actor,
-                             init_critic, per_member)
+from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, critic_forward, critic_scores,
+                             init_actor, init_critic, per_member)
 from wqe.rl.replay import Batch, ReplayBuffer
 
 #: A diverged critic's squared TD error (NaN or inf) counts as this much in Eq. 6, so its weight still falls.
@@ -131,6 +131,10 @@ class MemberGroup:
     def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Every member's critic on its run's ``s [R, N, obs]`` and ``a [R, N, act]``: ``[E, N]``."""
         return critic_forward(self.critic, s, a, self.act, shared_s=True, shared_a=True)
+
+    def q_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Every member's critic at its run's one state ``s [R, 1, obs]`` for N actions ``a [R, N, act]``: ``[E, N]``."""
+        return critic_scores(self.critic, s, a, self.act)
 
     def _target(self, b: Batch) -> torch.Tensor:
         # Eq. 1: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
@@ -284,8 +288,8 @@ class EnsemblePack:
     @torch.no_grad()
     def q_matrix(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``q[r, i, j] = Q_i(s_r, a_j)``: every critic of run r scores every action it proposed, ``[R, n, n]``."""
-        s = obs.reshape(self.runs, 1, -1).expand(-1, actions.shape[1], -1)
-        return self._rows([g.q(s, actions) for g in self.groups])
+        s = obs.reshape(self.runs, 1, -1)
+        return self._rows([g.q_actions(s, actions) for g in self.groups])
 
     def choose(self, q: torch.Tensor) -> np.ndarray:
         """Each run's acting actor for its Q matrix ``[R, n, n]`` under its own strategy (Eq. 5)."""

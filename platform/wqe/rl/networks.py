@@ -84,6 +84,21 @@ def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
     return dense(h, p[4], p[5]).squeeze(-1)
 
 
+def critic_scores(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation) -> torch.Tensor:
+    """Q(s_r, a_j) for every member and every candidate action of its run, ``[E, N]``: ``s`` is ``[R, 1, obs]``
+    (one state per run), ``a`` is ``[R, N, act]``.
+
+    The same function as :func:`critic_forward`, computed the cheap way: the state part of the second layer,
+    ``h1(s) @ W2[:h1]``, is the same for all N actions, so it is one row per member instead of N (N = n
+    members at every acting step), and only the action part ``a @ W2[h1:]`` has N rows.
+    """
+    h = act(dense(s, p[0], p[1], shared=True))  # [E, 1, h1]
+    n_h1 = h.shape[-1]
+    w_s, w_a = p[2][:, :n_h1], p[2][:, n_h1:]
+    z = torch.baddbmm(torch.baddbmm(p[3], h, w_s), per_member(a, p[2].shape[0] // a.shape[0]), w_a)
+    return dense(act(z), p[4], p[5]).squeeze(-1)
+
+
 class BatchedAdam:
     """Adam over stacked parameters with one learning rate per member (a tensor, broadcast on dim 0).
 
