@@ -37,7 +37,25 @@ def test_train_writes_json(tmp_path):
     assert data["performance"] == pytest.approx(sum(t["ret"] for t in data["tests"][1:]) / 3)
 
 
+def test_train_several_seeds_in_lockstep_matches_single_runs(tmp_path):
+    members = tmp_path / "m.toml"
+    members.write_text('[defaults]\nhidden1 = 8\nhidden2 = 8\nobservation_steps = 100\n[[members]]\n[[members]]\n'
+                       'activation = "softmax"\n')
+    common = ("train", "--env", "cartpole", "--members", str(members), "--steps", "400", "--test-interval", "1",
+              "--no-progress")
+    out = run(*common, "--seed", "3", "--seeds", "2", "--out", str(tmp_path / "both.json"))
+    assert out.returncode == 0, out.stderr
+    assert "seed 3: performance" in out.stdout and "seed 4: performance" in out.stdout and "mean over 2 seeds" in out.stdout
+    both = json.loads((tmp_path / "both.json").read_text())["runs"]
+    for k, seed in enumerate((3, 4)):
+        single = run(*common, "--seed", str(seed), "--out", str(tmp_path / f"{seed}.json"))
+        assert single.returncode == 0, single.stderr
+        alone = json.loads((tmp_path / f"{seed}.json").read_text())
+        assert both[k]["tests"] == alone["tests"] and both[k]["episodes"] == alone["episodes"]
+
+
 @pytest.mark.parametrize("args,message", [
+    (["--layout", "diagonal"], "unknown --layout 'diagonal'"),
     (["--env", "Walker-v9"], "unknown env 'Walker-v9'"),
     (["--aggregation", "median"], "unknown aggregation 'median'"),
     (["--mode", "sometimes"], "mode"),

@@ -63,6 +63,9 @@ def train(
     mode: str = typer.Option("online", help="online or alternate"),
     steps: int = typer.Option(20_000, help="training environment steps"),
     seed: int = typer.Option(0, help="seed of every random stream"),
+    seeds: int = typer.Option(1, min=1, help="train this many seeds (seed, seed+1, ...) in lockstep in this process"),
+    layout: str = typer.Option("group", help="group: one stacked program per member architecture; pad: ReLU "
+                               "members of one schedule zero-padded into one (exact, sometimes faster)"),
     test_interval: int = typer.Option(10, help="training episodes between greedy test episodes"),
     metric_window: int = typer.Option(20, help="last test returns averaged into the performance"),
     td_units: str = typer.Option("scaled", help="TD errors for W: scaled (paper) or env (divided by reward scale)"),
@@ -72,13 +75,13 @@ def train(
     out: Optional[Path] = typer.Option(None, help="write curves, W trace and action counts as JSON here"),
     progress: bool = typer.Option(True, help="show a progress bar"),
 ) -> None:
-    """Train one ensemble and print its final performance."""
+    """Train one ensemble (or several seeds of it in lockstep) and print the final performance."""
     import torch
 
     from wqe.envs import resolve_env
     from wqe.rl import presets
     from wqe.rl.config import ConfigError, train_config
-    from wqe.rl.trainer import train as run_training
+    from wqe.rl.trainer import train_runs
 
     try:
         cfg = train_config(env=env, aggregation=aggregation, mode=mode, steps=steps, seed=seed,
@@ -95,6 +98,9 @@ def train(
             fail(str(err))
     if threads < 1:
         fail("--threads must be at least 1")
+    if layout not in ("group", "pad"):
+        fail(f"unknown --layout {layout!r}: choose group or pad")
+    cfgs = [cfg.model_copy(update={"seed": seed + k}) for k in range(seeds)]
     torch.set_num_threads(threads)
 
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -105,7 +111,7 @@ def train(
     with Progress(*columns, disable=not progress, transient=False) as bar:
         task = bar.add_task("train", total=cfg.steps, ep=0, test="-", sps="-")
 
-        class Reporter:
+        class Reporter:  # the first run's progress stands for the pack (its runs move in lockstep)
             def on_episode(self, rec: Any) -> None:
                 sps = rec.step / max(bar.tasks[0].elapsed or 1e-9, 1e-9)
                 bar.update(task, completed=min(rec.step, cfg.steps), ep=rec.episode, sps=f"{sps:.0f}")
@@ -114,13 +120,22 @@ def train(
                 bar.update(task, test=f"{point.ret:.1f}")
 
         try:
-            result = run_training(cfg, member_list, device=device, callback=Reporter())
+            results = train_runs(cfgs, [member_list] * seeds, device=device,
+                                 callbacks=[Reporter()] + [None] * (seeds - 1), layout=layout)  # type: ignore[arg-type]
         except ValueError as err:
             fail(str(err))
-    typer.echo(f"performance (mean of last {cfg.metric_window} test returns): {result.performance:.3f}")
-    typer.echo(f"final W: {', '.join(f'{w:.3f}' for w in result.tests[-1].weights)}")
+    for c, result in zip(cfgs, results):
+        prefix = f"seed {c.seed}: " if seeds > 1 else ""
+        typer.echo(f"{prefix}performance (mean of last {cfg.metric_window} test returns): {result.performance:.3f}")
+        typer.echo(f"{prefix}final W: {', '.join(f'{w:.3f}' for w in result.tests[-1].weights)}")
+    if seeds > 1:
+        from wqe.analysis.stats import mean_ci
+
+        est = mean_ci([r.performance for r in results])
+        typer.echo(f"mean over {seeds} seeds: {est.mean:.3f} (95% CI {est.ci_low:.3f} to {est.ci_high:.3f})")
     if out is not None:
-        out.write_text(json.dumps(result.to_dict(), indent=1))
+        data = results[0].to_dict() if seeds == 1 else {"runs": [r.to_dict() for r in results]}
+        out.write_text(json.dumps(data, indent=1))
         typer.echo(f"wrote {out}")
 
 

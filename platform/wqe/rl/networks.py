@@ -100,10 +100,14 @@ def critic_scores(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation) 
 
 
 class BatchedAdam:
-    """Adam over stacked parameters with one learning rate per member (a tensor, broadcast on dim 0).
+    """Adam over stacked parameters with one learning rate per member.
 
     The update is torch.optim.Adam's (bias-corrected moments, eps added to the corrected root), so a stacked
-    group of E members steps exactly like E separate Adams.
+    group of E members steps exactly like E separate Adams. It runs as torch's fused Adam kernel, one pass
+    over parameter, gradient and moments, once per distinct learning rate over that rate's members: the
+    separate foreach passes read and wrote every moment about 20 times per step, which made Adam the largest
+    memory traffic of an update (``benchmarks/README.md``). Each member is its own tensor in the kernel's list
+    (a view), so its arithmetic is the same whichever other members share the stack.
     """
 
     def __init__(self, params: Params, lr: torch.Tensor, betas: tuple[float, float] = (0.9, 0.999),
@@ -115,24 +119,24 @@ class BatchedAdam:
         self.t = 0
         self.m = [torch.zeros_like(p) for p in params]
         self.v = [torch.zeros_like(p) for p in params]
+        self.step_t = torch.zeros((), dtype=torch.float32, device=params[0].device)
+        self.by_lr: dict[float, list[int]] = {}
+        for i, x in enumerate(lr.reshape(-1).tolist()):
+            self.by_lr.setdefault(x, []).append(i)
+        members = [[t.unbind(0) for t in ts] for ts in ([p.detach() for p in params], self.m, self.v)]
+        self._views = {x: [[per[i] for per in ts for i in idx] for ts in members] for x, idx in self.by_lr.items()}
 
     @torch.no_grad()
     def step(self, grads: Params) -> None:
         """One Adam step of every member with the given gradients."""
         self.t += 1
-        bc1 = 1 - self.b1**self.t
-        bc2_sqrt = math.sqrt(1 - self.b2**self.t)
-        torch._foreach_lerp_(self.m, grads, 1 - self.b1)
-        torch._foreach_mul_(self.v, self.b2)
-        torch._foreach_addcmul_(self.v, grads, grads, 1 - self.b2)
-        denom = torch._foreach_sqrt(self.v)
-        torch._foreach_div_(denom, bc2_sqrt)
-        torch._foreach_add_(denom, self.eps)
-        # p -= (lr_i / bc1) * m / denom, with the per-member step size folded into the denominator.
-        inv_step = bc1 / self.lr
-        for d in denom:
-            d.mul_(inv_step)
-        torch._foreach_addcdiv_(self.params, self.m, denom, value=-1.0)
+        self.step_t.fill_(self.t)
+        split = [g.unbind(0) for g in grads]
+        for x, idx in self.by_lr.items():
+            ps, ms, vs = self._views[x]
+            gs = [per[i] for per in split for i in idx]
+            torch._fused_adam_(ps, gs, ms, vs, [], [self.step_t] * len(ps), lr=x, beta1=self.b1, beta2=self.b2,
+                               weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
 
     def state_dict(self) -> dict:
         """Moments and step count, for exact resume."""
