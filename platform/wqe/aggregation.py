@@ -140,3 +140,11 @@ def _scores_finite(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.
 def choose(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.ndarray | None, strategy: str) -> torch.Tensor:
     """Index of the acting actor, ``argmax`` of :func:`scores` (Eq. 5); ties go to the lowest index."""
     return torch.argmax(scores(q, weights_raw, strategy), dim=-1)
+
+
+def choose_np(q: np.ndarray, weights_raw: np.ndarray | None, strategy: str) -> np.ndarray:
+    """:func:`choose` for numpy input, returning numpy indices (the acting path, a few microseconds)."""
+    fast = _scores_finite(q, weights_raw, strategy)
+    if fast is None:
+        fast = _scores_safe(q, weights_raw, strategy).numpy()
+    return np.argmax(fast, axis=-1)

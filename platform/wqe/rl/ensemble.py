@@ -293,9 +293,12 @@ class EnsemblePack:
 
     def choose(self, q: torch.Tensor) -> np.ndarray:
         """Each run's acting actor for its Q matrix ``[R, n, n]`` under its own strategy (Eq. 5)."""
+        qn = q.numpy()
+        if len(self._by_strategy) == 1:  # the common case: skip the per-strategy gather
+            return aggregation.choose_np(qn, self.w_raw, self.strategies[0])
         chosen = np.zeros(self.runs, dtype=np.int64)
         for strategy, rows in self._by_strategy.items():
-            chosen[rows] = aggregation.choose(q[rows], self.w_raw[rows], strategy).numpy()
+            chosen[rows] = aggregation.choose_np(qn[rows], self.w_raw[rows], strategy)
         return chosen
 
     @torch.no_grad()
