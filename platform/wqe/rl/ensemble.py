@@ -32,8 +32,8 @@ import torch
 
 from wqe import aggregation
 from wqe.rl.config import MemberConfig
-from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, critic_forward, critic_scores,
-                             init_actor, init_critic, per_member)
+from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, critic_forward, critic_of_actions,
+                             critic_scores, init_actor, init_critic, per_member, split_w2)
 from wqe.rl.replay import Batch, ReplayBuffer
 
 #: A diverged critic's squared TD error (NaN or inf) counts as this much in Eq. 6, so its weight still falls.
@@ -111,6 +111,9 @@ class MemberGroup:
         # Target networks start as exact copies (the authors' code initialised them independently: bug 7.5).
         self.actor_target = [p.detach().clone() for p in self.actor]
         self.critic_target = [p.detach().clone() for p in self.critic]
+        # Views of the critic without autograd (Adam updates the parameters in place, so they stay current).
+        self.critic_frozen = [p.detach() for p in self.critic]
+        self.w2_frozen = split_w2(self.critic_frozen, self.critic[0].shape[-1])
         self.gamma = _col([m.discount for m in members], device)
         self.reward_scale = _col([m.reward_scale for m in members], device)
         self.tau = torch.tensor([m.tau for m in members], dtype=torch.float32, device=device)
@@ -134,7 +137,7 @@ class MemberGroup:
 
     def q_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Every member's critic at its run's one state ``s [R, 1, obs]`` for N actions ``a [R, N, act]``: ``[E, N]``."""
-        return critic_scores(self.critic, s, a, self.act)
+        return critic_scores(self.critic_frozen, s, a, self.act, self.w2_frozen)
 
     def _target(self, b: Batch) -> torch.Tensor:
         # Eq. 1: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
@@ -158,8 +161,8 @@ class MemberGroup:
         td = (y - q).detach()
 
         # Actor step (Eq. 2 of DDPG): ascend Q_i(s, mu_i(s)) through the freshly updated, frozen critic.
-        frozen = [p.detach() for p in self.critic]
-        actor_loss = -critic_forward(frozen, b.obs, self.propose(b.obs), self.act, shared_s=True).mean(dim=1).sum()
+        actor_loss = -critic_of_actions(self.critic_frozen, b.obs, self.propose(b.obs), self.act,
+                                        self.w2_frozen).mean(dim=1).sum()
         self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
 
         self.n_updates += 1
@@ -310,18 +313,18 @@ class EnsemblePack:
             chosen = np.zeros(self.runs, dtype=np.int64)
         else:
             chosen = self.choose(self.q_matrix(s, actions).cpu())
-        return self._safe(actions[torch.arange(self.runs), torch.as_tensor(chosen)]), chosen
+        return self._safe(actions.cpu().numpy()[np.arange(self.runs), chosen]), chosen
 
     @torch.no_grad()
     def member_actions(self, obs: np.ndarray, k: Sequence[int]) -> np.ndarray:
         """Member ``k[r]``'s own greedy action in each run r (alternate training mode): ``[R, act]``."""
         s = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        return self._safe(self.propose(s)[torch.arange(self.runs), torch.as_tensor(np.asarray(k))])
+        return self._safe(self.propose(s).cpu().numpy()[np.arange(self.runs), np.asarray(k)])
 
     @staticmethod
-    def _safe(a: torch.Tensor) -> np.ndarray:
+    def _safe(a: np.ndarray) -> np.ndarray:
         # A diverged actor can output NaN; no NaN may reach the environment or the buffer.
-        out = a.cpu().numpy().astype(np.float64)
+        out = a.astype(np.float64)
         out[~np.isfinite(out).all(axis=-1)] = 0.0
         return out
 

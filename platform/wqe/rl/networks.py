@@ -62,6 +62,8 @@ def per_member(x: torch.Tensor, e: int) -> torch.Tensor:
     """Repeat a per-run tensor ``[R, ...]`` for each of the run's ``e`` members: ``[R * e, ...]`` run-major."""
     if e == 1:
         return x
+    if x.shape[0] == 1:
+        return x.expand(e, *x.shape[1:])  # one run: a view, no copy
     return x.unsqueeze(1).expand(x.shape[0], e, *x.shape[1:]).reshape(x.shape[0] * e, *x.shape[1:])
 
 
@@ -84,7 +86,28 @@ def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
     return dense(h, p[4], p[5]).squeeze(-1)
 
 
-def critic_scores(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation) -> torch.Tensor:
+def split_w2(p: Params, h1: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The critic's second-layer kernel as (state rows ``[E, h1, h2]``, action rows ``[E, act, h2]``) views."""
+    return p[2][:, :h1], p[2][:, h1:]
+
+
+def critic_of_actions(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
+                      w2: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """Q(s, a) for every member, ``[E, B]``, for a gradient with respect to the actions ``a [E, B, act]`` only
+    (the DDPG actor step through a frozen critic); ``s`` is per run ``[R, B, obs]``.
+
+    The same function as :func:`critic_forward`, with the second layer split into its state rows and its
+    action rows, so the backward pass computes ``dZ @ W2[h1:]^T`` (act columns) instead of the gradient of
+    the whole concatenated input (h1 + act columns), which is one of an update's dozen large products wasted.
+    """
+    h = act(dense(s, p[0], p[1], shared=True))
+    w_s, w_a = w2 or split_w2(p, h.shape[-1])
+    z = torch.baddbmm(torch.baddbmm(p[3], h, w_s), a, w_a)
+    return dense(act(z), p[4], p[5]).squeeze(-1)
+
+
+def critic_scores(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
+                  w2: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """Q(s_r, a_j) for every member and every candidate action of its run, ``[E, N]``: ``s`` is ``[R, 1, obs]``
     (one state per run), ``a`` is ``[R, N, act]``.
 
@@ -93,8 +116,7 @@ def critic_scores(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation) 
     members at every acting step), and only the action part ``a @ W2[h1:]`` has N rows.
     """
     h = act(dense(s, p[0], p[1], shared=True))  # [E, 1, h1]
-    n_h1 = h.shape[-1]
-    w_s, w_a = p[2][:, :n_h1], p[2][:, n_h1:]
+    w_s, w_a = w2 or split_w2(p, h.shape[-1])
     z = torch.baddbmm(torch.baddbmm(p[3], h, w_s), per_member(a, p[2].shape[0] // a.shape[0]), w_a)
     return dense(act(z), p[4], p[5]).squeeze(-1)
 
