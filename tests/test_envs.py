@@ -181,3 +181,30 @@ def test_mujoco_tasks(name, obs_dim, act_dim, tmp_path, monkeypatch):
 def test_unknown_env():
     with pytest.raises(ValueError, match="unknown env 'Walker'"):
         resolve_env("Walker")
+
+
+@pytest.mark.parametrize("name", ["pendulum", "cartpole", "swimmer"])
+def test_vec_env_rows_equal_separate_gymnasium_envs(name):
+    # A lockstep pack's R env copies must behave as R independently seeded gymnasium envs: the same resets
+    # (the cart-pole start draws from each copy's own stream), observations, rewards and truncation.
+    from wqe.envs import VecEnv
+
+    seeds = [3, 8, 21]
+    vec = VecEnv(name, 3, **({"random_start": True} if name == "pendulum" else {}))
+    singles = [make_env(name, **({"random_start": True} if name == "pendulum" else {})) for _ in seeds]
+    rng = np.random.default_rng(0)
+    high = vec.action_space.high
+    for episode in range(2):
+        obs = vec.reset(seeds if episode == 0 else [None] * 3)
+        ref = [e.reset(seed=s if episode == 0 else None)[0] for e, s in zip(singles, seeds)]
+        np.testing.assert_array_equal(obs, np.stack(ref))
+        done = False
+        while not done:
+            a = rng.uniform(-high, high, size=(3, len(high))).astype(np.float32)
+            obs, r, term, trunc = vec.step(a)
+            out = [e.step(a[i]) for i, e in enumerate(singles)]
+            np.testing.assert_array_equal(obs, np.stack([o[0] for o in out]))
+            np.testing.assert_array_equal(r, [o[1] for o in out])
+            assert list(trunc) == [o[3] for o in out] and list(term) == [o[2] for o in out]
+            done = bool(trunc.all())
+    assert not np.array_equal(obs[0], obs[1])  # the copies are different episodes

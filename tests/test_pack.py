@@ -112,3 +112,16 @@ def test_padded_layout_trains_like_separate_groups():
     s = torch.tensor(rng.normal(size=obs), dtype=torch.float32)
     torch.testing.assert_close(padded.q_matrix(s, padded.propose(s)), grouped.q_matrix(s, grouped.propose(s)),
                                atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here (runs where one is present)")
+def test_a_pack_trains_on_cuda_like_on_cpu():
+    # The same code on a GPU: the random phase is identical, the untrained test returns agree to float
+    # rounding, and training finishes with finite numbers.
+    cfgs = [train_config(env="pendulum", steps=400, seed=s, test_interval=1) for s in (1, 2)]
+    gpu = train_runs(cfgs, [MEMBERS] * 2, device="cuda")
+    cpu = train_runs(cfgs, [MEMBERS] * 2, device="cpu")
+    for g, c in zip(gpu, cpu):
+        assert [e.ret for e in g.episodes][:2] == [e.ret for e in c.episodes][:2]
+        assert g.tests[0].ret == pytest.approx(c.tests[0].ret, rel=1e-4)
+        assert np.isfinite(g.performance) and len(g.tests) == len(c.tests)
