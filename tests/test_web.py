@@ -133,7 +133,10 @@ def test_unknown_ids_are_404_and_bad_params_422(client):
                  f"/api/studies/{Q}/tables/nope.csv", f"/api/studies/{Q}/weights?ensemble_id=999&aggregation=a&mode=b"):
         assert client.get(path).status_code == 404, path
     for path in ("/api/runs/abc", "/api/runs/1/points?after_test=-5", f"/api/studies/{Q}/curves?max_points=0",
-                 f"/api/studies/{Q}/runs?status=weird"):
+                 f"/api/studies/{Q}/runs?status=weird",
+                 # beyond a 64-bit database integer (hypothesis found these gave a driver overflow, a 500)
+                 "/api/runs/1/points?after_test=9223372036854775808", "/api/runs/9223372036854775808",
+                 f"/api/studies/{Q}/weights?ensemble_id=9223372036854775808&aggregation=a&mode=b"):
         assert client.get(path).status_code == 422, path
 
 

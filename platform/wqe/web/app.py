@@ -14,7 +14,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator, Optional
 
-from fastapi import Depends, FastAPI, HTTPException, Query, Request
+from fastapi import Depends, FastAPI, HTTPException, Path as PathParam, Query, Request
 from fastapi.responses import HTMLResponse, PlainTextResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
@@ -30,6 +30,9 @@ from wqe.study import queue
 from wqe.web import schemas as S  # noqa: N812
 
 MAX_POINTS = 400
+#: Largest id or cursor a database integer column holds; larger values are a 422, not a driver overflow.
+DB_INT = 2**63 - 1
+RunId = PathParam(..., ge=0, le=DB_INT)
 
 
 def web_dir() -> Path:
@@ -201,7 +204,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
         return out
 
     @app.get("/api/studies/{name}/weights", response_model=S.WeightTrace, tags=["analysis"])
-    def weights(name: str, ensemble_id: int, aggregation: str, mode: str,
+    def weights(name: str, aggregation: str, mode: str, ensemble_id: int = Query(..., ge=0, le=DB_INT),
                 max_points: int = Query(MAX_POINTS, ge=2, le=5000), s: Session = Depends(db)) -> S.WeightTrace:
         """Mean W and action-choice fractions per member over training for one ensemble (Fig. 5)."""
         st = study_or_404(s, name)
@@ -258,7 +261,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
         return run
 
     @app.get("/api/runs/{run_id}", response_model=S.RunInfo, tags=["runs"])
-    def get_run(run_id: int, s: Session = Depends(db)) -> S.RunInfo:
+    def get_run(run_id: int = RunId, s: Session = Depends(db)) -> S.RunInfo:
         """One run: cell, state, members, error."""
         r = run_or_404(s, run_id)
         st = s.get(Study, r.study_id)
@@ -268,7 +271,8 @@ def create_app(db_url: str | None = None) -> FastAPI:
                          error=r.error, config=r.config, members=member_infos(s.get(Ensemble, r.ensemble_id)))
 
     @app.get("/api/runs/{run_id}/points", response_model=S.RunPoints, tags=["runs"])
-    def run_points(run_id: int, after_test: int = Query(-1, ge=-1), after_episode: int = Query(0, ge=0),
+    def run_points(run_id: int = RunId, after_test: int = Query(-1, ge=-1, le=DB_INT),
+                   after_episode: int = Query(0, ge=0, le=DB_INT),
                    s: Session = Depends(db)) -> S.RunPoints:
         """Test points with idx > after_test and episodes > after_episode: poll with the returned cursors."""
         r = run_or_404(s, run_id)
@@ -294,7 +298,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
         return csv_response([r.model_dump() for r in list_runs(name, None, s)], RUN_COLUMNS, f"{name}-runs.csv")
 
     @app.get("/api/runs/{run_id}/points.csv", response_class=PlainTextResponse, tags=["runs"])
-    def run_points_csv(run_id: int, s: Session = Depends(db)) -> Response:
+    def run_points_csv(run_id: int = RunId, s: Session = Depends(db)) -> Response:
         """A run's test points as CSV (W, choices and |TD| per member as columns)."""
         p = run_points(run_id, -1, 0, s)
         n = len(p.tests[0].weights) if p.tests else 0
@@ -328,7 +332,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
         return templates.TemplateResponse(request, "study.html", {"name": name})
 
     @app.get("/runs/{run_id}", response_class=HTMLResponse, include_in_schema=False)
-    def page_run(run_id: int, request: Request, s: Session = Depends(db)) -> HTMLResponse:
+    def page_run(request: Request, run_id: int = RunId, s: Session = Depends(db)) -> HTMLResponse:
         run_or_404(s, run_id)
         return templates.TemplateResponse(request, "run.html", {"run_id": run_id})
 
