@@ -128,41 +128,52 @@ class LoopMember:
         return (y - q).detach()
 
 
-class LoopTrainer:
+@torch.no_grad()
+def loop_select(members: list[LoopMember], w_raw: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """The looped ensemble action: every actor proposes, every critic scores the n proposals."""
+    s = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
+    acts = torch.cat([lm.mu(s) for lm in members])
+    q = torch.stack([lm.q(lm.c1, lm.c2, s.expand(len(acts), -1), acts) for lm in members])
+    k = int(aggregation.choose(q, w_raw, "softmax_tderror"))
+    return acts[k].numpy().astype(np.float64)
+
+
+class Harness:
+    """R env copies and their replay rows, filled with ``FILL`` random transitions: what both trainers step."""
+
+    def __init__(self, env: str, runs: int) -> None:
+        self.venv, self.runs = VecEnv(env, runs), runs
+        self.obs_dim, self.act_dim = self.venv.observation_space.shape[0], self.venv.action_space.shape[0]
+        self.low = self.venv.action_space.low.astype(np.float64)
+        self.high = self.venv.action_space.high.astype(np.float64)
+        self.buffer = ReplayBuffer(50_000, self.obs_dim, self.act_dim, runs=runs)
+        self.obs = self.venv.reset(list(range(runs)))
+        rng = np.random.default_rng(1)
+        for _ in range(FILL):
+            self.env_step(rng.uniform(self.low, self.high, size=(runs, self.act_dim)))
+
+    def env_step(self, a: np.ndarray) -> None:
+        """Step every copy with actions ``[R, act]`` and store the transitions."""
+        nxt, r, term, trunc = self.venv.step(a.astype(np.float32))
+        self.buffer.add(self.obs, a, r, nxt, term)
+        self.obs = self.venv.reset([None] * self.runs) if trunc.all() else nxt
+
+
+class LoopTrainer(Harness):
     """One run trained the looped way: per-member acting, per-member updates, the same W step as wqe."""
 
     def __init__(self, env: str, members: list[MemberConfig]) -> None:
-        self.venv = VecEnv(env, 1)
-        obs, act = self.venv.observation_space.shape[0], self.venv.action_space.shape[0]
-        self.low, self.high = self.venv.action_space.low.astype(np.float64), self.venv.action_space.high.astype(np.float64)
+        super().__init__(env, 1)
         torch.manual_seed(0)
-        self.members = [LoopMember(m, obs, act, self.high) for m in members]
-        self.buffer = ReplayBuffer(50_000, obs, act)
+        self.members = [LoopMember(m, self.obs_dim, self.act_dim, self.high) for m in members]
         self.gen = torch.Generator().manual_seed(0)
-        self.noise = OUNoise(act, 0.15, 1.0, np.random.default_rng(0))
+        self.noise = OUNoise(self.act_dim, 0.15, 1.0, np.random.default_rng(0))
         self.w_raw = np.zeros(len(members))
-        self.obs = self.venv.reset([0])
         self.bmax, self.bmin = max(m.minibatch for m in members), min(m.minibatch for m in members)
-        rng = np.random.default_rng(1)
-        for _ in range(FILL):
-            self._env_step(rng.uniform(self.low, self.high)[None])
-
-    def _env_step(self, a: np.ndarray) -> None:
-        nxt, r, term, trunc = self.venv.step(a.astype(np.float32))
-        self.buffer.add(self.obs, a, r, nxt, term)
-        self.obs = self.venv.reset([None]) if trunc.all() else nxt
-
-    @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        s = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
-        acts = torch.cat([lm.mu(s) for lm in self.members])
-        q = torch.stack([lm.q(lm.c1, lm.c2, s.expand(len(acts), -1), acts) for lm in self.members])
-        k = int(aggregation.choose(q, self.w_raw, "softmax_tderror"))
-        return acts[k].numpy().astype(np.float64)
 
     def step(self) -> None:
-        a = np.clip(self.act(self.obs[0]) + self.noise.sample(), self.low, self.high)
-        self._env_step(a[None])
+        a = np.clip(loop_select(self.members, self.w_raw, self.obs[0]) + self.noise.sample(), self.low, self.high)
+        self.env_step(a[None])
         due = []
         for lm in self.members:
             lm.credit += lm.m.replay_steps
@@ -181,49 +192,35 @@ class LoopTrainer:
 
 
 # --------------------------------------------------------------------------------------------- (b)-(d) wqe
-class PackTrainer:
+class PackTrainer(Harness):
     """R runs of wqe's trainer loop in lockstep (online mode, softmax_tderror): the steps ``train_runs`` takes."""
 
     def __init__(self, env: str, members: list[MemberConfig], runs: int, layout: str = "group") -> None:
-        self.venv = VecEnv(env, runs)
-        obs, act = self.venv.observation_space.shape[0], self.venv.action_space.shape[0]
-        self.low, self.high = self.venv.action_space.low.astype(np.float64), self.venv.action_space.high.astype(np.float64)
-        self.runs = runs
-        self.pack = EnsemblePack([members] * runs, obs, act, self.high, ["softmax_tderror"] * runs, [1e-4] * runs,
-                                 ["scaled"] * runs, list(range(runs)), "cpu", layout)
-        self.buffer = ReplayBuffer(50_000, obs, act, runs=runs)
+        super().__init__(env, runs)
+        self.pack = EnsemblePack([members] * runs, self.obs_dim, self.act_dim, self.high, ["softmax_tderror"] * runs,
+                                 [1e-4] * runs, ["scaled"] * runs, list(range(runs)), "cpu", layout)
         self.gens = [torch.Generator().manual_seed(r) for r in range(runs)]
-        self.noises = [OUNoise(act, 0.15, 1.0, np.random.default_rng(r)) for r in range(runs)]
-        self.obs = self.venv.reset(list(range(runs)))
-        rng = np.random.default_rng(1)
-        for _ in range(FILL):
-            self._env_step(rng.uniform(self.low, self.high, size=(runs, act)))
-
-    def _env_step(self, a: np.ndarray) -> None:
-        nxt, r, term, trunc = self.venv.step(a.astype(np.float32))
-        self.buffer.add(self.obs, a, r, nxt, term)
-        self.obs = self.venv.reset([None] * self.runs) if trunc.all() else nxt
+        self.noises = [OUNoise(self.act_dim, 0.15, 1.0, np.random.default_rng(r)) for r in range(runs)]
 
     def step(self) -> None:
         a = self.pack.act(self.obs)[0] + np.stack([nz.sample() for nz in self.noises])
-        self._env_step(np.clip(a, self.low, self.high))
+        self.env_step(np.clip(a, self.low, self.high))
         self.pack.train_step(self.buffer, self.gens)
 
 
 # ----------------------------------------------------------------------------------------- action selection
 def selection_latency(env: str, members: list[MemberConfig], seconds: float) -> tuple[float, float, float]:
     """Microseconds per ensemble action: looped, batched (one run), and per run in a pack of 8."""
-    loop = LoopTrainer.__new__(LoopTrainer)
     venv = VecEnv(env, 1)
     obs_dim, act_dim = venv.observation_space.shape[0], venv.action_space.shape[0]
     high = venv.action_space.high.astype(np.float64)
-    loop.members = [LoopMember(m, obs_dim, act_dim, high) for m in members]
-    loop.w_raw = np.zeros(len(members))
+    loop = [LoopMember(m, obs_dim, act_dim, high) for m in members]
+    w_raw = np.zeros(len(members))
     obs = np.random.default_rng(0).normal(size=(8, obs_dim)).astype(np.float32)
     one = EnsemblePack([members], obs_dim, act_dim, high, ["softmax_tderror"], [1e-4], ["scaled"], [0])
     eight = EnsemblePack([members] * 8, obs_dim, act_dim, high, ["softmax_tderror"] * 8, [1e-4] * 8,
                          ["scaled"] * 8, list(range(8)))
-    t_loop = 1e6 / rate(lambda: loop.act(obs[0]), seconds, warm=20)
+    t_loop = 1e6 / rate(lambda: loop_select(loop, w_raw, obs[0]), seconds, warm=20)
     t_one = 1e6 / rate(lambda: one.act(obs[:1]), seconds, warm=20)
     t_eight = 1e6 / rate(lambda: eight.act(obs), seconds, warm=20) / 8
     return t_loop, t_one, t_eight
@@ -293,10 +290,9 @@ def main() -> None:
     print(f"{'case':<22} {'variant':<10} {'steps/s/run':>11} {'x loop':>7} {'% peak':>7}")
     for env, group in cases:
         members = case_members(env, group)
-        probe = VecEnv(env, 1)
-        obs, act = probe.observation_space.shape[0], probe.action_space.shape[0]
-        flop = flop_per_step(members, obs, act)
-        r_loop = rate(LoopTrainer(env, members).step, args.seconds)
+        loop = LoopTrainer(env, members)
+        flop = flop_per_step(members, loop.obs_dim, loop.act_dim)
+        r_loop = rate(loop.step, args.seconds)
         rows = [("(a) loop", 1, r_loop)]
         for r in sizes:
             rows.append((f"R={r}", r, rate(PackTrainer(env, members, r).step, args.seconds)))

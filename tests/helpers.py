@@ -30,3 +30,23 @@ pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax", reward_scale = 1.
 def tiny_spec(runs: int, steps: int) -> str:
     """The tiny study's TOML text."""
     return TINY.format(runs=runs, steps=steps)
+
+
+def new_study(url: str, spec_text: str, name: str = "s") -> int:
+    """Migrate the database at ``url``, store a study from ``spec_text`` under ``name``; returns its id."""
+    from wqe.store.engine import make_engine, sessions, upgrade
+    from wqe.study.queue import create_study
+    from wqe.study.spec import parse_spec
+
+    engine = make_engine(url)
+    upgrade(engine)
+    with sessions(engine)() as s:
+        return create_study(s, name, name, spec_text, parse_spec(spec_text), {}).id
+
+
+def small_member(**kw):
+    """A 16-16 member that trains in seconds (lr 1e-3, reward scale 0.1, 200 random steps first)."""
+    from wqe.rl.config import MemberConfig
+
+    base = dict(hidden1=16, hidden2=16, lr_actor=1e-3, lr_critic=1e-3, reward_scale=0.1, observation_steps=200)
+    return MemberConfig(**{**base, **kw})

@@ -8,11 +8,11 @@ from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from wqe.store.engine import make_engine, sessions, upgrade
-from wqe.study.queue import create_study
 from wqe.study.spec import SpecError, StudySpec, parse_spec, validate_spec
 from wqe.study.worker import work
 from wqe.web.app import create_app
+
+from helpers import new_study
 
 FIELDS = ["description", "envs", "members", "aggregations", "modes", "runs", "steps", "test_interval",
           "metric_window", "best_single", "seed", "td_units", "weight_lr", "env_options", "source", "groups",
@@ -50,10 +50,7 @@ def test_spec_parser_on_arbitrary_text(text):
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     url = f"sqlite:///{tmp_path_factory.mktemp('fuzz') / 'wqe.db'}"
-    engine = make_engine(url)
-    upgrade(engine)
-    with sessions(engine)() as s:
-        create_study(s, "s", "s", "", parse_spec("""
+    new_study(url, """
 envs = ["pendulum"]
 aggregations = ["average", "softmax_tderror"]
 modes = ["online"]
@@ -65,7 +62,7 @@ source = "inline"
 defaults = { hidden1 = 4, hidden2 = 4, observation_steps = 50 }
 [members.groups]
 g = [{}, {}]
-"""), {})
+""")
     work(url)
     return TestClient(create_app(url), raise_server_exceptions=False)
 

@@ -9,15 +9,15 @@ from wqe.rl.ensemble import Ensemble
 from wqe.rl.replay import ReplayBuffer
 from wqe.rl.trainer import pack_key, train, train_runs
 
+from helpers import small_member
+
 
 @pytest.fixture(autouse=True)
 def one_thread():
     torch.set_num_threads(1)
 
 
-def small(**kw):
-    base = dict(hidden1=16, hidden2=16, lr_actor=1e-3, lr_critic=1e-3, reward_scale=0.1, observation_steps=200)
-    return MemberConfig(**{**base, **kw})
+small = small_member
 
 
 MEMBERS = [small(), small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32),

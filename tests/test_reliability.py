@@ -16,12 +16,11 @@ from pathlib import Path
 import pytest
 from sqlalchemy import create_engine, func, select, text
 
-from wqe.store.engine import make_engine, sessions, upgrade
+from wqe.store.engine import make_engine, sessions
 from wqe.store.models import EpisodeReturn, Run, TestPoint
 from wqe.study import queue
-from wqe.study.queue import create_study
-from wqe.study.spec import parse_spec
 
+import helpers
 from helpers import SUBPROCESS_ENV, tiny_spec
 
 PG_ADMIN = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
@@ -74,10 +73,7 @@ def sqlite_url(tmp_path):
 
 
 def new_study(url, runs, steps):
-    engine = make_engine(url)
-    upgrade(engine)
-    with sessions(engine)() as s:
-        return create_study(s, "s", "s", "", parse_spec(tiny_spec(runs, steps)), {}).id
+    return helpers.new_study(url, tiny_spec(runs, steps))
 
 
 def start_worker(url, lease=None, extra=()):

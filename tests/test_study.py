@@ -19,7 +19,7 @@ from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
 from wqe.study.sampling import sample_ensembles
 from wqe.study.spec import SpecError, expand, find_spec, parse_spec, shipped_spec_dirs
 
-from helpers import SUBPROCESS_ENV, tiny_spec
+from helpers import SUBPROCESS_ENV, new_study, tiny_spec
 
 ENV = SUBPROCESS_ENV
 
@@ -220,22 +220,17 @@ def test_shipped_specs_parse_and_expand():
 
 
 def test_a_run_that_raises_is_recorded_failed_and_the_others_go_on(tmp_path):
-    from wqe.store.engine import upgrade
-    from wqe.study.queue import create_study
     from wqe.study.worker import work
 
     url = db_url(tmp_path)
-    engine = make_engine(url)
-    upgrade(engine)
-    spec = parse_spec(tiny_spec(runs=1, steps=200))
-    Session = sessions(engine)
+    study_id = new_study(url, tiny_spec(runs=1, steps=200), "tiny")
+    Session = sessions(make_engine(url))
     with Session() as s:
-        study = create_study(s, "tiny", "tiny", "", spec, {})
         bad = s.scalars(select(Run).order_by(Run.id)).first()
         bad.config = {**bad.config, "env_options": {"no_such_option": 1}}  # the env constructor will raise
         s.commit()
         bad_id = bad.id
-    assert work(url, [study.id]) == 4
+    assert work(url, [study_id]) == 4
     with Session() as s:
         runs = {r.id: r for r in s.scalars(select(Run))}
         assert runs[bad_id].status == "failed" and "TypeError" in runs[bad_id].error
@@ -258,15 +253,8 @@ def test_random_study_pools_ensembles_and_pairs_them():
 
 
 def _tiny_db(tmp_path, name, runs, steps):
-    from wqe.store.engine import upgrade
-    from wqe.study.queue import create_study
-
     url = f"sqlite:///{tmp_path / name}"
-    engine = make_engine(url)
-    upgrade(engine)
-    with sessions(engine)() as s:
-        study = create_study(s, "tiny", "tiny", "", parse_spec(tiny_spec(runs=runs, steps=steps)), {})
-        return url, study.id
+    return url, new_study(url, tiny_spec(runs=runs, steps=steps), "tiny")
 
 
 def test_claim_pack_takes_compatible_runs_of_one_ensemble_once(tmp_path):

@@ -7,8 +7,10 @@ import pytest
 import torch
 
 import wqe.rl.trainer as trainer_mod
-from wqe.rl.config import MemberConfig, train_config
+from wqe.rl.config import train_config
 from wqe.rl.trainer import performance, train
+
+from helpers import small_member
 
 
 @pytest.fixture(autouse=True)
@@ -16,9 +18,7 @@ def one_thread():
     torch.set_num_threads(1)
 
 
-def small(**kw):
-    base = dict(hidden1=16, hidden2=16, lr_actor=1e-3, lr_critic=1e-3, reward_scale=0.1, observation_steps=200)
-    return MemberConfig(**{**base, **kw})
+small = small_member
 
 
 def curves(res):

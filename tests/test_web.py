@@ -17,14 +17,12 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from wqe.analysis import tables as T
-from wqe.store.engine import make_engine, sessions, upgrade
+from wqe.store.engine import make_engine, sessions
 from wqe.store.models import Run, Study, TestPoint
-from wqe.study.queue import create_study
-from wqe.study.spec import parse_spec
 from wqe.study.worker import work
 from wqe.web.app import create_app, downsample
 
-from helpers import SUBPROCESS_ENV
+from helpers import SUBPROCESS_ENV, new_study
 
 SPEC = """
 description = "<b>bold</b> & co"
@@ -50,10 +48,7 @@ Q = __import__("urllib.parse").parse.quote(NAME, safe="")
 def filled_db(tmp_path_factory):
     d = tmp_path_factory.mktemp("web")
     url = f"sqlite:///{d / 'wqe.db'}"
-    engine = make_engine(url)
-    upgrade(engine)
-    with sessions(engine)() as s:
-        create_study(s, NAME, "tiny", SPEC, parse_spec(SPEC), {})
+    new_study(url, SPEC, NAME)
     work(url)
     return url
 

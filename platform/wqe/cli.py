@@ -258,9 +258,8 @@ def study_run(
     study = _get_study(Session, name)
     with Session() as s:
         queue.reap(s)
-    n_workers = workers or os.cpu_count() or 1
-    with Session() as s:
         pending = queue.counts(s, study.id)["pending"]
+    n_workers = workers or os.cpu_count() or 1
     pack = max(1, min(pack, -(-pending // n_workers)))  # ceil: no worker idles while another holds a big pack
     history: list[tuple[float, int]] = []
 
@@ -283,11 +282,10 @@ def study_run(
                   f"{rate:.0f}", eta)
         return t
 
-    with Session() as s:
-        if queue.counts(s, study.id)["pending"] == 0:
-            typer.echo(f"study {study.name!r} has no pending runs")
-            _print_status(Session, study)
-            return
+    if pending == 0:
+        typer.echo(f"study {study.name!r} has no pending runs")
+        _print_status(Session, study)
+        return
     try:
         with Live(render(), refresh_per_second=2, transient=False) as live:
             run_pool(database_url(db), [study.id], n_workers, device=device,

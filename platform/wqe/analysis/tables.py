@@ -172,7 +172,6 @@ def weight_rows(session: Session, study: Study) -> Iterator[dict[str, Any]]:
                        mean_abs_td=tp.mean_abs_td[i])
 
 
-
 def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:
     """Per env, aggregation and mode: mean and CI over all random ensembles (group ``random``)."""
     pooled = [RunPerf(p.run_id, p.env, RANDOM_POOL, p.aggregation, p.mode, p.seed, p.replicate, p.performance)
@@ -180,16 +179,28 @@ def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str,
     return final_table(pooled, modes)
 
 
-def study_tables(session: Session, study: Study) -> dict[str, list[dict[str, Any]]]:
-    """final, regret, paired and robust tables of a study."""
+SUMMARY_TABLES = ("final", "regret", "paired", "robust")
+
+
+def study_tables(session: Session, study: Study,
+                 names: tuple[str, ...] = SUMMARY_TABLES) -> dict[str, list[dict[str, Any]]]:
+    """The named summary tables of a study (all four by default); only those asked for are computed."""
     modes = list(study.spec["modes"])
     aggs = list(study.spec["aggregations"])
     perfs = run_performances(session, study)
-    final = final_table(perfs, modes)
-    if study.spec["members"]["source"] == "random":
-        final = final + pooled_random_rows(perfs, modes)
-    return {"final": final, "regret": regret_table(final, modes, aggs), "paired": paired_table(perfs, aggs),
-            "robust": robust_table(perfs, modes, aggs)}
+    out: dict[str, list[dict[str, Any]]] = {}
+    if "final" in names or "regret" in names:
+        final = final_table(perfs, modes)
+        if study.spec["members"]["source"] == "random":
+            final = final + pooled_random_rows(perfs, modes)
+        out["final"] = final
+        if "regret" in names:
+            out["regret"] = regret_table(final, modes, aggs)
+    if "paired" in names:
+        out["paired"] = paired_table(perfs, aggs)
+    if "robust" in names:  # the bootstrap: the costly one
+        out["robust"] = robust_table(perfs, modes, aggs)
+    return {k: out[k] for k in names}
 
 
 EXPORTS = ("regret", "final", "paired", "robust", "curves", "weights")
@@ -205,7 +216,7 @@ def export_table(session: Session, study: Study, table: str) -> tuple[list[str],
         raise KeyError(f"unknown table {table!r}: choose one of {', '.join(EXPORTS)}")
     columns = {"final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS,
                "regret": ["mode", *study.spec["aggregations"]]}[table]
-    return columns, study_tables(session, study)[table]
+    return columns, study_tables(session, study, (table,))[table]
 
 
 def write_csv(fh: IO[str], columns: list[str], rows: list[dict[str, Any]]) -> None:

@@ -12,6 +12,9 @@ from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.utils import seeding
+
+from wqe.envs.grl import GRLSwingupEnv
 
 PENDULUM_ID = "wqe/PendulumSwingup-v0"
 CARTPOLE_ID = "wqe/CartPoleSwingup-v0"
@@ -71,13 +74,8 @@ class VecEnv:
     """
 
     def __init__(self, name: str, runs: int, **options: Any) -> None:
-        from gymnasium.utils import seeding
-
-        from wqe.envs.grl import GRLSwingupEnv
-
         self.info = resolve_env(name)
         self.runs = runs
-        self._seeding = seeding
         probe = make_env(self.info.env_id, **options)
         self.observation_space, self.action_space = probe.observation_space, probe.action_space
         if isinstance(probe.unwrapped, GRLSwingupEnv):
@@ -96,7 +94,7 @@ class VecEnv:
         if self.batch is not None:
             for r, seed in enumerate(seeds):
                 if seed is not None:
-                    self._rngs[r] = self._seeding.np_random(seed)[0]
+                    self._rngs[r] = seeding.np_random(seed)[0]
             self._t = 0
             return self.batch.reset(self._rngs).astype(np.float32)
         return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seeds)])

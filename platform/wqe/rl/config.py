@@ -117,6 +117,10 @@ class TrainConfig(BaseModel):
         return self
 
 
+#: TrainConfig fields that may differ between runs trained in one lockstep pack; the others must be equal.
+PER_RUN_FIELDS = frozenset({"seed", "aggregation", "mode", "weight_lr", "td_units", "metric_window"})
+
+
 def train_config(**kwargs: Any) -> TrainConfig:
     """Build a TrainConfig, raising ConfigError with a one-line message on bad input."""
     try:

@@ -206,12 +206,12 @@ class EnsemblePack:
             raise ValueError("one strategy, weight_lr, td_units and seed per run")
         if layout not in ("group", "pad"):
             raise ValueError(f"unknown layout {layout!r}: choose group or pad")
+        if not all(u in ("scaled", "env") for u in td_units):
+            raise ValueError(f"td_units must be scaled or env, got {list(td_units)}")
         self.runs, self.members, self.n = runs, [list(ms) for ms in members], len(shapes)
         self.strategies = [aggregation.check_strategy(s) for s in strategies]
         self.device = torch.device(device)
-        self.act_dim, self.obs_dim = act_dim, obs_dim
         self.action_high = torch.as_tensor(np.asarray(action_high), dtype=torch.float32, device=self.device)
-        self.layout = layout
 
         exact: dict[tuple, list[int]] = {}
         for i, key in enumerate(shapes):
@@ -258,10 +258,10 @@ class EnsemblePack:
         self.reward_scale = torch.tensor([[m.reward_scale for m in ms] for ms in members], dtype=torch.float32,
                                          device=self.device).unsqueeze(-1)  # [R, n, 1]
         self.env_units = torch.tensor([u == "env" for u in td_units], device=self.device)
-        if not all(u in ("scaled", "env") for u in td_units):
-            raise ValueError(f"td_units must be scaled or env, got {list(td_units)}")
+        self.any_env_units = "env" in td_units
         # Eq. 4/6: W = softmax(W_raw), W_raw from zeros; learned only by the tderror strategies.
         self.learn = np.array([s in aggregation.WEIGHTED_STRATEGIES and self.n > 1 for s in self.strategies])
+        self.any_learn = bool(self.learn.any())
         self.w_raw = np.zeros((runs, self.n))
         self.w_adam = _VectorAdam((runs, self.n), np.asarray(weight_lrs, dtype=np.float64).reshape(-1, 1))
         self.td_abs_sum = np.zeros((runs, self.n))
@@ -344,11 +344,11 @@ class EnsemblePack:
             tds = [g.update(batch.head(g.batch))[:, :self.batch_min] if r < k else g.td(common)
                    for g, k in zip(self.groups, due)]
             td = self._rows(tds)  # [R, n, batch_min]
-            if bool(self.env_units.any()):
+            if self.any_env_units:
                 # The authors' later correction: TD errors in env reward units.
                 td = torch.where(self.env_units.reshape(-1, 1, 1), td / self.reward_scale, td)
             self._record_td(td)
-            if self.learn.any():
+            if self.any_learn:
                 self._weight_step(td)
         return rounds
 
@@ -361,9 +361,8 @@ class EnsemblePack:
         d = td.detach().double().cpu().square().sum(dim=-1).numpy()
         d = np.minimum(np.nan_to_num(d, nan=TD_SQ_CAP, posinf=TD_SQ_CAP), TD_SQ_CAP)
         w = aggregation.critic_weights(self.w_raw).numpy()
-        wd = np.array([np.dot(w[r], d[r]) for r in range(self.runs)])
         # dL/dW_raw_j = w_j (D_j - sum_i w_i D_i), the softmax Jacobian applied to D.
-        stepped = self.w_adam.step(self.w_raw, w * (d - wd[:, None]))
+        stepped = self.w_adam.step(self.w_raw, w * (d - (w * d).sum(axis=-1, keepdims=True)))
         self.w_raw = np.where(self.learn[:, None], stepped, self.w_raw)
 
     def pop_mean_abs_td(self) -> list[list[float]]:

@@ -80,8 +80,7 @@ def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
     """Q(s, a) for every member: ``[E, B]``. ``s`` and ``a`` are per member, or per run where flagged shared."""
     h = act(dense(s, p[0], p[1], shared_s))
     if shared_a:
-        e = h.shape[0] // a.shape[0]
-        a = a[0].unsqueeze(0).expand(e, -1, -1) if a.shape[0] == 1 else per_member(a, e)
+        a = per_member(a, h.shape[0] // a.shape[0])
     h = act(dense(torch.cat([h, a], dim=-1), p[2], p[3]))
     return dense(h, p[4], p[5]).squeeze(-1)
 
@@ -135,7 +134,6 @@ class BatchedAdam:
     def __init__(self, params: Params, lr: torch.Tensor, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8) -> None:
         self.params = params
-        self.lr = lr.reshape(-1, 1, 1)
         self.b1, self.b2 = betas
         self.eps = eps
         self.t = 0
@@ -159,13 +157,3 @@ class BatchedAdam:
             gs = [per[i] for per in split for i in idx]
             torch._fused_adam_(ps, gs, ms, vs, [], [self.step_t] * len(ps), lr=x, beta1=self.b1, beta2=self.b2,
                                weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
-
-    def state_dict(self) -> dict:
-        """Moments and step count, for exact resume."""
-        return {"t": self.t, "m": [x.clone() for x in self.m], "v": [x.clone() for x in self.v]}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Restore what :meth:`state_dict` returned."""
-        self.t = state["t"]
-        for dst, src in zip(self.m + self.v, state["m"] + state["v"]):
-            dst.copy_(src)

@@ -80,19 +80,6 @@ class ReplayBuffer:
         return Batch(self.obs[rows, idx], self.act[rows, idx], self.rew[rows, idx], self.next_obs[rows, idx],
                      self.not_done[rows, idx])
 
-    def state_dict(self) -> dict:
-        """Contents and position, for exact resume."""
-        n = self.size
-        return {"obs": self.obs[:, :n].cpu(), "act": self.act[:, :n].cpu(), "rew": self.rew[:, :n].cpu(),
-                "next_obs": self.next_obs[:, :n].cpu(), "not_done": self.not_done[:, :n].cpu(), "pos": self.pos}
-
-    def load_state_dict(self, state: dict) -> None:
-        """Restore what :meth:`state_dict` returned."""
-        n = state["obs"].shape[1]
-        for name in ("obs", "act", "rew", "next_obs", "not_done"):
-            getattr(self, name)[:, :n] = state[name].to(self.device)
-        self.size, self.pos = n, state["pos"]
-
 
 class OUNoise:
     """Ornstein-Uhlenbeck exploration noise, independent per action dimension, in action units.

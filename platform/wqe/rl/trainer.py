@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from wqe.envs import VecEnv, resolve_env
-from wqe.rl.config import MemberConfig, TrainConfig
+from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
 from wqe.rl.ensemble import EnsemblePack, Layout, shape_key
 from wqe.rl.replay import OUNoise, ReplayBuffer
 
@@ -106,12 +106,14 @@ def resolve_device(device: str) -> torch.device:
 
 
 def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> tuple:
-    """What runs must share to train in one lockstep pack: task, length, test schedule, member shapes.
+    """What runs must share to train in one lockstep pack: the run config outside
+    :data:`~wqe.rl.config.PER_RUN_FIELDS` (task, length, test schedule), and the member shapes.
 
     Seeds, aggregation, mode, W settings and every member hyperparameter that is not a shape may differ.
     """
-    return (resolve_env(config.env).env_id, repr(sorted(config.env_options.items())), config.steps,
-            config.test_interval, tuple(shape_key(m) for m in members),
+    shared = {k: v for k, v in config.model_dump().items() if k not in PER_RUN_FIELDS}
+    shared["env"] = resolve_env(config.env).env_id  # an alias and its id are one task
+    return (repr(sorted(shared.items())), tuple(shape_key(m) for m in members),
             max(m.observation_steps for m in members), max(m.memory_size for m in members))
 
 

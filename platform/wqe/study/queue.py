@@ -17,6 +17,7 @@ from typing import Any
 from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
+from wqe.rl.config import PER_RUN_FIELDS
 from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.spec import StudySpec, expand
 
@@ -77,12 +78,9 @@ class Claim:
     attempt: int
 
 
-#: Run config fields that may differ between runs of one pack (everything else must be equal).
-PER_RUN_FIELDS = frozenset({"seed", "aggregation", "mode", "weight_lr", "td_units", "metric_window"})
-
-
 def packable(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    """Whether two run configs of one ensemble can train in one lockstep pack."""
+    """Whether two run configs of one ensemble can train in one lockstep pack (the members are the same, so
+    only the run config can differ: :data:`wqe.rl.config.PER_RUN_FIELDS`, as ``trainer.pack_key`` checks)."""
     return {k: v for k, v in a.items() if k not in PER_RUN_FIELDS} == \
         {k: v for k, v in b.items() if k not in PER_RUN_FIELDS}
 

@@ -76,7 +76,7 @@ class StoreWriter:
 
     def flush(self) -> None:
         """Write what is buffered and renew the lease, in one transaction."""
-        if self.beat is not None and self.beat.lost:
+        if self.beat is not None and self.claim.run_id in self.beat.lost_runs:
             raise LeaseLost(f"run {self.claim.run_id}: lease lost")
 
         def write() -> None:
@@ -101,11 +101,6 @@ class Heartbeat(threading.Thread):
         self.stop = threading.Event()
         self.lost_runs: set[int] = set()
 
-    @property
-    def lost(self) -> bool:
-        """Whether every claim's lease is lost."""
-        return len(self.lost_runs) == len(self.claims)
-
     def run(self) -> None:
         while not self.stop.wait(queue.LEASE_SECONDS / 4):
             try:
@@ -114,24 +109,21 @@ class Heartbeat(threading.Thread):
                         if c.run_id not in self.lost_runs and not queue.renew(s, c, self.worker):
                             self.lost_runs.add(c.run_id)
                     s.commit()
-                if self.lost:
+                if len(self.lost_runs) == len(self.claims):
                     return
             except (OperationalError, DBAPIError):
                 continue  # the database is briefly away: try again next beat; the lease has slack
 
 
 class _RunGuard:
-    """One run's callback inside a pack: a lost lease silences this run only; its pack-mates go on."""
+    """One run's writer inside a pack: a lost lease silences this run only; its pack-mates go on."""
 
-    def __init__(self, writer: StoreWriter, beat: Heartbeat) -> None:
-        self.writer, self.beat = writer, beat
+    def __init__(self, writer: StoreWriter) -> None:
+        self.writer = writer
         self.lost = False
 
     def _call(self, fn: Callable[[], None]) -> None:
         if self.lost:
-            return
-        if self.writer.claim.run_id in self.beat.lost_runs:
-            self.lost = True
             return
         try:
             fn()
@@ -163,14 +155,16 @@ def train_claimed(Session, claims: queue.Claim | list[queue.Claim], worker: str,
 def _train_claimed(Session, claims: list[queue.Claim], worker: str, device: str, beat: Heartbeat) -> None:  # noqa: N803
     from wqe.rl.trainer import train_runs
 
-    cfgs, members = [], []
+    cfgs, members, by_ensemble = [], [], {}
     with Session() as s:
         for c in claims:
             run = s.get(Run, c.run_id)
-            members.append([MemberConfig(**m.config) for m in s.scalars(
-                select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))])
+            if run.ensemble_id not in by_ensemble:  # a pack's runs share one ensemble: load its members once
+                by_ensemble[run.ensemble_id] = [MemberConfig(**m.config) for m in s.scalars(
+                    select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
+            members.append(by_ensemble[run.ensemble_id])
             cfgs.append(TrainConfig(**run.config))
-    guards = [_RunGuard(StoreWriter(Session, c, worker), beat) for c in claims]
+    guards = [_RunGuard(StoreWriter(Session, c, worker, beat)) for c in claims]
     try:
         results = train_runs(cfgs, members, device=device, callbacks=guards)
         for g in guards:

@@ -63,6 +63,27 @@ def downsample(n: int, max_points: int) -> list[int]:
     return sorted({round(i * step) for i in range(max_points)})
 
 
+def cell_of(run: Run) -> dict[str, str]:
+    """A run's cell fields, as the response models name them."""
+    return {"env": run.env, "group": run.group_name, "aggregation": run.aggregation, "mode": run.mode}
+
+
+def run_row(run: Run) -> S.RunRow:
+    """A run as a row of the runs table."""
+    return S.RunRow(id=run.id, **cell_of(run), seed=run.seed, status=run.status, progress_step=run.progress_step,
+                    steps_total=run.steps_total, performance=_f(run.performance), error=run.error)
+
+
+def points_by_index(pts: dict[int, list[TestPoint]], max_points: int) -> tuple[dict[int, list[TestPoint]], list[int]]:
+    """The runs' test points grouped by test index, and the downsampled indices to show."""
+    by_idx: dict[int, list[TestPoint]] = defaultdict(list)
+    for plist in pts.values():
+        for tp in plist:
+            by_idx[tp.idx].append(tp)
+    idxs = sorted(by_idx)
+    return by_idx, [idxs[i] for i in downsample(len(idxs), max_points)]
+
+
 def csv_response(rows: list[dict[str, Any]], columns: list[str], filename: str) -> Response:
     """Rows as a CSV attachment (non-finite numbers as empty cells)."""
     buf = io.StringIO()
@@ -124,8 +145,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
         """A study: spec, axes, ensembles, failed runs."""
         st = study_or_404(s, name)
         ens = s.scalars(select(Ensemble).where(Ensemble.study_id == st.id).order_by(Ensemble.id)).all()
-        failed = [S.FailedRun(run_id=r.id, env=r.env, group=r.group_name, aggregation=r.aggregation, mode=r.mode,
-                              seed=r.seed, error=r.error)
+        failed = [S.FailedRun(run_id=r.id, **cell_of(r), seed=r.seed, error=r.error)
                   for r in s.scalars(select(Run).where(Run.study_id == st.id, Run.status == "failed"))]
         return S.StudyDetail(summary=summary(s, st), spec=st.spec, overrides=st.overrides or {},
                              envs=list(st.spec["envs"]), groups=list(dict.fromkeys(e.group_name for e in ens)),
@@ -187,18 +207,11 @@ def create_app(db_url: str | None = None) -> FastAPI:
                 q = q.where(col == val)
         out = []
         for e, g, a, m in sorted(s.execute(q).all()):
-            runs = cell_runs(s, st, e, g, a, m)
-            pts = test_points(s, [r.id for r in runs])
-            by_idx: dict[int, list[float]] = defaultdict(list)
-            steps: dict[int, int] = {}
-            for plist in pts.values():
-                for tp in plist:
-                    by_idx[tp.idx].append(tp.ret)
-                    steps.setdefault(tp.idx, tp.step)
-            idxs = sorted(by_idx)
-            keep = [idxs[i] for i in downsample(len(idxs), max_points)]
-            ests = [mean_ci(by_idx[i]) for i in keep]
-            out.append(S.CellCurve(env=e, group=g, aggregation=a, mode=m, runs=len(pts), step=[steps[i] for i in keep],
+            pts = test_points(s, [r.id for r in cell_runs(s, st, e, g, a, m)])
+            by_idx, keep = points_by_index(pts, max_points)
+            ests = [mean_ci([tp.ret for tp in by_idx[i]]) for i in keep]
+            out.append(S.CellCurve(env=e, group=g, aggregation=a, mode=m, runs=len(pts),
+                                   step=[by_idx[i][0].step for i in keep],
                                    mean=[_f(x.mean) for x in ests], ci_low=[_f(x.ci_low) for x in ests],
                                    ci_high=[_f(x.ci_high) for x in ests]))
         return out
@@ -215,12 +228,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
                                            Run.mode == mode, Run.status.in_(("done", "running")))).all()
         pts = test_points(s, [r.id for r in runs])
         n = len(ens.members)
-        by_idx: dict[int, list[TestPoint]] = defaultdict(list)
-        for plist in pts.values():
-            for tp in plist:
-                by_idx[tp.idx].append(tp)
-        idxs = sorted(by_idx)
-        keep = [idxs[i] for i in downsample(len(idxs), max_points)]
+        by_idx, keep = points_by_index(pts, max_points)
         w = [[None] * len(keep) for _ in range(n)]
         c = [[None] * len(keep) for _ in range(n)]
         for j, i in enumerate(keep):
@@ -264,11 +272,8 @@ def create_app(db_url: str | None = None) -> FastAPI:
     def get_run(run_id: int = RunId, s: Session = Depends(db)) -> S.RunInfo:
         """One run: cell, state, members, error."""
         r = run_or_404(s, run_id)
-        st = s.get(Study, r.study_id)
-        return S.RunInfo(id=r.id, study=st.name, env=r.env, group=r.group_name, aggregation=r.aggregation,
-                         mode=r.mode, seed=r.seed, status=r.status, attempts=r.attempts, worker=r.worker,
-                         progress_step=r.progress_step, steps_total=r.steps_total, performance=_f(r.performance),
-                         error=r.error, config=r.config, members=member_infos(s.get(Ensemble, r.ensemble_id)))
+        return S.RunInfo(**run_row(r).model_dump(), study=s.get(Study, r.study_id).name, attempts=r.attempts,
+                         worker=r.worker, config=r.config, members=member_infos(s.get(Ensemble, r.ensemble_id)))
 
     @app.get("/api/runs/{run_id}/points", response_model=S.RunPoints, tags=["runs"])
     def run_points(run_id: int = RunId, after_test: int = Query(-1, ge=-1, le=DB_INT),
@@ -317,9 +322,7 @@ def create_app(db_url: str | None = None) -> FastAPI:
         q = select(Run).where(Run.study_id == st.id).order_by(Run.id)
         if status:
             q = q.where(Run.status == status)
-        return [S.RunRow(id=r.id, env=r.env, group=r.group_name, aggregation=r.aggregation, mode=r.mode, seed=r.seed,
-                         status=r.status, progress_step=r.progress_step, steps_total=r.steps_total,
-                         performance=_f(r.performance), error=r.error) for r in s.scalars(q)]
+        return [run_row(r) for r in s.scalars(q)]
 
     # ---------------------------------------------------------------------------------------------- pages
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)

@@ -37,14 +37,19 @@ class StudyVersion(BaseModel):
     version: str
 
 
-class FailedRun(BaseModel):
-    """A failed run and why."""
+class Cell(BaseModel):
+    """A cell of a study: env, member group, aggregation, training mode."""
 
-    run_id: int
     env: str
     group: str
     aggregation: str
     mode: str
+
+
+class FailedRun(Cell):
+    """A failed run and why."""
+
+    run_id: int
     seed: int
     error: Optional[str]
 
@@ -90,13 +95,9 @@ class Tables(BaseModel):
     robust: list[dict[str, Any]]
 
 
-class CellCurve(BaseModel):
+class CellCurve(Cell):
     """Mean test return with a 95% CI band over the runs of one cell, downsampled."""
 
-    env: str
-    group: str
-    aggregation: str
-    mode: str
     runs: int
     step: list[int]
     mean: list[Optional[float]]
@@ -104,14 +105,10 @@ class CellCurve(BaseModel):
     ci_high: list[Optional[float]]
 
 
-class WeightTrace(BaseModel):
+class WeightTrace(Cell):
     """Mean W and action-choice fraction per member over training, for one ensemble and cell."""
 
     ensemble_id: int
-    env: str
-    group: str
-    aggregation: str
-    mode: str
     runs: int
     step: list[int]
     members: list[MemberInfo]
@@ -143,14 +140,10 @@ class Pairs(BaseModel):
     ci_diff: list[Optional[float]]
 
 
-class RunRow(BaseModel):
+class RunRow(Cell):
     """One run in a study's runs table."""
 
     id: int
-    env: str
-    group: str
-    aggregation: str
-    mode: str
     seed: int
     status: str
     progress_step: int
