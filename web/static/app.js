@@ -47,6 +47,7 @@ const wqe = (() => {
     select.replaceChildren(...values.map((v) => { const o = el("option", pair(v)[1]); o.value = pair(v)[0]; return o; }));
     if (keep && values.some((v) => String(pair(v)[0]) === old)) select.value = old;
   };
+  const memberName = (m) => esc(`${m.position}: ${m.role ? m.role + " " : ""}${m.label}`);
   const eta = (s) => s === null || s === undefined ? "-" : s > 3600 ? `${(s / 3600).toFixed(1)} h` : `${(s / 60).toFixed(1)} min`;
   const bar = (frac) => { const b = el("span", null, "bar"); const f = el("span"); f.style.width = `${Math.round(100 * frac)}%`; b.appendChild(f); return b; };
   const movingAverage = (ys, k) => ys.map((_, i) => {
@@ -169,7 +170,7 @@ const wqe = (() => {
       curveData.filter((c) => chosen.has(cellKey(c))).forEach((c, i) => {
         const color = COLORS[i % COLORS.length], name = esc(cellKey(c));
         traces.push({ x: c.step.concat([...c.step].reverse()), y: c.ci_high.concat([...c.ci_low].reverse()), fill: "toself",
-          type: "scatter", mode: "lines", line: { width: 0 }, fillcolor: color.replace("#", "#") + "33", hoverinfo: "skip",
+          type: "scatter", mode: "lines", line: { width: 0 }, fillcolor: color + "33", hoverinfo: "skip",
           showlegend: false, name: `${name} CI` });
         if (k > 1) traces.push({ x: c.step, y: c.mean, type: "scatter", mode: "lines", line: { color, width: 1 }, opacity: 0.35,
           name: `${name} raw`, showlegend: false });
@@ -211,7 +212,7 @@ const wqe = (() => {
         ? (m.role === "good" ? { color: COLORS[i % COLORS.length], width: 3 } : { color: "#9a9a9a", width: 1 })
         : { color: COLORS[i % COLORS.length], width: 2 };
       const mk = (series) => w.members.map((m, i) => ({ type: "scatter", mode: "lines", x: w.step, y: series[i],
-        name: esc(`${m.position}: ${m.role ? m.role + " " : ""}${m.label}`), line: style(m, i) }));
+        name: memberName(m), line: style(m, i) }));
       const lay = (t) => ({ title: { text: t }, xaxis: { title: { text: "training steps" } }, margin: { t: 40 },
         legend: { font: { size: 10 } }, yaxis: { range: [0, 1] } });
       Plotly.react("weights-plot", mk(w.weights), lay(`critic weights W (${w.runs} runs)`), PLOT_CONFIG);
@@ -260,7 +261,7 @@ const wqe = (() => {
       ], { xaxis: { title: { text: "training steps" } }, yaxis: { title: { text: "return" } }, margin: { t: 20 } }, PLOT_CONFIG);
       const steps = data.tests.map((t) => t.step);
       const mk = (f) => info.members.map((m, i) => ({ x: steps, y: data.tests.map((t) => f(t, i)), mode: "lines",
-        name: esc(`${m.position}: ${m.role ? m.role + " " : ""}${m.label}`),
+        name: memberName(m),
         line: m.role === "bad" ? { color: "#9a9a9a", width: 1 } : { color: COLORS[i % COLORS.length], width: 2 } }));
       const lay = (t) => ({ title: { text: t }, xaxis: { title: { text: "training steps" } }, margin: { t: 40 }, legend: { font: { size: 10 } } });
       Plotly.react("weights-plot", mk((t, i) => t.weights[i]), lay("critic weights W"), PLOT_CONFIG);
