@@ -143,8 +143,5 @@ def choose(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.ndarray 
 
 
 def choose_np(q: np.ndarray, weights_raw: np.ndarray | None, strategy: str) -> np.ndarray:
-    """:func:`choose` for numpy input, returning numpy indices (the acting path, a few microseconds)."""
-    fast = _scores_finite(q, weights_raw, strategy)
-    if fast is None:
-        fast = _scores_safe(q, weights_raw, strategy).numpy()
-    return np.argmax(fast, axis=-1)
+    """:func:`choose` returning numpy indices (the acting path: the finite case never leaves numpy)."""
+    return np.argmax(scores(q, weights_raw, strategy).numpy(), axis=-1)
