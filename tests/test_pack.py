@@ -1,5 +1,6 @@
 """Runs trained in lockstep in one process (a pack): each run's numbers must not depend on its pack-mates."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -45,19 +46,42 @@ def test_packed_runs_equal_the_same_runs_trained_alone(env):
     assert curves(packed[0])[0] != curves(packed[2])[0]  # the runs really are different runs
 
 
-def test_one_run_reproduces_the_trainer_before_packing():
-    # Pendulum returns of this exact run, recorded from the single-run trainer before runs could be packed
-    # (commit 72d8687), on this machine kind. The random phase (200 steps: episodes 1-2, tests 0-1) must be
-    # identical: same seeds, streams, env and initialisation. Trained numbers then drift by float rounding
-    # (the fused Adam kernel rounds differently from the old foreach passes, and the drift compounds), so
-    # the first trained episode must agree to 1e-6 and nothing later is compared.
-    cfg = train_config(env="pendulum", steps=600, seed=5, mode="online", test_interval=1)
-    res = train(cfg, MEMBERS, device="cpu")
-    episodes, tests = [e.ret for e in res.episodes], [t.ret for t in res.tests]
-    assert episodes[:2] == [-4193.553817607551, -4433.975406825172]
-    assert tests[:2] == [-4624.315653681045, -4624.315653681045]
-    assert episodes[2] == pytest.approx(-4057.4306526007904, rel=1e-6)
-    assert tests[2] == pytest.approx(-4689.847781201764, rel=1e-6)
+def test_a_run_follows_its_documented_random_streams():
+    # What a seed means, checked against an independent rollout computed here, on this machine (never against
+    # floats recorded elsewhere: other CPUs round the network's matrix products differently). The six streams
+    # of a run are SeedSequence(seed).spawn(6) = init, replay, noise, random policy, train env, test env; the
+    # first observation_steps (200 here: episodes 1-2) act uniformly at random from the policy stream, and the
+    # greedy test episodes before any training (step 0 and after episode 1) act with the untrained ensemble
+    # initialised from the init stream.
+    seed, members = 5, MEMBERS
+    cfg = train_config(env="pendulum", steps=600, seed=seed, mode="online", test_interval=1)
+    res = train(cfg, members, device="cpu")
+    s_init, _, _, s_policy, s_env, s_eval = [int(q.generate_state(1, np.uint64)[0] >> 1)
+                                             for q in np.random.SeedSequence(seed).spawn(6)]
+    env = gym.make("wqe/PendulumSwingup-v0")
+    policy = np.random.default_rng(s_policy)
+    low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
+    random_returns = []
+    for episode in range(2):
+        env.reset(seed=s_env if episode == 0 else None)
+        ret, done = 0.0, False
+        while not done:
+            _, r, term, trunc, _ = env.step(policy.uniform(low, high).astype(np.float32))
+            ret, done = ret + r, term or trunc
+        random_returns.append(ret)
+    assert [e.ret for e in res.episodes[:2]] == random_returns
+
+    untrained = Ensemble(members, 3, 1, high, strategy=cfg.aggregation, seed=s_init)
+    obs, _ = env.reset(seed=s_eval)
+    ret, done = 0.0, False
+    while not done:
+        a, _ = untrained.act(obs)
+        obs, r, term, trunc, _ = env.step(np.clip(a, low, high).astype(np.float32))
+        ret, done = ret + r, term or trunc
+    assert res.tests[0].ret == res.tests[1].ret == ret  # nothing trains during the random phase
+    assert res.tests[2].ret != ret and res.episodes[2].ret not in random_returns  # training has started
+    other = train(cfg.model_copy(update={"seed": seed + 1}), members, device="cpu")
+    assert [e.ret for e in other.episodes[:2]] != random_returns  # another seed is another rollout
 
 
 def test_runs_with_other_shapes_or_lengths_cannot_share_a_pack():

@@ -157,6 +157,36 @@ def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
         assert s.scalar(select(func.count()).select_from(EpisodeReturn)) == 0 and new.attempt == 2
 
 
+@pytest.mark.parametrize("moment", ["claim committed", "pack finishing"])
+def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatch, moment):
+    # The race behind issue 10's flaky SIGINT test: a Ctrl-C that lands right after a claim commits (before
+    # the worker holds the claims) left the runs "running" until their lease expired. Deliver SIGINT to this
+    # process at exactly that moment, and at the moment a pack's first run is recorded done.
+    from wqe.study import worker
+
+    new_study(sqlite_url, runs=1, steps=100)  # 4 one-episode runs of one ensemble
+    target = (queue, "claim_pack") if moment == "claim committed" else (queue, "finish")
+    original = getattr(*target)
+    fired = []
+
+    def then_interrupt(*args, **kwargs):
+        out = original(*args, **kwargs)
+        if not fired:
+            fired.append(True)
+            os.kill(os.getpid(), signal.SIGINT)  # Python raises it at the next bytecode
+        return out
+
+    monkeypatch.setattr(*target, then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        worker.work(sqlite_url, pack=2)
+    with sessions(make_engine(sqlite_url))() as s:
+        states = dict(s.execute(select(Run.status, func.count()).group_by(Run.status)).all())
+        pending = s.scalars(select(Run).where(Run.status == "pending")).all()
+    assert states.get("running", 0) == 0, states
+    assert states == ({"pending": 4} if moment == "claim committed" else {"done": 1, "pending": 3}), states
+    assert all(r.attempts == 0 and r.worker is None for r in pending)  # a given-back attempt is not counted
+
+
 def test_bad_database_url_and_unreachable_server_are_one_line(tmp_path):
     for url, msg in (("postgresql+psycopg://nobody@127.0.0.1:1/x", "cannot open database"),
                      ("mysql+nosuchdriver://x/y", "bad database URL")):

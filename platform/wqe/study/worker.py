@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import signal
 import threading
 import time
 import traceback
-from typing import Any, Callable, TypeVar
+from contextlib import contextmanager
+from typing import Any, Callable, Iterator, TypeVar
 
 from sqlalchemy import select
 from sqlalchemy.exc import DBAPIError, OperationalError
@@ -188,10 +190,27 @@ def _finish(Session, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
         queue.finish(s, claim, worker, perf, error)
 
 
+@contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Hold Ctrl-C (SIGINT) back until the block is done, then raise it: a claim that commits is always
+    bound to a name the caller can release, and a release is never cut in half."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread receives signals
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            raise KeyboardInterrupt
+
+
 def work(url: str | None, study_ids: list[int] | None = None, forever: bool = False, device: str = "cpu",
          poll_s: float = 5.0, pack: int = 1) -> int:
     """Claim and train runs (``pack`` compatible ones at a time, in lockstep) until the queue is empty (or
-    forever); returns how many runs this worker ended."""
+    forever); returns how many runs this worker ended. Ctrl-C gives the runs in hand back to the queue."""
     import torch
 
     torch.set_num_threads(1)
@@ -201,32 +220,41 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
     me = queue.worker_id()
     n = 0
     last_reap = 0.0
-    while True:
-        if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
-            with Session() as s:
-                with_retry(lambda: queue.reap(s), "reaping expired leases")
-            last_reap = time.monotonic()
-        with Session() as s:
-            claims = with_retry(lambda: queue.claim_pack(s, me, study_ids, pack), "claiming runs")
-        if not claims:
-            # Before calling the queue empty, return runs of dead workers to it (they may be ours to finish).
-            with Session() as s:
-                if with_retry(lambda: queue.reap(s), "reaping expired leases"):
-                    last_reap = time.monotonic()
-                    continue
-        if not claims:
-            if not forever:
-                return n
-            time.sleep(poll_s)
-            continue
-        try:
+    claims: list[queue.Claim] = []
+    try:
+        while True:
+            if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
+                with Session() as s:
+                    with_retry(lambda: queue.reap(s), "reaping expired leases")
+                last_reap = time.monotonic()
+            # Ctrl-C between a claim's commit and this assignment would strand the runs as "running" until
+            # their lease expired: the claim is one uninterruptible step.
+            with interrupts_deferred(), Session() as s:
+                claims = with_retry(lambda: queue.claim_pack(s, me, study_ids, pack), "claiming runs")
+            if not claims:
+                # Before calling the queue empty, return runs of dead workers to it (they may be ours to finish).
+                with Session() as s:
+                    if with_retry(lambda: queue.reap(s), "reaping expired leases"):
+                        last_reap = time.monotonic()
+                        continue
+                if not forever:
+                    return n
+                time.sleep(poll_s)
+                continue
             train_claimed(Session, claims, me, device)
-        except KeyboardInterrupt:
-            with Session() as s:
+            n += len(claims)
+            claims = []
+    except KeyboardInterrupt:
+        if claims:  # runs already finished stay finished: release only touches runs still running as ours
+            with interrupts_deferred():
                 for c in claims:
-                    queue.release(s, c, me)
-            raise
-        n += len(claims)
+                    with_retry(lambda c=c: _release(Session, c, me), f"releasing run {c.run_id}")
+        raise
+
+
+def _release(Session, claim: queue.Claim, worker: str) -> None:  # noqa: N803
+    with Session() as s:  # a fresh session per try: a failed one must not be reused
+        queue.release(s, claim, worker)
 
 
 def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1) -> None:
