@@ -220,7 +220,9 @@ def test_workers_drain_a_queue_exactly_once(backend, workers, request, capsys):
 def test_kill_9_worker_mid_run_is_requeued_and_finishes(backend, request, capsys):
     url = request.getfixturevalue("pg_url" if backend == "postgresql" else "sqlite_url")
     new_study(url, runs=1, steps=1200)  # 4 runs of 12 episodes
-    procs = [start_worker(url, lease=4) for _ in range(2)]
+    # A short lease so the killed worker's run comes back soon; 8 s leaves a loaded machine's heartbeats (every
+    # 2 s) slack, so a live worker never loses its run to the reaper.
+    procs = [start_worker(url, lease=8) for _ in range(2)]
     S = sessions(make_engine(url))
     victim = None
     t0 = time.time()
@@ -236,7 +238,7 @@ def test_kill_9_worker_mid_run_is_requeued_and_finishes(backend, request, capsys
     pid = int(victim.worker.rsplit(":", 1)[1])
     os.kill(pid, signal.SIGKILL)
     survivors = [p for p in procs if p.pid != pid]
-    survivors.append(start_worker(url, lease=4))  # as a new worker joining later would
+    survivors.append(start_worker(url, lease=8))  # as a new worker joining later would
     for p in survivors:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err
@@ -269,6 +271,13 @@ def test_two_writers_and_the_dashboard_share_sqlite_for_a_minute(sqlite_url, cap
                     if time.time() - t0 > 10:
                         bad.append(f"{path}: {err}")
             time.sleep(0.1)
+        # The writers must have finished runs meanwhile; on a slow or busy machine give them the time they need.
+        deadline = time.time() + 600
+        while time.time() < deadline:
+            with sessions(make_engine(sqlite_url))() as s:
+                if s.scalar(select(func.count()).select_from(Run).where(Run.status == "done")) >= 2:
+                    break
+            time.sleep(0.5)
     finally:
         for w in workers:
             w.send_signal(signal.SIGINT)
@@ -317,10 +326,12 @@ def test_sqlite_locked_by_another_writer(sqlite_url, capsys):
     new_study(sqlite_url, runs=2, steps=400)
     procs = [start_worker(sqlite_url) for _ in range(2)]
     S = sessions(make_engine(sqlite_url))
+    deadline = time.time() + 600
     while True:
         with S() as s:
             if s.scalar(select(func.count()).select_from(EpisodeReturn)) >= 2:
                 break
+        assert time.time() < deadline and all(p.poll() is None for p in procs), "the workers never started"
         time.sleep(0.2)
     con = sqlite3.connect(sqlite_url.replace("sqlite:///", ""), isolation_level=None)
     con.execute("BEGIN EXCLUSIVE")  # another writer holds the database for 8 seconds

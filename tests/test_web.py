@@ -171,11 +171,13 @@ def test_real_browser(filled_db, tmp_path):
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(100):
+        deadline = time.time() + 180  # the server's imports can take long on a busy machine
+        while True:
             try:
                 socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
                 break
             except OSError:
+                assert server.poll() is None and time.time() < deadline, "the dashboard server did not start"
                 time.sleep(0.1)
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=[
