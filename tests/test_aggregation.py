@@ -1,4 +1,4 @@
-"""Aggregation strategies (Eq. 3-5) against hand-worked numbers and invariants."""
+"""Aggregation strategies (Eq. 7-9) against hand-worked numbers and invariants."""
 
 import math
 
@@ -137,7 +137,7 @@ finite = st.floats(-1e6, 1e6, allow_nan=False, width=64)
 @given(arrays(np.float64, (3, 4), elements=finite), arrays(np.float64, (3,), elements=st.floats(-20, 20)),
        arrays(np.float64, (3, 1), elements=finite))
 def test_softmax_strategies_invariant_to_per_critic_shift(q, w, shift):
-    # Eq. 3 is a softmax per critic, so adding a constant to one critic's row changes nothing.
+    # Eq. 7 is a softmax per critic, so adding a constant to one critic's row changes nothing.
     for strategy in ("softmax_average", "softmax_tderror"):
         a = scores(q, w, strategy)
         b = scores(q + shift, w, strategy)

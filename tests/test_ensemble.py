@@ -169,7 +169,7 @@ def test_full_update_steps_match_reference(td_units):
         for name in fast:
             for a, b in zip(fast[name], slow[name]):
                 assert torch.allclose(a, b, atol=2e-5, rtol=1e-4), (i, name, (a - b).abs().max())
-    # Eq. 6 on the same TD errors: the hand-derived gradient and Adam equal autograd + torch.optim.Adam.
+    # Eq. 10 on the same TD errors: the hand-derived gradient and Adam equal autograd + torch.optim.Adam.
     assert np.allclose(ens.w_raw, w_raw.detach().numpy(), atol=1e-6)
     assert not np.allclose(ens.w_raw, 0.0)
 

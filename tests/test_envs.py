@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from wqe.envs import CARTPOLE_ID, PENDULUM_ID, make_env, resolve_env
-from wqe.envs.grl import (BatchCartPole, BatchPendulum, PendulumParams, pendulum_derivative, pendulum_energy,
-                          rk4, wrap_angle)
+from wqe.envs import CARTPOLE_CORRECTED_ID, CARTPOLE_ID, PENDULUM_ID, make_env, resolve_env
+from wqe.envs.grl import (BatchCartPole, BatchPendulum, CartPoleParams, PendulumParams, cartpole_derivative,
+                          pendulum_derivative, pendulum_energy, rk4, wrap_angle)
+from wqe.study.spec import find_spec, parse_spec
 
-# --- an independent reference: scalar equations typed from authors-code.md section 5, integrated with a
-# --- fine fixed-step midpoint rule (a different method, 200 sub-steps per control step).
+# --- an independent reference: scalar equations typed from GRL's pendulum.cpp and cart_pole.cpp (permalinks in
+# --- docs/authors-code.md, "GRL's tasks"), integrated with a fine fixed-step midpoint rule (a different method,
+# --- 200 sub-steps per control step).
 
 
 def ref_pendulum_acc(th, w, u):
@@ -59,17 +61,28 @@ def test_pendulum_matches_independent_integration():
     assert total == pytest.approx(total_ref, rel=1e-6)
 
 
-@pytest.mark.parametrize("quirk", [False, True])
-def test_cartpole_matches_independent_integration(quirk):
+def _paper_cartpole_env() -> str:
+    """The env the paper-reproducing cart-pole spec runs (so the test follows the spec, not a constant)."""
+    spec = parse_spec(find_spec("cartpole-groups").read_text())
+    assert spec.envs == ["cartpole"] and not spec.env_options
+    return spec.envs[0]
+
+
+@pytest.mark.parametrize("variant", ["paper", "corrected"])
+def test_cartpole_matches_independent_integration(variant):
+    # The paper's cart-pole is GRL's code, whose centripetal term squares theta (it reads state[1] where
+    # theta_dot is meant); the corrected variant squares theta_dot.
+    grl = variant == "paper"
     rng = np.random.default_rng(2)
     actions = rng.uniform(-15, 15, size=40)
-    env = make_env(CARTPOLE_ID, grl_quirk=quirk) if quirk else make_env(CARTPOLE_ID)
+    env = make_env(_paper_cartpole_env() if grl else "cartpole-corrected")
+    assert env.unwrapped.spec.id == (CARTPOLE_ID if grl else CARTPOLE_CORRECTED_ID)
     env.reset(seed=3)
     s = list(env.unwrapped.state)  # [x, theta, x_dot, theta_dot], theta from upright
     assert s[0] == 0 and abs(s[1] - math.pi) <= 0.05 and s[2] == 0 and s[3] == 0
 
     def f(z, u):
-        xdd, thdd = ref_cartpole_acc(z[1], z[1] if quirk else z[3], u)
+        xdd, thdd = ref_cartpole_acc(z[1], z[1] if grl else z[3], u)
         return [z[2], z[3], xdd, thdd]
 
     for u in actions:
@@ -80,13 +93,43 @@ def test_cartpole_matches_independent_integration(quirk):
     assert np.allclose(env.unwrapped.state, s, atol=1e-5)
 
 
-def test_cartpole_quirk_changes_dynamics():
-    a, b = BatchCartPole(1), BatchCartPole(1, grl_quirk=True)
+def test_cartpole_variants_differ_and_the_old_id_names_what_it_ran():
+    a, b = BatchCartPole(1, dynamics="corrected"), BatchCartPole(1, dynamics="grl")
     rng = np.random.default_rng(0)
     a.reset(np.random.default_rng(5)), b.reset(np.random.default_rng(5))
     for u in rng.uniform(-15, 15, size=30):
         a.step(np.array([[u]])), b.step(np.array([[u]]))
     assert not np.allclose(a.state, b.state)
+    assert resolve_env("cartpole").key != resolve_env("cartpole-corrected").key
+    assert resolve_env("wqe/CartPoleSwingup-v0").key == "cartpole-corrected"  # earlier versions ran textbook physics
+    with pytest.raises(ValueError, match="chosen by the env"):
+        make_env("cartpole", dynamics="corrected")
+
+
+@pytest.mark.parametrize("dynamics", ["grl", "corrected"])
+def test_cartpole_end_stop_as_grl(dynamics):
+    # GRL's end stop (cart_pole.cpp): beyond |x| > 2.4 and moving outward, x stops changing and an outward
+    # acceleration is zeroed; moving back inward, the free equations hold. Hand-worked at theta = theta_dot = 0:
+    # temp = F / 1.1, theta_dd = -temp / (0.5 (4/3 - 0.1/1.1)), x_dd = temp - 0.05 theta_dd / 1.1 (14.63 at 15 N).
+    f = cartpole_derivative(CartPoleParams(), dynamics)
+    free = 15 / 1.1 + 0.05 * (15 / 1.1) / (0.5 * (4 / 3 - 0.1 / 1.1)) / 1.1
+    assert free == pytest.approx(14.63, abs=0.005)
+
+    def d(x, xd, force):
+        return f(np.array([[x, 0.0, xd, 0.0]]), np.array([[force]]))[0]
+
+    inward = d(2.5, -1.0, 15.0)  # beyond the right stop, moving back in, pushed outward: not stopped
+    assert inward[0] == -1.0 and inward[2] == pytest.approx(free)
+    outward = d(2.5, 1.0, 15.0)  # moving out, pushed out: stopped
+    assert outward[0] == 0.0 and outward[2] == 0.0
+    braking = d(2.5, 1.0, -15.0)  # moving out, pushed in: position held, the inward acceleration acts
+    assert braking[0] == 0.0 and braking[2] == pytest.approx(-free)
+    left_in = d(-2.5, 1.0, -15.0)  # the mirror image on the left
+    assert left_in[0] == 1.0 and left_in[2] == pytest.approx(-free)
+    left_out = d(-2.5, -1.0, -15.0)
+    assert left_out[0] == 0.0 and left_out[2] == 0.0
+    inside = d(2.3, 1.0, 15.0)  # inside the stops nothing is held
+    assert inside[0] == 1.0 and inside[2] == pytest.approx(free)
 
 
 def test_pendulum_energy_conserved_without_friction_and_input():
@@ -129,7 +172,7 @@ def test_pendulum_rest_reward_and_clipping():
     assert rb[0] == pytest.approx(-5 * wrap_angle(b.state[:, 0])[0] ** 2 - 0.1 * b.state[0, 1] ** 2 - 9.0)
 
 
-@pytest.mark.parametrize("env_id,length", [(PENDULUM_ID, 100), (CARTPOLE_ID, 200)])
+@pytest.mark.parametrize("env_id,length", [(PENDULUM_ID, 100), (CARTPOLE_ID, 200), (CARTPOLE_CORRECTED_ID, 200)])
 def test_episodes_truncate_at_time_limit(env_id, length):
     env = make_env(env_id)
     env.reset(seed=0)
@@ -154,7 +197,7 @@ def test_batch_equals_single_steps():
             assert np.allclose(o, ob[i:i + 1], atol=1e-12) and np.allclose(r, rb[i], atol=1e-12)
 
 
-@pytest.mark.parametrize("env_id", [PENDULUM_ID, CARTPOLE_ID])
+@pytest.mark.parametrize("env_id", [PENDULUM_ID, CARTPOLE_ID, CARTPOLE_CORRECTED_ID])
 def test_check_env(env_id):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # unbounded velocity observations and non-unit action ranges are by design

@@ -87,7 +87,7 @@ def test_tiny_study_on_two_workers_exports_what_the_curves_say(tmp_path):
     for r in reg:
         a = np.mean(cells[("pendulum", "pair", "average", r["mode"])])
         b = np.mean(cells[("pendulum", "pair", "softmax_tderror", r["mode"])])
-        # with two aggregations, Eq. 7 gives 1 to the worse and 0 to the better (0 each on a tie)
+        # with two aggregations, Eq. 11 gives 1 to the worse and 0 to the better (0 each on a tie)
         exp_a, exp_b = (1.0, 0.0) if a < b else (0.0, 1.0) if b < a else (0.0, 0.0)
         assert float(r["average"]) == exp_a and float(r["softmax_tderror"]) == exp_b
 

@@ -1,13 +1,13 @@
-"""Scoring the ensemble's candidate actions (paper Section 3.1, Eq. 3-5).
+"""Scoring the ensemble's candidate actions (paper Section 3.1, Eq. 7-9).
 
 Every actor ``j`` proposes an action ``a_j``; every critic ``i`` scores every action, giving the matrix
 ``q[i, j] = Q_i(s, a_j)``. A strategy turns that matrix into one score per action and the ensemble acts with
-the argmax actor (Eq. 5):
+the argmax actor (Eq. 9):
 
 - ``average``: ``mean_i q[i, j]`` (Q-averaging, the ACE baseline).
-- ``softmax_average``: ``mean_i softmax_j(q[i, :])[j]``, uniform W (Eq. 3 without Eq. 4's weights).
-- ``tderror``: ``sum_i w_i q[i, j]`` with ``W = softmax(W_raw)`` (Eq. 4 on raw Q).
-- ``softmax_tderror``: ``sum_i w_i softmax_j(q[i, :])[j]`` (Eq. 3 + Eq. 4, the full model).
+- ``softmax_average``: ``mean_i softmax_j(q[i, :])[j]``, uniform W (Eq. 7 without Eq. 8's weights).
+- ``tderror``: ``sum_i w_i q[i, j]`` with ``W = softmax(W_raw)`` (Eq. 8 on raw Q).
+- ``softmax_tderror``: ``sum_i w_i softmax_j(q[i, :])[j]`` (Eq. 7 + Eq. 8, the full model).
 
 Non-finite input (a diverged critic or actor), documented behaviour:
 
@@ -31,7 +31,7 @@ import torch
 
 Strategy = Literal["average", "softmax_average", "tderror", "softmax_tderror"]
 STRATEGIES: tuple[str, ...] = ("average", "softmax_average", "tderror", "softmax_tderror")
-#: Strategies whose critic weights W are learned (Eq. 6); the others keep W uniform.
+#: Strategies whose critic weights W are learned (Eq. 10); the others keep W uniform.
 WEIGHTED_STRATEGIES: tuple[str, ...] = ("tderror", "softmax_tderror")
 
 
@@ -43,7 +43,7 @@ def check_strategy(strategy: str) -> str:
 
 
 def critic_weights(weights_raw: torch.Tensor | np.ndarray, valid: torch.Tensor | None = None) -> torch.Tensor:
-    """W = softmax(W_raw) over the last axis (Eq. 4), restricted to ``valid`` critics; float64."""
+    """W = softmax(W_raw) over the last axis (Eq. 8), restricted to ``valid`` critics; float64."""
     w_raw = torch.as_tensor(weights_raw, dtype=torch.float64)
     ok = torch.isfinite(w_raw)
     if valid is not None:
@@ -64,7 +64,7 @@ def scores(
     """Score each candidate action: ``q`` is ``[..., n_critics, n_actions]``, the result ``[..., n_actions]``.
 
     ``weights_raw`` (``[..., n_critics]``) is only read by the ``tderror`` strategies; ``None`` means zeros.
-    The ensemble's action is the argmax of the result (Eq. 5).
+    The ensemble's action is the argmax of the result (Eq. 9).
     """
     check_strategy(strategy)
     fast = _scores_finite(q, weights_raw, strategy)
@@ -97,7 +97,7 @@ def _scores_safe(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.nd
     # Invalid entries never enter the arithmetic: they are zeroed here and masked out below.
     usable = finite & critic_ok.unsqueeze(-1) & action_ok.unsqueeze(-2)
     if strategy in ("softmax_average", "softmax_tderror"):
-        # Eq. 3: each critic as a softmax policy over the valid actions, via log-sum-exp.
+        # Eq. 7: each critic as a softmax policy over the valid actions, via log-sum-exp.
         logits = torch.where(usable, q64, torch.full_like(q64, -torch.inf))
         row_ok = usable.any(dim=-1, keepdim=True)
         logits = torch.where(row_ok, logits, torch.zeros_like(logits))
@@ -105,7 +105,7 @@ def _scores_safe(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.nd
     else:
         per_critic = torch.where(usable, q64, torch.zeros_like(q64))
 
-    # Eq. 4: q_w = W^T Q. A weighted sum with weights summing to one cannot overflow on finite input.
+    # Eq. 8: q_w = W^T Q. A weighted sum with weights summing to one cannot overflow on finite input.
     out = (w.unsqueeze(-1) * per_critic).sum(dim=-2)
     return torch.where(action_ok, out, torch.full_like(out, -torch.inf))
 
@@ -138,7 +138,7 @@ def _scores_finite(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.
 
 
 def choose(q: torch.Tensor | np.ndarray, weights_raw: torch.Tensor | np.ndarray | None, strategy: str) -> torch.Tensor:
-    """Index of the acting actor, ``argmax`` of :func:`scores` (Eq. 5); ties go to the lowest index."""
+    """Index of the acting actor, ``argmax`` of :func:`scores` (Eq. 9); ties go to the lowest index."""
     return torch.argmax(scores(q, weights_raw, strategy), dim=-1)
 
 

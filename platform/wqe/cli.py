@@ -56,8 +56,8 @@ def members_from_toml(path: Path) -> list:
 
 @app.command()
 def train(
-    env: str = typer.Option("wqe/PendulumSwingup-v0", help="task id or alias (pendulum, cartpole, swimmer, halfcheetah)"),
-    group: str = typer.Option("1good3bad", help="preset member group (3good, 1good1bad, 1good3bad, 1good7bad, best_single)"),
+    env: str = typer.Option("wqe/PendulumSwingup-v0", help="task id or alias (pendulum, cartpole, cartpole-corrected, swimmer, halfcheetah)"),
+    group: str = typer.Option("1good3bad", help="preset member group (3good, 1good1bad, 1good2bad, 1good3bad, 1good7bad, best_single)"),
     members: Optional[Path] = typer.Option(None, help="TOML file with [[members]] tables, instead of --group"),
     aggregation: str = typer.Option("softmax_tderror", help="average, softmax_average, tderror or softmax_tderror"),
     mode: str = typer.Option("online", help="online or alternate"),
@@ -69,7 +69,11 @@ def train(
     test_interval: int = typer.Option(10, help="training episodes between greedy test episodes"),
     metric_window: int = typer.Option(20, help="last test returns averaged into the performance"),
     td_units: str = typer.Option("scaled", help="TD errors for W: scaled (paper) or env (divided by reward scale)"),
-    weight_lr: float = typer.Option(1e-4, help="Adam learning rate of the critic weights W_raw (Eq. 6)"),
+    weight_lr: float = typer.Option(1e-4, help="Adam learning rate of the critic weights W_raw (Eq. 10)"),
+    member_epsilon: float = typer.Option(0.0, help="online mode: chance per training step that a random member "
+                                         "acts instead of the ensemble (the authors' code: 0.05)"),
+    random_start: bool = typer.Option(False, help="pendulum: uniform random training starts, as GRL trains "
+                                      "(test episodes always start hanging down)"),
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
     threads: int = typer.Option(1, help="torch CPU threads (1 keeps runs reproducible and parallel-friendly)"),
     out: Optional[Path] = typer.Option(None, help="write curves, W trace and action counts as JSON here"),
@@ -86,9 +90,12 @@ def train(
     try:
         cfg = train_config(env=env, aggregation=aggregation, mode=mode, steps=steps, seed=seed,
                            test_interval=test_interval, metric_window=metric_window, td_units=td_units,
-                           weight_lr=weight_lr)
+                           weight_lr=weight_lr, member_epsilon=member_epsilon,
+                           env_options={"random_start": True} if random_start else {})
     except (ConfigError, ValueError) as err:
         fail(str(err))
+    if random_start and resolve_env(cfg.env).key != "pendulum":
+        fail("--random-start is an option of the pendulum swing-up only")
     if members is not None:
         member_list = members_from_toml(members)
     else:
@@ -144,8 +151,10 @@ def envs() -> None:
     """List the tasks and their aliases."""
     from wqe.envs import ENVS
 
+    notes = {"cartpole": "GRL's dynamics, as the paper ran them", "cartpole-corrected": "textbook physics"}
     for env_id, info in ENVS.items():
-        typer.echo(f"{env_id:<26} alias {info.key:<12} episode {info.episode_steps} steps")
+        note = f"  ({notes[info.key]})" if info.key in notes else ""
+        typer.echo(f"{env_id:<32} alias {info.key:<18} episode {info.episode_steps} steps{note}")
 
 
 @app.command("presets")
@@ -154,6 +163,9 @@ def list_presets() -> None:
     from wqe.rl import presets
 
     for env_key in presets.preset_envs():
+        if env_key in presets.PRESETS_OF:
+            typer.echo(f"{env_key}: the {presets.PRESETS_OF[env_key]} groups")
+            continue
         for name in presets.GROUP_NAMES:
             typer.echo(f"{env_key} {name}:")
             for m in presets.group(env_key, name):

@@ -2,7 +2,7 @@
 
 - :func:`mean_ci`: mean and a Student-t 95% confidence interval over runs (the paper's CI over 30 or 10 runs;
   with few runs the t quantile is honest where 1.96 is not).
-- :func:`relative_regret`: Eq. 7, average relative regret summed over envs and groups.
+- :func:`relative_regret`: Eq. 11, average relative regret summed over envs and groups.
 - :func:`paired_difference`: mean and CI of per-ensemble differences between two aggregations.
 - :func:`iqm`, :func:`stratified_bootstrap_ci`, :func:`probability_of_improvement`: rliable's aggregates
   (Agarwal et al., 2021).
@@ -42,7 +42,7 @@ def mean_ci(x: Sequence[float], level: float = 0.95) -> Estimate:
 
 
 def relative_regret(perf: Mapping[tuple[str, str], Mapping[str, float]]) -> dict[str, float]:
-    """Eq. 7: ``R(k) = sum_{e,g} |(max_l p_egl - p_egk) / (max_l p_egl - min_l p_egl)|``.
+    """Eq. 11: ``R(k) = sum_{e,g} |(max_l p_egl - p_egk) / (max_l p_egl - min_l p_egl)|``.
 
     ``perf[(env, group)][aggregation]`` is the cell's mean performance. A cell where every aggregation ties
     (max = min) adds 0 to every aggregation: nobody is worse than the best there. A cell missing an

@@ -5,7 +5,7 @@ Column names are stable (they are the CSV exports' headers):
   best-single baseline has aggregation ``best_single``; its one set of runs is listed under every mode of
   the study, since a single member acts the same in both modes. Random-ensemble studies add rows with group
   ``random``: every run of every random ensemble pooled (the paper's Swimmer numbers).
-- ``regret``: mode, then one column per aggregation (Eq. 7 summed over envs and groups), one row per mode.
+- ``regret``: mode, then one column per aggregation (Eq. 11 summed over envs and groups), one row per mode.
 - ``paired``: env, mode, a, b, n, mean_diff, ci_low, ci_high: per-ensemble differences a - b, for studies
   where several aggregations ran on the same ensembles and seeds.
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average.

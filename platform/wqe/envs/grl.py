@@ -1,8 +1,8 @@
 """The GRL swing-up tasks of the paper (Section 4), with batched dynamics.
 
-Constants, equations, integration and rewards follow GRL (``wcaarls/grl``) as read in
-``shared/reference/authors-code.md`` section 5. The physics works on arrays of shape ``[R, state_dim]`` so that
-R environments step in one array operation; :class:`GRLSwingupEnv` is the thin gymnasium face (R = 1).
+Constants, equations, integration and rewards follow GRL (``wcaarls/grl``; docs/authors-code.md, section
+"GRL's tasks", gives the permalinks). The physics works on arrays of shape ``[R, state_dim]`` so that R
+environments step in one array operation; :class:`GRLSwingupEnv` is the thin gymnasium face (R = 1).
 
 Angles: the physical state measures theta from upright (0 = up, pi = hanging down). Observations use GRL's
 observed angle ``phi = theta + pi`` (0 when hanging, pi when upright), as the authors' wrapper did, in
@@ -12,7 +12,7 @@ trigonometric form.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Literal, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -96,23 +96,35 @@ class CartPoleParams:
     start_noise: float = 0.1  # theta = pi + U[-0.05, 0.05)
 
 
-def cartpole_derivative(p: CartPoleParams, grl_quirk: bool = False) -> Derivative:
-    """d/dt [x, theta, x_dot, theta_dot]; ``grl_quirk`` uses theta^2 for the centripetal term, as GRL does."""
+CartPoleDynamics = Literal["grl", "corrected"]
+
+
+def cartpole_derivative(p: CartPoleParams, dynamics: CartPoleDynamics = "grl") -> Derivative:
+    """d/dt [x, theta, x_dot, theta_dot] of the Barto/Sutton cart-pole with GRL's end stop.
+
+    ``dynamics = "grl"`` is GRL's ``cart_pole.cpp`` as the paper ran it: with the end stop on, its code reads
+    theta where theta_dot is meant, so the centripetal term is ``m_p l theta^2 sin(theta)``. ``"corrected"``
+    uses the textbook ``theta_dot^2``. The two are different tasks (``cartpole`` and ``cartpole-corrected``).
+    """
+    if dynamics not in ("grl", "corrected"):
+        raise ValueError(f"unknown cart-pole dynamics {dynamics!r}: choose grl or corrected")
     M = p.m_cart + p.m_pole
     pml = p.m_pole * p.l
 
     def f(s: np.ndarray, u: np.ndarray) -> np.ndarray:
         x, th, xd, thd = s[..., 0], s[..., 1], s[..., 2], s[..., 3]
         sin, cos = np.sin(th), np.cos(th)
-        centripetal = th * th if grl_quirk else thd * thd
+        centripetal = th * th if dynamics == "grl" else thd * thd
         temp = (u[..., 0] + pml * centripetal * sin) / M
         thdd = (p.g * sin - cos * temp) / (p.l * (4.0 / 3.0 - p.m_pole * cos * cos / M))
         xdd = temp - pml * thdd * cos / M
-        # End stop: beyond |x| > 2.4 the cart cannot move or accelerate further outward; its velocity
-        # state is left as it is (GRL).
-        beyond = np.abs(x) > p.end_stop
-        dx = np.where(beyond & (x * xd > 0), 0.0, xd)
-        xdd = np.where(beyond & (x * xdd > 0), 0.0, xdd)
+        # GRL's end stop: only while the cart is beyond |x| > 2.4 *and moving outward* does its position stop
+        # changing and its outward acceleration vanish; a cart beyond the stop that moves back inward follows
+        # the free equations. The velocity state itself is left as it is (GRL cannot reset it in the EOM).
+        right = (x > p.end_stop) & (xd > 0)
+        left = (x < -p.end_stop) & (xd < 0)
+        dx = np.where(right | left, 0.0, xd)
+        xdd = np.where((right & (xdd > 0)) | (left & (xdd < 0)), 0.0, xdd)
         return np.stack([dx, thd, xdd, thdd], axis=-1)
 
     return f
@@ -175,11 +187,12 @@ class BatchCartPole:
     obs_dim = 5
     act_dim = 1
 
-    def __init__(self, n: int, params: CartPoleParams | None = None, grl_quirk: bool = False) -> None:
+    def __init__(self, n: int, params: CartPoleParams | None = None, dynamics: CartPoleDynamics = "grl") -> None:
         self.p = params or CartPoleParams()
         self.n = n
+        self.dynamics = dynamics
         self.action_high = np.array([self.p.max_force])
-        self.f = cartpole_derivative(self.p, grl_quirk)
+        self.f = cartpole_derivative(self.p, dynamics)
         self.state = np.zeros((n, 4))
 
     def reset(self, rng: np.random.Generator | Sequence[np.random.Generator]) -> np.ndarray:
@@ -206,12 +219,10 @@ class GRLSwingupEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, task: str = "pendulum", **options: Any) -> None:
-        if task == "pendulum":
-            self.batch: BatchPendulum | BatchCartPole = BatchPendulum(1, **options)
-        elif task == "cartpole":
-            self.batch = BatchCartPole(1, **options)
-        else:
+        if task not in ("pendulum", "cartpole"):
             raise ValueError(f"unknown GRL task {task!r}: choose pendulum or cartpole")
+        self.task, self.options = task, dict(options)
+        self.batch = self.make_batch(1)
         self.max_episode_steps = self.batch.p.episode_steps
         high = self.batch.action_high.astype(np.float32)
         self.action_space = spaces.Box(-high, high, dtype=np.float32)
@@ -221,6 +232,15 @@ class GRLSwingupEnv(gym.Env):
             obs_high = np.array([np.inf, 1.0, 1.0, np.inf, np.inf], dtype=np.float32)
         self.observation_space = spaces.Box(-obs_high, obs_high, dtype=np.float32)
         self._t = 0
+
+    def make_batch(self, n: int) -> BatchPendulum | BatchCartPole:
+        """``n`` copies of this task's batched dynamics, with this env's options (the vector env's rows)."""
+        try:
+            if self.task == "pendulum":
+                return BatchPendulum(n, **self.options)
+            return BatchCartPole(n, **self.options)
+        except TypeError as err:  # an unknown option: say which task takes what
+            raise TypeError(f"bad option for the GRL {self.task} task: {err}") from None
 
     @property
     def state(self) -> np.ndarray:

@@ -103,8 +103,11 @@ class TrainConfig(BaseModel):
     seed: int = Field(0, ge=0, lt=2**63, description="seed of every random stream of the run")
     test_interval: int = Field(10, ge=1, description="training episodes between greedy test episodes")
     metric_window: int = Field(20, ge=1, description="last test returns averaged into the performance")
-    weight_lr: float = Field(1e-4, gt=0.0, description="Adam learning rate of W_raw (Eq. 6)")
+    weight_lr: float = Field(1e-4, gt=0.0, description="Adam learning rate of W_raw (Eq. 10)")
     td_units: Literal["scaled", "env"] = Field("scaled", description="TD errors for W in scaled or env reward units")
+    member_epsilon: float = Field(0.0, ge=0.0, le=1.0,
+                                  description="online mode: chance per training step of acting with a uniformly "
+                                              "chosen member's action instead of the ensemble's (authors: 0.05)")
     env_options: dict[str, Any] = Field(default_factory=dict, description="extra kwargs for the environment")
 
     @model_validator(mode="after")
@@ -118,7 +121,8 @@ class TrainConfig(BaseModel):
 
 
 #: TrainConfig fields that may differ between runs trained in one lockstep pack; the others must be equal.
-PER_RUN_FIELDS = frozenset({"seed", "aggregation", "mode", "weight_lr", "td_units", "metric_window"})
+PER_RUN_FIELDS = frozenset({"seed", "aggregation", "mode", "weight_lr", "td_units", "metric_window",
+                            "member_epsilon"})
 
 
 def train_config(**kwargs: Any) -> TrainConfig:

@@ -10,15 +10,15 @@ with per-member hyperparameters as tensors. With ``layout="pad"``, ReLU members 
 widths share a group too, zero-padded to the widest (exact: a padded unit's pre-activation is 0, ReLU passes
 no gradient at 0, so padded weights get zero gradients and stay zero under Adam and the soft update).
 
-Update schedule, per environment step (``authors-code.md`` 3.4-3.5, with the authors' bugs fixed):
+Update schedule, per environment step (docs/authors-code.md, "DDPG members", with the authors' bugs fixed):
 - member i makes ``replay_steps_i / minibatch_i`` gradient updates per step; a fractional rate such as
   64/128 = 0.5 is kept with a credit counter (one update every second step), so the long-run rate is exact;
 - every update *round* draws one minibatch of the largest member batch size per run; a member with batch b
   uses its first b rows (itself a uniform sample), so a run's members see the same transitions, as in the
   authors' code;
-- a soft target update ``theta' <- theta' + tau (theta - theta')`` (Eq. 2) follows every ``interval``-th
+- a soft target update ``theta' <- theta' + tau (theta - theta')`` (Eqs. 4-5) follows every ``interval``-th
   gradient update of that member (the interval counts gradient updates, GRL's unit, not episode steps);
-- after the critic and actor updates of a round, one Adam step on each run's ``W_raw`` (Eq. 6) with the TD
+- after the critic and actor updates of a round, one Adam step on each run's ``W_raw`` (Eq. 10) with the TD
   errors that every critic computed on the round's common first ``min(minibatch)`` rows, using the replayed
   action.
 """
@@ -36,7 +36,7 @@ from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, cri
                              critic_scores, init_actor, init_critic, per_member, split_w2)
 from wqe.rl.replay import Batch, ReplayBuffer
 
-#: A diverged critic's squared TD error (NaN or inf) counts as this much in Eq. 6, so its weight still falls.
+#: A diverged critic's squared TD error (NaN or inf) counts as this much in Eq. 10, so its weight still falls.
 TD_SQ_CAP = 1e30
 Layout = Literal["group", "pad"]
 
@@ -108,7 +108,7 @@ class MemberGroup:
         self.action_high = action_high
         self.actor = [p.to(device).requires_grad_() for p in actor]
         self.critic = [p.to(device).requires_grad_() for p in critic]
-        # Target networks start as exact copies (the authors' code initialised them independently: bug 7.5).
+        # Target networks start as exact copies (the authors' code initialised them independently: docs/authors-code.md B5).
         self.actor_target = [p.detach().clone() for p in self.actor]
         self.critic_target = [p.detach().clone() for p in self.critic]
         # Views of the critic without autograd (Adam updates the parameters in place, so they stay current).
@@ -140,7 +140,7 @@ class MemberGroup:
         return critic_scores(self.critic_frozen, s, a, self.act, self.w2_frozen)
 
     def _target(self, b: Batch) -> torch.Tensor:
-        # Eq. 1: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
+        # Eq. 3: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
         a2 = actor_forward(self.actor_target, b.next_obs, self.act, self.action_high, shared=True)
         q2 = critic_forward(self.critic_target, b.next_obs, a2, self.act, shared_s=True)
         return self._pm(b.rew) * self.reward_scale + self.gamma * self._pm(b.not_done) * q2
@@ -160,7 +160,7 @@ class MemberGroup:
         self.opt_critic.step(list(torch.autograd.grad(critic_loss, self.critic)))
         td = (y - q).detach()
 
-        # Actor step (Eq. 2 of DDPG): ascend Q_i(s, mu_i(s)) through the freshly updated, frozen critic.
+        # Actor step (Eq. 6): ascend Q_i(s, mu_i(s)) through the freshly updated, frozen critic.
         actor_loss = -critic_of_actions(self.critic_frozen, b.obs, self.propose(b.obs), self.act,
                                         self.w2_frozen).mean(dim=1).sum()
         self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
@@ -183,7 +183,7 @@ class MemberGroup:
 
 
 class EnsemblePack:
-    """The ensembles of R runs in lockstep: each acts by a scored vote of its critics (Eq. 3-5), learns W (Eq. 6).
+    """The ensembles of R runs in lockstep: each acts by a scored vote of its critics (Eq. 7-9), learns W (Eq. 10).
 
     Every run has the same member shapes position by position (its hyperparameters may differ), its own
     initialisation seed, aggregation strategy, W learning rate and TD units. A run's numbers depend only on
@@ -259,7 +259,7 @@ class EnsemblePack:
                                          device=self.device).unsqueeze(-1)  # [R, n, 1]
         self.env_units = torch.tensor([u == "env" for u in td_units], device=self.device)
         self.any_env_units = "env" in td_units
-        # Eq. 4/6: W = softmax(W_raw), W_raw from zeros; learned only by the tderror strategies.
+        # Eq. 8/10: W = softmax(W_raw), W_raw from zeros; learned only by the tderror strategies.
         self.learn = np.array([s in aggregation.WEIGHTED_STRATEGIES and self.n > 1 for s in self.strategies])
         self.any_learn = bool(self.learn.any())
         self.w_raw = np.zeros((runs, self.n))
@@ -295,7 +295,7 @@ class EnsemblePack:
         return self._rows([g.q_actions(s, actions) for g in self.groups])
 
     def choose(self, q: torch.Tensor) -> np.ndarray:
-        """Each run's acting actor for its Q matrix ``[R, n, n]`` under its own strategy (Eq. 5)."""
+        """Each run's acting actor for its Q matrix ``[R, n, n]`` under its own strategy (Eq. 9)."""
         qn = q.numpy()
         if len(self._by_strategy) == 1:  # the common case: skip the per-strategy gather
             return aggregation.choose_np(qn, self.w_raw, self.strategies[0])
@@ -305,14 +305,18 @@ class EnsemblePack:
         return chosen
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Each run's greedy ensemble action ``[R, act]`` (Eq. 5) and the index of the actor that proposed it."""
+    def act(self, obs: np.ndarray, override: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Each run's greedy ensemble action ``[R, act]`` (Eq. 9) and the index of the actor that proposed it.
+
+        ``override[r] >= 0`` makes run r act with that member's action instead (the online-mode epsilon)."""
         s = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         actions = self.propose(s)
         if self.n == 1:
             chosen = np.zeros(self.runs, dtype=np.int64)
         else:
             chosen = self.choose(self.q_matrix(s, actions).cpu())
+        if override is not None:
+            chosen = np.where(override >= 0, override, chosen)
         return self._safe(actions.cpu().numpy()[np.arange(self.runs), chosen]), chosen
 
     @torch.no_grad()
@@ -357,7 +361,7 @@ class EnsemblePack:
         self.td_count += 1
 
     def _weight_step(self, td: torch.Tensor) -> None:
-        # Eq. 6: L(W_raw) = sum_b sum_i w_i delta_i^2 with w = softmax(W_raw); no gradient reaches the critics.
+        # Eq. 10: L(W_raw) = sum_b sum_i w_i delta_i^2 with w = softmax(W_raw); no gradient reaches the critics.
         d = td.detach().double().cpu().square().sum(dim=-1).numpy()
         d = np.minimum(np.nan_to_num(d, nan=TD_SQ_CAP, posinf=TD_SQ_CAP), TD_SQ_CAP)
         w = aggregation.critic_weights(self.w_raw).numpy()
@@ -412,7 +416,7 @@ class Ensemble:
         return self.pack.q_matrix(obs.reshape(1, -1), actions.unsqueeze(0))[0]
 
     def act(self, obs: np.ndarray) -> tuple[np.ndarray, int]:
-        """The greedy ensemble action (Eq. 5) and the index of the actor that proposed it."""
+        """The greedy ensemble action (Eq. 9) and the index of the actor that proposed it."""
         a, k = self.pack.act(np.asarray(obs).reshape(1, -1))
         return a[0], int(k[0])
 

@@ -1,12 +1,16 @@
 """The paper's member groups (Section 4) and the Table 1 search space, as data.
 
-Members are written in the authors' notation (``shared/reference/authors-code.md`` section 4):
-``lr_actor/lr_critic activation L1-L2 i<interval> g<discount> rs<reward scale>``. They come from the agent
-YAMLs of ``renata-garcia/wce_ddpg@9b8fbdf``. Member 0 of every ``1good*`` group is the good one, and the
-``best_single`` baseline is that good member alone.
+Members are written in the authors' notation: ``lr_actor/lr_critic activation L1-L2 i<interval> g<discount>
+rs<reward scale>``. They come from the agent YAMLs of ``renata-garcia/wce_ddpg@9b8fbdf``
+(``cfg/agent_{pd,cp,hc}_{3good,1good_1bad,1good_2bad,1good_7bad}_j0.yaml``; docs/authors-code.md lists them
+with permalinks). Member 0 of every ``1good*`` group is the good one, and the ``best_single`` baseline is that
+good member alone.
 
-``1good3bad`` is not public: we use the good member plus the first three bad members of ``1good7bad``.
-Swimmer has no public configs at all; it is studied with random ensembles only.
+``1good3bad`` (the paper's) is not public. We reconstruct it per env as the public ``1good2bad`` plus the
+first bad member of ``1good7bad`` (in the authors' order) that ``1good2bad`` lacks. In every env the public
+``1good2bad`` bad members are the last two of ``1good7bad`` and the ``1good1bad`` bad member is one of them,
+so the groups nest: 1good1bad < 1good2bad < 1good3bad < 1good7bad. Swimmer has no public configs at all; it
+is studied with random ensembles only.
 """
 
 from __future__ import annotations
@@ -64,7 +68,23 @@ _GROUPS: dict[str, dict[str, list[str]]] = {
     },
 }
 
-GROUP_NAMES: tuple[str, ...] = ("3good", "1good1bad", "1good3bad", "1good7bad", "best_single")
+GROUP_NAMES: tuple[str, ...] = ("3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "best_single")
+
+#: Envs that use another env's preset members: the corrected cart-pole is the same task with other physics.
+PRESETS_OF: dict[str, str] = {"cartpole-corrected": "cartpole"}
+
+
+def _bad_members(g: dict[str, list[str]], name: str) -> list[str]:
+    """The bad members of a ``1good*bad`` group, in the authors' order."""
+    bad7 = g["bad7"]
+    bad2 = bad7[5:7]  # the public 1good_2bad: the last two of 1good_7bad, in its order (checked by a test)
+    if name == "1good1bad":
+        return g["bad1"]
+    if name == "1good2bad":
+        return bad2
+    if name == "1good3bad":  # reconstruction: 1good_2bad + the first 1good_7bad member it lacks
+        return bad2 + [next(m for m in bad7 if m not in bad2)]
+    return bad7
 
 
 def parse_member(text: str, replay_steps: int, minibatch: int, **extra: Any) -> MemberConfig:
@@ -79,23 +99,24 @@ def parse_member(text: str, replay_steps: int, minibatch: int, **extra: Any) -> 
 
 def preset_envs() -> tuple[str, ...]:
     """Environment keys that have preset groups."""
-    return tuple(_GROUPS)
+    return tuple(_GROUPS) + tuple(PRESETS_OF)
 
 
 def group(env_key: str, name: str) -> list[MemberConfig]:
     """The members of preset group ``name`` (see GROUP_NAMES) for env ``env_key``."""
+    env_key = PRESETS_OF.get(env_key, env_key)
     if env_key not in _GROUPS:
-        raise ValueError(f"no preset groups for env {env_key!r}: presets exist for {', '.join(_GROUPS)}")
+        raise ValueError(f"no preset groups for env {env_key!r}: presets exist for {', '.join(preset_envs())}")
     if name not in GROUP_NAMES:
         raise ValueError(f"unknown group {name!r}: choose one of {', '.join(GROUP_NAMES)}")
     g = _GROUPS[env_key]
     replay, batch = ENV_REPLAY[env_key]
-    good, bad = g["3good"][0], g["bad7"]
+    good = g["3good"][0]
     if name == "3good":
         return [parse_member(t, replay, batch, role="good") for t in g["3good"]]
     if name == "best_single":
         return [parse_member(good, replay, batch, role="good")]
-    bads = {"1good1bad": g["bad1"], "1good3bad": bad[:3], "1good7bad": bad}[name]
+    bads = _bad_members(g, name)
     return [parse_member(good, replay, batch, role="good")] + [parse_member(t, replay, batch, role="bad") for t in bads]
 
 

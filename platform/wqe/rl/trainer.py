@@ -1,6 +1,6 @@
 """Training one ensemble on one task: the loop of paper Section 3.2, readable top to bottom.
 
-Choices where the paper is silent (``authors-code.md`` gives what the authors' code did):
+Choices where the paper is silent (docs/method.md lists them with what the authors' code did):
 - ``steps`` counts training environment steps; greedy test episodes come on top and are not stored.
 - A test episode (greedy ensemble action, no noise, separate env instance) runs before training (step 0, the
   untrained policy) and after every ``test_interval`` training episodes. The performance is the mean return
@@ -11,6 +11,9 @@ Choices where the paper is silent (``authors-code.md`` gives what the authors' c
   alternate mode and the members' mean in online mode (every preset gives them all theta 0.15, sigma 1).
 - Alternate mode: member ``k = e mod n`` acts for the whole training episode number ``e`` (0-based, test
   episodes excluded, so every member gets equal turns, unlike the authors' code).
+- Online mode: the ensemble acts (Eq. 9), except that with probability ``member_epsilon`` per training step
+  (after the random phase) a uniformly chosen member's actor acts instead, as in the authors' code (0.05 in
+  the reproduction specs, 0 by default); the OU noise is added either way.
 - Training runs whole episodes until at least ``steps`` training steps are done.
 """
 
@@ -24,7 +27,7 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import torch
 
-from wqe.envs import VecEnv, resolve_env
+from wqe.envs import VecEnv, eval_options, resolve_env
 from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
 from wqe.rl.ensemble import EnsemblePack, Layout, shape_key
 from wqe.rl.replay import OUNoise, ReplayBuffer
@@ -152,8 +155,10 @@ def denormals_flushed() -> bool:
 
 
 def _stream_seeds(seed: int) -> list[int]:
-    # Six independent streams per run: init, replay, noise, random policy, train env, test env.
-    return [int(s.generate_state(1, np.uint64)[0] >> 1) for s in np.random.SeedSequence(seed).spawn(6)]
+    # Seven independent streams per run: init, replay, noise, random policy, train env, test env, and the
+    # online-mode member epsilon. SeedSequence children depend only on their index, so the seventh (added
+    # later) left the first six as they were.
+    return [int(s.generate_state(1, np.uint64)[0] >> 1) for s in np.random.SeedSequence(seed).spawn(7)]
 
 
 def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device: str,
@@ -161,10 +166,10 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
     dev = resolve_device(device)
     cfg0, runs = configs[0], len(configs)
     info = resolve_env(cfg0.env)
-    s_init, s_replay, s_noise, s_policy, s_env, s_eval = zip(*(_stream_seeds(c.seed) for c in configs))
+    s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps = zip(*(_stream_seeds(c.seed) for c in configs))
 
     env = VecEnv(info.env_id, runs, **cfg0.env_options)
-    eval_env = VecEnv(info.env_id, runs, **cfg0.env_options)
+    eval_env = VecEnv(info.env_id, runs, **eval_options(cfg0.env_options))  # e.g. no random starts
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     low = env.action_space.low.astype(np.float64)
@@ -180,6 +185,19 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
                       np.random.default_rng(s)) for ms, s in zip(members, s_noise)]
     observation_steps = max(m.observation_steps for m in members[0])
     online = np.array([c.mode == "online" for c in configs])
+    epsilon = np.array([c.member_epsilon if c.mode == "online" else 0.0 for c in configs])
+    eps_rngs = [np.random.default_rng(s) for s in s_eps]
+
+    def explore_members() -> np.ndarray | None:
+        # The authors' online mode: with probability epsilon a uniformly chosen member acts this step
+        # (wce_ddpg.py's rnd_epsilon_action). Each run draws from its own stream, and only if it explores.
+        if not epsilon.any():
+            return None
+        k = np.full(runs, -1, dtype=np.int64)
+        for i in np.flatnonzero(epsilon > 0):
+            if eps_rngs[i].random() < epsilon[i]:
+                k[i] = eps_rngs[i].integers(n)
+        return k
 
     results = [RunResult(config=c.model_dump(), members=[m.model_dump() for m in ms]) for c, ms in zip(configs, members)]
     started = time.perf_counter()
@@ -213,11 +231,12 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
                 a = np.stack([rng.uniform(low, high) for rng in policy_rngs])
             else:
                 if online.all():
-                    a = pack.act(obs)[0]
+                    a = pack.act(obs, explore_members())[0]
                 elif not online.any():
                     a = pack.member_actions(obs, [actor] * runs)
                 else:
-                    a = np.where(online[:, None], pack.act(obs)[0], pack.member_actions(obs, [actor] * runs))
+                    a = np.where(online[:, None], pack.act(obs, explore_members())[0],
+                                 pack.member_actions(obs, [actor] * runs))
                 noise = np.stack([nz.sample() if on else nz.sample(ms[actor].ou_theta, ms[actor].ou_sigma)
                                   for nz, on, ms in zip(noises, online, members)])
                 a = np.clip(a + noise, low, high)

@@ -23,14 +23,23 @@ def _sampler(kind: str, seed: int):  # noqa: ANN202
     raise ValueError(f"unknown sampler {kind!r}: choose random, sobol or halton")
 
 
-def sample_members(n: int, sampler: str = "random", seed: int = 0) -> list[MemberConfig]:
-    """Draw ``n`` member configs from paper Table 1 (``wqe.rl.presets.SEARCH_SPACE``)."""
+#: The hyperparameters that set a member's update schedule; ``batch_draw = "ensemble"`` draws them per ensemble.
+BATCH_FIELDS = ("replay_steps", "minibatch")
+
+
+def sample_members(n: int, sampler: str = "random", seed: int = 0, space: dict | None = None) -> list[MemberConfig]:
+    """Draw ``n`` member configs from paper Table 1 (``wqe.rl.presets.SEARCH_SPACE``, or ``space``)."""
+    return [MemberConfig(**p) for p in _draw(n, sampler, seed, space or SEARCH_SPACE)]
+
+
+def _draw(n: int, sampler: str, seed: int, space: dict) -> list[dict]:
+    """``n`` dicts of hyperparameters from ``space`` (name -> allowed values)."""
     import optuna
     from optuna.distributions import IntDistribution
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    varying = {k: v for k, v in SEARCH_SPACE.items() if len(v) > 1}
-    constants = {k: v[0] for k, v in SEARCH_SPACE.items() if len(v) == 1}
+    varying = {k: v for k, v in space.items() if len(v) > 1}
+    constants = {k: v[0] for k, v in space.items() if len(v) == 1}
     dists = {k: IntDistribution(0, len(v) - 1) for k, v in varying.items()}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
@@ -42,13 +51,26 @@ def sample_members(n: int, sampler: str = "random", seed: int = 0) -> list[Membe
         for i in range(n):
             trial = study.ask(dists)
             params = {k: varying[k][trial.params[k]] for k in varying}
-            out.append(MemberConfig(**constants, **params, label=f"random #{i}"))
+            out.append({**constants, **params, "label": f"random #{i}"})
             study.tell(trial, 0.0)
     return out
 
 
-def sample_ensembles(n_ensembles: int, size: int, sampler: str = "random", seed: int = 0) -> list[list[MemberConfig]]:
-    """``n_ensembles`` ensembles of ``size`` members each, from one seeded sampler stream."""
-    flat = sample_members(n_ensembles * size, sampler, seed)
+def sample_ensembles(n_ensembles: int, size: int, sampler: str = "random", seed: int = 0,
+                     batch_draw: str = "ensemble") -> list[list[MemberConfig]]:
+    """``n_ensembles`` ensembles of ``size`` members each, from one seeded sampler stream.
+
+    ``batch_draw = "ensemble"``: replay_steps and minibatch are drawn once per ensemble (from a second seeded
+    stream) and shared by its members, as in the authors' code; ``"member"`` draws them per member."""
+    if batch_draw not in ("ensemble", "member"):
+        raise ValueError(f"unknown batch_draw {batch_draw!r}: choose ensemble or member")
+    if batch_draw == "member":
+        flat = sample_members(n_ensembles * size, sampler, seed)
+    else:
+        per_member = {k: v for k, v in SEARCH_SPACE.items() if k not in BATCH_FIELDS}
+        schedules = _draw(n_ensembles, sampler, seed + 2**31, {k: SEARCH_SPACE[k] for k in BATCH_FIELDS})
+        rows = _draw(n_ensembles * size, sampler, seed, per_member)
+        flat = [MemberConfig(**{**row, **{k: schedules[i // size][k] for k in BATCH_FIELDS}})
+                for i, row in enumerate(rows)]
     ensembles = [flat[k * size:(k + 1) * size] for k in range(n_ensembles)]
     return [[m.model_copy(update={"label": f"#{j} {m.short()}"}) for j, m in enumerate(e)] for e in ensembles]

@@ -5,9 +5,11 @@ members sampled from Table 1), the aggregations, the training modes, runs per ce
 interval, the metric window, and whether to add the best-single baseline. ``runs`` and ``steps`` are a number
 or a table per env (``steps = {pendulum = 200000, halfcheetah = 1200000}``).
 
-Seeds: replicate ``r`` of every cell trains with seed ``seed * 100000 + r``, so cells that are compared on the
-same ensemble also share initial weights and random streams (common random numbers), which makes the paired
-comparison between aggregations sharper.
+Seeds: replicate ``r`` of every cell of a preset or inline group trains with seed ``seed * 100000 + r``, so
+cells that are compared on the same ensemble also share initial weights and random streams (common random
+numbers), which makes the paired comparison between aggregations sharper. Random ensembles are independent
+draws, so each gets its own seeds: replicate ``r`` of ensemble ``k`` trains with ``seed * 100000 + k * runs +
+r``; the aggregations and modes of one ensemble still share them (the paired design).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ class PresetMembers(_Strict):
     """Members from the paper's preset groups (``platform presets``)."""
 
     source: Literal["presets"]
-    groups: list[Literal["3good", "1good1bad", "1good3bad", "1good7bad"]] = Field(min_length=1)
+    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad"]] = Field(min_length=1)
 
 
 class InlineMembers(_Strict):
@@ -64,6 +66,9 @@ class RandomMembers(_Strict):
     size: int = Field(ge=1, le=64)
     sampler: Literal["random", "sobol", "halton"] = "random"
     seed: int = Field(0, ge=0, lt=2**31)
+    #: replay_steps and minibatch: drawn once per ensemble (the authors' code has one pair per experiment, so
+    #: every member of an ensemble updates at the same rate), or per member.
+    batch_draw: Literal["ensemble", "member"] = "ensemble"
 
 
 MemberSource = Annotated[Union[PresetMembers, InlineMembers, RandomMembers], Field(discriminator="source")]
@@ -85,6 +90,7 @@ class StudySpec(_Strict):
     seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)
     td_units: Literal["scaled", "env"] = "scaled"
     weight_lr: float = Field(1e-4, gt=0)
+    member_epsilon: float = Field(0.0, ge=0.0, le=1.0)
     env_options: dict[str, dict[str, Any]] = Field(default_factory=dict)
 
     @field_validator("envs")
@@ -129,6 +135,11 @@ class StudySpec(_Strict):
                 if e not in presets.preset_envs():
                     raise ValueError(f"env {e!r} has no preset groups (presets exist for "
                                      f"{', '.join(presets.preset_envs())}): use random or inline members")
+        if isinstance(self.members, RandomMembers):
+            most = self.members.ensembles * max(self.runs_for(e) for e in self.envs)
+            if most > SEED_STRIDE:
+                raise ValueError(f"random ensembles x runs = {most} needs more than the {SEED_STRIDE} seeds of "
+                                 "one study seed")
         if self.best_single and not isinstance(self.members, PresetMembers):
             raise ValueError("best_single needs preset members (it is the preset's good member alone)")
         bad_opts = [e for e in self.env_options if e not in self.envs]
@@ -222,18 +233,26 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
             ensembles += [EnsemblePlan(env, g, [MemberConfig(**{**m.defaults, **row}) for row in rows])
                           for g, rows in m.groups.items()]
         else:
-            drawn = sample_ensembles(m.ensembles, m.size, m.sampler, m.seed + spec.envs.index(env))
+            drawn = sample_ensembles(m.ensembles, m.size, m.sampler, m.seed + spec.envs.index(env), m.batch_draw)
             width = len(str(m.ensembles))
             ensembles += [EnsemblePlan(env, f"random-{k:0{width}d}", members) for k, members in enumerate(drawn)]
     runs: list[RunPlan] = []
 
+    random = isinstance(m, RandomMembers)
+    first_of_env = {}
+    for ix, plan in enumerate(ensembles):
+        first_of_env.setdefault(plan.env, ix)
+
     def add(ix: int, plan: EnsemblePlan, aggregation: str, mode: str) -> None:
-        for r in range(spec.runs_for(plan.env)):
-            seed = spec.seed * SEED_STRIDE + r
+        n_runs = spec.runs_for(plan.env)
+        # Random ensembles are independent draws: each its own seeds. Preset and inline groups share them.
+        offset = (ix - first_of_env[plan.env]) * n_runs if random and plan.group != BEST_SINGLE else 0
+        for r in range(n_runs):
+            seed = spec.seed * SEED_STRIDE + offset + r
             cfg = dict(env=plan.env, aggregation="softmax_tderror" if aggregation == BEST_SINGLE else aggregation,
                        mode=mode, steps=spec.steps_for(plan.env), seed=seed, test_interval=spec.test_interval,
                        metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=spec.td_units,
-                       env_options=spec.env_options.get(plan.env, {}))
+                       member_epsilon=spec.member_epsilon, env_options=spec.env_options.get(plan.env, {}))
             runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
 
     n_main = len(ensembles)
