@@ -1,4 +1,4 @@
-"""Issue 6's benchmark table, measured side by side in one run on one torch thread (a worker process's setup).
+"""The performance benchmark table, measured side by side in one run on one torch thread (a worker process's setup).
 
 Usage: python benchmarks/bench.py [--seconds S] [--no-sb3] [--no-compile] [--runs 1,8,30]
 

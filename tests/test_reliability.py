@@ -159,7 +159,7 @@ def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
 
 @pytest.mark.parametrize("moment", ["claim committed", "pack finishing"])
 def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatch, moment):
-    # The race behind issue 10's flaky SIGINT test: a Ctrl-C that lands right after a claim commits (before
+    # The race behind a flaky SIGINT pool test: a Ctrl-C that lands right after a claim commits (before
     # the worker holds the claims) left the runs "running" until their lease expired. Deliver SIGINT to this
     # process at exactly that moment, and at the moment a pack's first run is recorded done.
     from wqe.study import worker
