@@ -55,7 +55,7 @@ def test_train_several_seeds_in_lockstep_matches_single_runs(tmp_path):
 
 
 @pytest.mark.parametrize("args,message", [
-    (["--layout", "diagonal"], "unknown --layout 'diagonal'"),
+    (["--layout", "diagonal"], "unknown layout 'diagonal'"),
     (["--env", "Walker-v9"], "unknown env 'Walker-v9'"),
     (["--aggregation", "median"], "unknown aggregation 'median'"),
     (["--mode", "sometimes"], "mode"),

@@ -8,7 +8,8 @@ import torch
 
 import wqe.rl.trainer as trainer_mod
 from wqe.rl.config import train_config
-from wqe.rl.trainer import performance, train
+from wqe.measure import performance
+from wqe.rl.trainer import train
 
 from helpers import small_member
 

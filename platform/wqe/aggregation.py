@@ -24,22 +24,10 @@ sums whose weights add to one, so no finite input overflows.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
 import torch
 
-Strategy = Literal["average", "softmax_average", "tderror", "softmax_tderror"]
-STRATEGIES: tuple[str, ...] = ("average", "softmax_average", "tderror", "softmax_tderror")
-#: Strategies whose critic weights W are learned (Eq. 10); the others keep W uniform.
-WEIGHTED_STRATEGIES: tuple[str, ...] = ("tderror", "softmax_tderror")
-
-
-def check_strategy(strategy: str) -> str:
-    """Return ``strategy`` if it is known, else raise ValueError naming the allowed ones."""
-    if strategy not in STRATEGIES:
-        raise ValueError(f"unknown aggregation {strategy!r}: choose one of {', '.join(STRATEGIES)}")
-    return strategy
+from wqe.vocab import STRATEGIES, WEIGHTED_STRATEGIES, Strategy, check_strategy  # noqa: F401 - re-exported
 
 
 def critic_weights(weights_raw: torch.Tensor | np.ndarray, valid: torch.Tensor | None = None) -> torch.Tensor:

@@ -3,14 +3,42 @@
 from __future__ import annotations
 
 import json
+import logging
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 import typer
 
+from wqe.rl.config import TrainConfig
+from wqe.vocab import Mode, Strategy
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="wqe: Online Weighted Q-Ensembles of DDPG members, and studies of them.")
+
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s [%(process)d]: %(message)s"
+
+
+@app.callback()
+def _configure(log_level: Literal["debug", "info", "warning", "error"] = typer.Option(
+        "warning", "--log-level", envvar="WQE_LOG_LEVEL", case_sensitive=False,
+        help="what the package logs to stderr (info: claims, retries, reaped runs, lost leases)")) -> None:
+    """Set up logging once for every command (worker processes inherit WQE_LOG_LEVEL)."""
+    import os
+
+    os.environ["WQE_LOG_LEVEL"] = log_level.lower()  # spawned worker processes read it
+    configure_logging(log_level)
+
+
+def configure_logging(level: str) -> None:
+    """The package's log lines go to stderr in one format; the live tables and progress bars stay on stdout."""
+    logging.basicConfig(level=getattr(logging, level.upper()), format=LOG_FORMAT, stream=sys.stderr, force=True)
+
+
+def _field(name: str, **kw: Any) -> Any:
+    """A ``platform train`` option whose default and help are TrainConfig's field: one source of truth."""
+    f = TrainConfig.model_fields[name]
+    return typer.Option(f.default, help=f.description, **kw)
 
 
 def fail(message: str, code: int = 2) -> None:
@@ -56,22 +84,22 @@ def members_from_toml(path: Path) -> list:
 
 @app.command()
 def train(
-    env: str = typer.Option("wqe/PendulumSwingup-v0", help="task id or alias (pendulum, cartpole, cartpole-corrected, swimmer, halfcheetah)"),
+    env: str = _field("env"),
     group: str = typer.Option("1good3bad", help="preset member group (3good, 1good1bad, 1good2bad, 1good3bad, 1good7bad, best_single)"),
-    members: Optional[Path] = typer.Option(None, help="TOML file with [[members]] tables, instead of --group"),
-    aggregation: str = typer.Option("softmax_tderror", help="average, softmax_average, tderror or softmax_tderror"),
-    mode: str = typer.Option("online", help="online or alternate"),
-    steps: int = typer.Option(20_000, help="training environment steps"),
-    seed: int = typer.Option(0, help="seed of every random stream"),
+    members: Optional[Path] = typer.Option(None, help="TOML file with \\[\\[members]] tables, instead of --group"),
+    aggregation: Strategy = _field("aggregation"),
+    mode: Mode = _field("mode"),
+    steps: int = _field("steps", min=1),
+    seed: int = _field("seed", min=0),
     seeds: int = typer.Option(1, min=1, help="train this many seeds (seed, seed+1, ...) in lockstep in this process"),
-    layout: str = typer.Option("group", help="group: one stacked program per member architecture; pad: ReLU "
+    layout: Literal["group", "pad"] = typer.Option("group",
+                               help="group: one stacked program per member architecture; pad: ReLU "
                                "members of one schedule zero-padded into one (exact, sometimes faster)"),
-    test_interval: int = typer.Option(10, help="training episodes between greedy test episodes"),
-    metric_window: int = typer.Option(20, help="last test returns averaged into the performance"),
-    td_units: str = typer.Option("scaled", help="TD errors for W: scaled (paper) or env (divided by reward scale)"),
-    weight_lr: float = typer.Option(1e-4, help="Adam learning rate of the critic weights W_raw (Eq. 10)"),
-    member_epsilon: float = typer.Option(0.0, help="online mode: chance per training step that a random member "
-                                         "acts instead of the ensemble (the authors' code: 0.05)"),
+    test_interval: int = _field("test_interval", min=1),
+    metric_window: int = _field("metric_window", min=1),
+    td_units: Literal["scaled", "env"] = _field("td_units"),
+    weight_lr: float = _field("weight_lr"),
+    member_epsilon: float = _field("member_epsilon", min=0.0, max=1.0),
     random_start: bool = typer.Option(False, help="pendulum: uniform random training starts, as GRL trains "
                                       "(test episodes always start hanging down)"),
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
@@ -105,8 +133,6 @@ def train(
             fail(str(err))
     if threads < 1:
         fail("--threads must be at least 1")
-    if layout not in ("group", "pad"):
-        fail(f"unknown --layout {layout!r}: choose group or pad")
     cfgs = [cfg.model_copy(update={"seed": seed + k}) for k in range(seeds)]
     torch.set_num_threads(threads)
 
@@ -197,10 +223,10 @@ def _store(db: Optional[str], migrate: bool = False):  # noqa: ANN202
     return engine, sessions(engine)
 
 
-def _get_study(Session, name: str):  # noqa: ANN001, ANN202, N803
+def _get_study(session_factory, name: str):  # noqa: ANN001, ANN202
     from wqe.study.queue import QueueError, get_study
 
-    with Session() as s:
+    with session_factory() as s:
         try:
             return get_study(s, name)
         except QueueError as err:
@@ -235,8 +261,8 @@ def study_create(
     except SpecError as err:
         fail(str(err))
     overrides = {k: v for k, v in (("steps", steps), ("runs", runs), ("name", name)) if v is not None}
-    _, Session = _store(db, migrate=True)  # noqa: N806
-    with Session() as s:
+    _, session_factory = _store(db, migrate=True)
+    with session_factory() as s:
         try:
             study = create_study(s, name or path.stem, path.stem, text, parsed, overrides)
         except QueueError as err:
@@ -250,15 +276,14 @@ def study_create(
 @study_app.command("run")
 def study_run(
     name: str = typer.Argument(..., help="study name"),
-    workers: int = typer.Option(0, min=0, help="worker processes (default: the machine's cores)"),
+    workers: int = typer.Option(0, min=0, help="worker processes (default and cap: the machine's cores)"),
+    oversubscribe: bool = typer.Option(False, help="allow more worker processes than cores (e.g. GPU workers "
+                                       "that wait on the device)"),
     device: str = typer.Option("cpu", help="cpu or cuda for the workers"),
     pack: int = typer.Option(8, min=1, help=PACK_HELP + "; at most pending runs / workers"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """Train a study's unfinished runs with a local pool of worker processes, showing live progress."""
-    import os
-    import time
-
     from rich.live import Live
     from rich.table import Table
 
@@ -266,37 +291,27 @@ def study_run(
     from wqe.study import queue
     from wqe.study.worker import run_pool
 
-    engine, Session = _store(db, migrate=True)  # noqa: N806
-    study = _get_study(Session, name)
-    with Session() as s:
+    _, session_factory = _store(db, migrate=True)
+    study = _get_study(session_factory, name)
+    with session_factory() as s:
         queue.reap(s)
         pending = queue.counts(s, study.id)["pending"]
-    n_workers = workers or os.cpu_count() or 1
+    n_workers = _worker_count(workers, oversubscribe)
     pack = max(1, min(pack, -(-pending // n_workers)))  # ceil: no worker idles while another holds a big pack
-    history: list[tuple[float, int]] = []
 
     def render() -> Table:
-        with Session() as s:
-            p = queue.progress(s, study.id)
-        now = time.monotonic()
-        history.append((now, p["steps_done"]))
-        while len(history) > 2 and now - history[0][0] > 60:
-            history.pop(0)
-        (t0, s0), (t1, s1) = history[0], history[-1]
-        rate = (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
-        left = p["steps_total"] - p["steps_done"]
-        eta = f"{left / rate / 60:.1f} min" if rate > 0 else "-"
-        c = p["runs"]
+        st = _status(session_factory, study)
+        c = st.runs
         t = Table(title=f"study {study.name} ({n_workers} workers, up to {pack} runs per pack)")
         for col in ("done", "running", "failed", "pending", "total", "steps/s", "ETA"):
             t.add_column(col, justify="right")
         t.add_row(str(c["done"]), str(c["running"]), str(c["failed"]), str(c["pending"]), str(c["total"]),
-                  f"{rate:.0f}", eta)
+                  f"{st.steps_per_second or 0:.0f}", _eta(st.eta_seconds))
         return t
 
     if pending == 0:
         typer.echo(f"study {study.name!r} has no pending runs")
-        _print_status(Session, study)
+        _print_status(session_factory, study)
         return
     try:
         with Live(render(), refresh_per_second=2, transient=False) as live:
@@ -306,32 +321,53 @@ def study_run(
         typer.echo("\nstopped: unfinished runs went back to the queue; run this command again to resume")
         raise typer.Exit(130)
     typer.echo("")
-    _print_status(Session, study)
+    _print_status(session_factory, study)
 
 
-def _status_dict(Session, study) -> dict:  # noqa: ANN001, N803
-    from sqlalchemy import select
+def _worker_count(asked: int, oversubscribe: bool) -> int:
+    """Worker processes to start: ``asked`` (0: one per core), capped at the cores unless ``oversubscribe``.
 
-    from wqe.store.models import Run
-    from wqe.study import queue
+    Each worker is a one-thread process; more of them than cores only slows every run down."""
+    import os
 
-    with Session() as s:
-        p = queue.progress(s, study.id)
-        failed = [{"run_id": r.id, "env": r.env, "group": r.group_name, "aggregation": r.aggregation,
-                   "mode": r.mode, "seed": r.seed, "error": r.error}
-                  for r in s.scalars(select(Run).where(Run.study_id == study.id, Run.status == "failed"))]
-    return {"name": study.name, "spec": study.spec_name, "overrides": study.overrides,
-            "created_at": study.created_at.isoformat(), **p, "failed": failed}
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if asked == 0:
+        return cores
+    if asked > cores and not oversubscribe:
+        typer.echo(f"note: {asked} workers asked for, {cores} cores here: starting {cores} "
+                   "(--oversubscribe to start them all)", err=True)
+        return cores
+    return asked
 
 
-def _print_status(Session, study) -> None:  # noqa: ANN001, N803
-    d = _status_dict(Session, study)
-    c = d["runs"]
-    typer.echo(f"{d['name']}: {c['done']} done, {c['running']} running, {c['failed']} failed, "
-               f"{c['pending']} pending of {c['total']} runs; {d['steps_done']}/{d['steps_total']} steps")
-    for f in d["failed"][:10]:
-        typer.echo(f"  failed run {f['run_id']} ({f['env']} {f['group']} {f['aggregation']} {f['mode']} "
-                   f"seed {f['seed']}): {f['error']}")
+def _status(session_factory, study):  # noqa: ANN001, ANN202
+    from wqe.study.status import study_status
+
+    with session_factory() as s:
+        return study_status(s, study)
+
+
+def _status_dict(session_factory, study) -> dict:  # noqa: ANN001
+    """``study status --json``: the shared status (wqe.study.status) plus the stored overrides."""
+    from dataclasses import asdict
+
+    return {**asdict(_status(session_factory, study)), "overrides": study.overrides}
+
+
+def _eta(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    return f"{seconds / 60:.1f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
+
+
+def _print_status(session_factory, study) -> None:  # noqa: ANN001
+    st = _status(session_factory, study)
+    c = st.runs
+    typer.echo(f"{st.name}: {c['done']} done, {c['running']} running, {c['failed']} failed, "
+               f"{c['pending']} pending of {c['total']} runs; {st.steps_done}/{st.steps_total} steps"
+               + (f"; ETA {_eta(st.eta_seconds)}" if c["running"] else ""))
+    for f in st.failed[:10]:
+        typer.echo(f"  failed run {f.run_id} ({f.env} {f.group} {f.aggregation} {f.mode} seed {f.seed}): {f.error}")
 
 
 @study_app.command("list")
@@ -342,8 +378,8 @@ def study_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> 
     from wqe.store.models import Study
     from wqe.study import queue
 
-    _, Session = _store(db)  # noqa: N806
-    with Session() as s:
+    _, session_factory = _store(db)
+    with session_factory() as s:
         studies = s.scalars(select(Study).order_by(Study.id)).all()
         if not studies:
             typer.echo("no studies")
@@ -360,18 +396,19 @@ def study_status(
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """Show a study's progress and its failed runs."""
-    _, Session = _store(db)  # noqa: N806
-    study = _get_study(Session, name)
+    _, session_factory = _store(db)
+    study = _get_study(session_factory, name)
     if as_json:
-        typer.echo(json.dumps(_status_dict(Session, study), indent=1))
+        typer.echo(json.dumps(_status_dict(session_factory, study), indent=1))
     else:
-        _print_status(Session, study)
+        _print_status(session_factory, study)
 
 
 @study_app.command("export")
 def study_export(
     name: str = typer.Argument(..., help="study name"),
-    table: str = typer.Option(..., help="regret, final, paired, robust, curves or weights"),
+    table: str = typer.Option(..., help="one of the export tables (docs/studies.md): regret, regret_groups, "
+                              "final, paired, robust, curves, weights"),
     out: str = typer.Option(..., help="CSV file to write, or - for stdout"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
@@ -380,9 +417,9 @@ def study_export(
 
     if table not in T.EXPORTS:
         fail(f"unknown table {table!r}: choose one of {', '.join(T.EXPORTS)}")
-    _, Session = _store(db)  # noqa: N806
-    study = _get_study(Session, name)
-    with Session() as s:
+    _, session_factory = _store(db)
+    study = _get_study(session_factory, name)
+    with session_factory() as s:
         columns, rows = T.export_table(s, study, table)
     fh = sys.stdout if out == "-" else open(out, "w", newline="")
     try:
@@ -397,7 +434,8 @@ def study_export(
 @app.command()
 def worker(
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
-    processes: int = typer.Option(1, min=1, help="worker processes on this host"),
+    processes: int = typer.Option(1, min=1, help="worker processes on this host (capped at its cores)"),
+    oversubscribe: bool = typer.Option(False, help="allow more processes than cores (e.g. GPU workers)"),
     study: Optional[str] = typer.Option(None, help="only this study (default: every study in the database)"),
     forever: bool = typer.Option(False, help="keep polling for new runs instead of exiting when the queue is empty"),
     device: str = typer.Option("cpu", help="cpu or cuda"),
@@ -407,8 +445,9 @@ def worker(
     from wqe.store.engine import database_url
     from wqe.study.worker import run_pool, work
 
-    _, Session = _store(db)  # noqa: N806
-    ids = [_get_study(Session, study).id] if study else None
+    _, session_factory = _store(db)
+    ids = [_get_study(session_factory, study).id] if study else None
+    processes = _worker_count(processes, oversubscribe)
     try:
         if processes == 1 and not forever:
             n = work(database_url(db), ids, device=device, pack=pack)
@@ -444,9 +483,35 @@ def serve(
     uvicorn.run(application, host=host, port=port, log_level="warning")
 
 
+def usage_error_line(err: Exception) -> str:
+    """A click usage error as one line; an unknown name from a vocabulary says which names exist."""
+    import re
+
+    msg = " ".join(err.format_message().split()) if hasattr(err, "format_message") else str(err)
+    m = re.match(r"Invalid value for '--([\w-]+)'(?: / '[^']*')?: (?:Value error, )?'(.*)' is not one of (.*?)\.?$", msg)
+    if m:
+        return f"unknown {m.group(1)} {m.group(2)!r}: choose one of {m.group(3)}"
+    return msg
+
+
 def main() -> None:
-    """Entry point of the ``platform`` console command."""
-    app()
+    """Entry point of the ``platform`` console command: every usage error is one line and exit code 2."""
+    try:  # typer vendors click since 0.2x; older ones use click itself
+        from typer._click.exceptions import UsageError
+    except ImportError:  # pragma: no cover
+        from click.exceptions import UsageError
+
+    try:
+        code = app(standalone_mode=False)
+    except UsageError as err:
+        typer.echo(f"error: {usage_error_line(err)}", err=True)
+        sys.exit(2)
+    except typer.Exit as err:
+        sys.exit(err.exit_code)
+    except typer.Abort:
+        typer.echo("aborted", err=True)
+        sys.exit(1)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

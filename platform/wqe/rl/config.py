@@ -10,7 +10,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from wqe.aggregation import STRATEGIES
+from wqe.vocab import Mode, Strategy
 
 
 class ConfigError(ValueError):
@@ -22,7 +22,10 @@ def describe_validation_error(err: ValidationError, where: str) -> str:
     parts = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "(config)"
-        if e["type"] == "extra_forbidden":
+        if e["type"] == "literal_error":  # an unknown name from a vocabulary: say which names exist
+            noun = next((str(x) for x in reversed(e["loc"]) if isinstance(x, str)), "value").removesuffix("s")
+            parts.append(f"unknown {noun} {e.get('input')!r}: choose one of {e['ctx']['expected']}")
+        elif e["type"] == "extra_forbidden":
             parts.append(f"unknown field {loc!r}")
         elif e["type"] == "missing":
             parts.append(f"field {loc!r} is required")
@@ -96,9 +99,10 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    env: str = Field("wqe/PendulumSwingup-v0", description="gymnasium id or alias of the task")
-    aggregation: str = Field("softmax_tderror", description="action scoring strategy")
-    mode: Literal["online", "alternate"] = Field("online", description="who acts in training episodes")
+    env: str = Field("wqe/PendulumSwingup-v0", description="gymnasium id or alias of the task (pendulum, cartpole, "
+                     "cartpole-corrected, swimmer, halfcheetah; platform envs lists them)")
+    aggregation: Strategy = Field("softmax_tderror", description="action scoring strategy (paper Eqs. 7-9)")
+    mode: Mode = Field("online", description="who acts in training episodes: the ensemble, or members in turn")
     steps: int = Field(20_000, ge=1, description="training environment steps (test episodes not counted)")
     seed: int = Field(0, ge=0, lt=2**63, description="seed of every random stream of the run")
     test_interval: int = Field(10, ge=1, description="training episodes between greedy test episodes")
@@ -112,8 +116,6 @@ class TrainConfig(BaseModel):
 
     @model_validator(mode="after")
     def _check(self) -> "TrainConfig":
-        if self.aggregation not in STRATEGIES:
-            raise ValueError(f"unknown aggregation {self.aggregation!r}: choose one of {', '.join(STRATEGIES)}")
         from wqe.envs import resolve_env
 
         resolve_env(self.env)

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from wqe.envs import VecEnv, eval_options, resolve_env
+from wqe.measure import performance
 from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
 from wqe.rl.ensemble import EnsemblePack, Layout, shape_key
 from wqe.rl.replay import OUNoise, ReplayBuffer
@@ -89,12 +90,6 @@ class Callback(Protocol):
     def on_episode(self, rec: EpisodeRecord) -> None: ...
 
     def on_test(self, point: TestPoint) -> None: ...
-
-
-def performance(tests: list[TestPoint], window: int) -> float:
-    """Mean return of the last ``window`` tests after step 0 (the step-0 test only if it is alone)."""
-    later = [t.ret for t in tests if t.step > 0] or [t.ret for t in tests]
-    return float(np.mean(later[-window:])) if later else float("nan")
 
 
 def resolve_device(device: str) -> torch.device:

@@ -12,8 +12,7 @@ from typing import Any, Optional
 from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String, Text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-RUN_STATES = ("pending", "running", "done", "failed")
-
+from wqe.vocab import RunStatus
 
 def utcnow() -> datetime:
     """Timezone-aware now, stored as UTC."""
@@ -78,7 +77,7 @@ class Run(Base):
     seed: Mapped[int] = mapped_column(Integer)
     replicate: Mapped[int] = mapped_column(Integer)
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
-    status: Mapped[str] = mapped_column(String(20), default="pending")
+    status: Mapped[str] = mapped_column(String(20), default=RunStatus.pending.value)  # a wqe.vocab.RunStatus
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     worker: Mapped[Optional[str]] = mapped_column(String(200), nullable=True)
     lease_expires: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True), nullable=True)

@@ -8,6 +8,7 @@ after which the run fails with the reason.
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 from dataclasses import dataclass
@@ -20,10 +21,14 @@ from sqlalchemy.orm import Session
 from wqe.rl.config import PER_RUN_FIELDS
 from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.spec import StudySpec, expand
+from wqe.vocab import RunStatus
 
 #: Seconds a claim stays valid without renewal (``WQE_LEASE_SECONDS`` overrides; workers renew every quarter).
 LEASE_SECONDS = float(os.environ.get("WQE_LEASE_SECONDS", "120"))
 MAX_ATTEMPTS = int(os.environ.get("WQE_MAX_ATTEMPTS", "3"))
+#: Conditional-update rounds a claim tries before it gives up for now (only lost races use more than one).
+CLAIM_ROUNDS = 20
+log = logging.getLogger(__name__)
 
 
 class QueueError(RuntimeError):
@@ -102,10 +107,10 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
     nothing is pending.
     """
     dialect = session.get_bind().dialect.name
-    for _ in range(20):
+    for _ in range(CLAIM_ROUNDS):
         if dialect == "sqlite":
             session.connection(execution_options={"sqlite_immediate": True})
-        q = select(Run.id, Run.ensemble_id, Run.config).where(Run.status == "pending").order_by(Run.id).limit(1)
+        q = select(Run.id, Run.ensemble_id, Run.config).where(Run.status == RunStatus.pending).order_by(Run.id).limit(1)
         if study_ids is not None:
             q = q.where(Run.study_id.in_(study_ids))
         if dialect == "postgresql":
@@ -116,7 +121,7 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
             return []
         ids = [first.id]
         if size > 1:
-            q = select(Run.id, Run.config).where(Run.status == "pending", Run.ensemble_id == first.ensemble_id,
+            q = select(Run.id, Run.config).where(Run.status == RunStatus.pending, Run.ensemble_id == first.ensemble_id,
                                                  Run.id != first.id).order_by(Run.id).limit(4 * size)
             if dialect == "postgresql":
                 q = q.with_for_update(skip_locked=True)
@@ -124,8 +129,8 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
         now = utcnow()
         won = []
         for run_id in ids:
-            res = session.execute(update(Run).where(Run.id == run_id, Run.status == "pending").values(
-                status="running", worker=worker, attempts=Run.attempts + 1, started_at=now,
+            res = session.execute(update(Run).where(Run.id == run_id, Run.status == RunStatus.pending).values(
+                status=RunStatus.running, worker=worker, attempts=Run.attempts + 1, started_at=now,
                 lease_expires=now + timedelta(seconds=LEASE_SECONDS), progress_step=0, error=None))
             if res.rowcount == 1:
                 won.append(run_id)
@@ -148,15 +153,15 @@ def renew(session: Session, c: Claim, worker: str, progress_step: int | None = N
     if progress_step is not None:
         values["progress_step"] = progress_step
     res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                            Run.status == "running").values(**values))
+                                            Run.status == RunStatus.running).values(**values))
     return res.rowcount == 1
 
 
 def finish(session: Session, c: Claim, worker: str, performance: float | None, error: str | None = None) -> bool:
     """Mark the run done (or failed with ``error``); False if the lease was lost meanwhile."""
     res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                            Run.status == "running").values(
-        status="failed" if error else "done", performance=performance, error=error, finished_at=utcnow(),
+                                            Run.status == RunStatus.running).values(
+        status=RunStatus.failed if error else RunStatus.done, performance=performance, error=error, finished_at=utcnow(),
         lease_expires=None))
     session.commit()
     return res.rowcount == 1
@@ -165,8 +170,8 @@ def finish(session: Session, c: Claim, worker: str, performance: float | None, e
 def release(session: Session, c: Claim, worker: str) -> None:
     """Give a run back to the queue unfinished (Ctrl-C): it will restart clean, the attempt not counted."""
     session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                      Run.status == "running").values(
-        status="pending", worker=None, lease_expires=None, attempts=Run.attempts - 1, progress_step=0))
+                                      Run.status == RunStatus.running).values(
+        status=RunStatus.pending, worker=None, lease_expires=None, attempts=Run.attempts - 1, progress_step=0))
     session.commit()
 
 
@@ -189,7 +194,7 @@ def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | Non
     now = now or utcnow()
     host = socket.gethostname()
     count = 0
-    for run in session.scalars(select(Run).where(Run.status == "running")).all():
+    for run in session.scalars(select(Run).where(Run.status == RunStatus.running)).all():
         expires = run.lease_expires
         if expires is not None and expires.tzinfo is None:
             expires = expires.replace(tzinfo=timezone.utc)  # SQLite hands back naive datetimes
@@ -199,9 +204,11 @@ def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | Non
             continue
         reason = "its worker process died" if dead_local else "its lease expired"
         if run.attempts >= max_attempts:
-            run.status, run.error, run.finished_at = "failed", f"gave up after {run.attempts} attempts: {reason}", now
+            log.warning("run %d failed: %s, attempt %d of %d", run.id, reason, run.attempts, max_attempts)
+            run.status, run.error, run.finished_at = RunStatus.failed, f"gave up after {run.attempts} attempts: {reason}", now
         else:
-            run.status, run.worker, run.lease_expires, run.progress_step = "pending", None, None, 0
+            log.info("run %d back in the queue: %s (worker %s)", run.id, reason, run.worker)
+            run.status, run.worker, run.lease_expires, run.progress_step = RunStatus.pending, None, None, 0
         count += 1
     session.commit()
     return count
@@ -209,16 +216,14 @@ def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | Non
 
 def counts(session: Session, study_id: int) -> dict[str, int]:
     """Runs per state for a study, plus the total."""
-    rows = session.execute(select(Run.status, func.count()).where(Run.study_id == study_id).group_by(Run.status)).all()
-    out = {s: 0 for s in ("pending", "running", "done", "failed")}
-    out.update({s: int(n) for s, n in rows})
-    out["total"] = sum(out[s] for s in ("pending", "running", "done", "failed"))
-    return out
+    from wqe.study.status import counts as _counts
+
+    return _counts(session, study_id)
 
 
 def pending_count(session: Session, study_ids: list[int] | None = None) -> int:
     """Pending runs of ``study_ids`` (or of every study)."""
-    q = select(func.count()).select_from(Run).where(Run.status == "pending")
+    q = select(func.count()).select_from(Run).where(Run.status == RunStatus.pending)
     if study_ids is not None:
         q = q.where(Run.study_id.in_(study_ids))
     return int(session.scalar(q))
@@ -231,7 +236,7 @@ def progress(session: Session, study_id: int) -> dict[str, Any]:
     done_steps = session.scalar(select(func.coalesce(func.sum(Run.steps_total), 0)).where(
         Run.study_id == study_id, Run.status.in_(("done", "failed"))))
     running_steps = session.scalar(select(func.coalesce(func.sum(Run.progress_step), 0)).where(
-        Run.study_id == study_id, Run.status == "running"))
+        Run.study_id == study_id, Run.status == RunStatus.running))
     started = session.scalar(select(func.min(Run.started_at)).where(Run.study_id == study_id))
     return {"runs": c, "steps_total": int(steps_total), "steps_done": int(done_steps) + int(running_steps),
             "started_at": started.isoformat() if started else None}

@@ -21,17 +21,16 @@ from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from wqe.aggregation import STRATEGIES
 from wqe.envs import resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
+from wqe.vocab import BEST_SINGLE, Mode, Strategy
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-BEST_SINGLE = "best_single"
 SEED_STRIDE = 100_000
 
 
@@ -80,8 +79,8 @@ class StudySpec(_Strict):
     description: str = ""
     envs: list[str] = Field(min_length=1)
     members: MemberSource
-    aggregations: list[str] = Field(min_length=1)
-    modes: list[Literal["online", "alternate"]] = Field(min_length=1)
+    aggregations: list[Strategy] = Field(min_length=1)
+    modes: list[Mode] = Field(min_length=1)
     runs: Union[int, dict[str, int]] = 1
     steps: Union[int, dict[str, int]]
     test_interval: int = Field(10, ge=1)
@@ -104,9 +103,6 @@ class StudySpec(_Strict):
     @field_validator("aggregations")
     @classmethod
     def _aggregations(cls, v: list[str]) -> list[str]:
-        for a in v:
-            if a not in STRATEGIES:
-                raise ValueError(f"unknown aggregation {a!r}: choose from {', '.join(STRATEGIES)}")
         if len(set(v)) != len(v):
             raise ValueError("each aggregation may appear only once")
         return v

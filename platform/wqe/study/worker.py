@@ -8,8 +8,10 @@ lost its lease cannot write into a run that another worker restarted.
 
 from __future__ import annotations
 
+import logging
 import math
 import multiprocessing as mp
+import os
 import signal
 import threading
 import time
@@ -26,7 +28,10 @@ from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
 from wqe.study import queue
 
 FLUSH_SECONDS = 2.0
+#: Retrying the database: the first wait, its growth factor, its ceiling, and the total patience.
+RETRY_FIRST_S, RETRY_FACTOR, RETRY_MAX_S, RETRY_BUDGET_S = 0.2, 2.0, 5.0, 120.0
 T = TypeVar("T")
+log = logging.getLogger(__name__)
 
 
 class LeaseLost(RuntimeError):
@@ -38,18 +43,21 @@ def _finite(values: list[float]) -> list[float | None]:
     return [v if isinstance(v, (int, float)) and math.isfinite(v) else None for v in values]
 
 
-def with_retry(fn: Callable[[], T], what: str, budget_s: float = 120.0) -> T:
+def with_retry(fn: Callable[[], T], what: str, budget_s: float = RETRY_BUDGET_S) -> T:
     """Call ``fn``, retrying with exponential backoff while the database is unavailable or locked."""
-    delay, waited = 0.2, 0.0
+    delay, waited = RETRY_FIRST_S, 0.0
     while True:
         try:
             return fn()
         except (OperationalError, DBAPIError) as err:
+            first = str(err).splitlines()[0]
             if waited >= budget_s:
-                raise RuntimeError(f"{what}: database unavailable for {waited:.0f} s: {str(err).splitlines()[0]}") from None
+                log.error("%s: giving up after %.0f s: %s", what, waited, first)
+                raise RuntimeError(f"{what}: database unavailable for {waited:.0f} s: {first}") from None
+            log.warning("%s: database unavailable (%s); retrying in %.1f s", what, first, delay)
             time.sleep(delay)
             waited += delay
-            delay = min(delay * 2, 5.0)
+            delay = min(delay * RETRY_FACTOR, RETRY_MAX_S)
 
 
 class StoreWriter:
@@ -109,11 +117,15 @@ class Heartbeat(threading.Thread):
                 with self.Session() as s:
                     for c in self.claims:
                         if c.run_id not in self.lost_runs and not queue.renew(s, c, self.worker):
+                            log.warning("run %d: lease lost (another worker owns it now); stopping its writes",
+                                        c.run_id)
                             self.lost_runs.add(c.run_id)
                     s.commit()
                 if len(self.lost_runs) == len(self.claims):
                     return
-            except (OperationalError, DBAPIError):
+            except (OperationalError, DBAPIError) as err:
+                log.warning("heartbeat: database unavailable (%s); trying again next beat",
+                            str(err).splitlines()[0])
                 continue  # the database is briefly away: try again next beat; the lease has slack
 
 
@@ -174,6 +186,7 @@ def _train_claimed(Session, claims: list[queue.Claim], worker: str, device: str,
     except Exception as err:  # noqa: BLE001 - a pack that raises is recorded as failed, the queue goes on
         last = traceback.extract_tb(err.__traceback__)[-1]
         msg = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''} (at {last.filename.rsplit('/', 1)[-1]}:{last.lineno})"
+        log.error("runs %s failed: %s", [c.run_id for c in claims], msg)
         for c, g in zip(claims, guards):
             if not g.lost:
                 with_retry(lambda c=c: _finish(Session, c, worker, None, msg), "recording a failure")
@@ -182,6 +195,7 @@ def _train_claimed(Session, claims: list[queue.Claim], worker: str, device: str,
         if g.lost:
             continue
         perf = res.performance if math.isfinite(res.performance) else None
+        log.info("run %d done: performance %s", c.run_id, perf)
         with_retry(lambda c=c, perf=perf: _finish(Session, c, worker, perf, None), f"finishing run {c.run_id}")
 
 
@@ -231,6 +245,9 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
             # their lease expired: the claim is one uninterruptible step.
             with interrupts_deferred(), Session() as s:
                 claims = with_retry(lambda: queue.claim_pack(s, me, study_ids, pack), "claiming runs")
+            if claims:
+                log.info("%s claimed runs %s (attempts %s)", me, [c.run_id for c in claims],
+                         [c.attempt for c in claims])
             if not claims:
                 # Before calling the queue empty, return runs of dead workers to it (they may be ours to finish).
                 with Session() as s:
@@ -246,6 +263,7 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
             claims = []
     except KeyboardInterrupt:
         if claims:  # runs already finished stay finished: release only touches runs still running as ours
+            log.info("%s interrupted: giving runs %s back to the queue", me, [c.run_id for c in claims])
             with interrupts_deferred():
                 for c in claims:
                     with_retry(lambda c=c: _release(Session, c, me), f"releasing run {c.run_id}")
@@ -258,6 +276,11 @@ def _release(Session, claim: queue.Claim, worker: str) -> None:  # noqa: N803
 
 
 def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1) -> None:
+    level = os.environ.get("WQE_LOG_LEVEL")
+    if level:  # a spawned process starts with no logging set up: use the parent's level and format
+        from wqe.cli import configure_logging
+
+        configure_logging(level)
     try:
         work(url, study_ids, device=device, pack=pack)
     except KeyboardInterrupt:
@@ -296,6 +319,7 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
                 if p.is_alive():
                     alive.append(p)
                 elif p.exitcode not in (0, None):
+                    log.warning("worker process %d died (exit code %s); reaping its runs", p.pid, p.exitcode)
                     with Session() as s:
                         queue.reap(s)
                         pending = queue.pending_count(s, study_ids)

@@ -1,0 +1,39 @@
+"""The platform's vocabularies as types, importable without torch (the dashboard and analysis use them).
+
+- :data:`Strategy` / :data:`STRATEGIES`: the four aggregations of paper Section 3 (Eqs. 7-9).
+- :data:`WEIGHTED_STRATEGIES`: those whose critic weights W are learned (Eq. 10).
+- :data:`BEST_SINGLE`: the name of the single-member baseline in studies and tables.
+- :data:`Mode`: the training modes of Section 3.2.
+- :class:`RunStatus`: a run's state in the job queue (the values stored in ``runs.status``).
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Literal, get_args
+
+Strategy = Literal["average", "softmax_average", "tderror", "softmax_tderror"]
+STRATEGIES: tuple[str, ...] = get_args(Strategy)
+WEIGHTED_STRATEGIES: tuple[str, ...] = ("tderror", "softmax_tderror")
+BEST_SINGLE = "best_single"
+Mode = Literal["online", "alternate"]
+MODES: tuple[str, ...] = get_args(Mode)
+
+
+class RunStatus(str, enum.Enum):
+    """A run's state in the queue: pending -> running -> done | failed (running -> pending when released)."""
+
+    pending = "pending"
+    running = "running"
+    done = "done"
+    failed = "failed"
+
+    def __str__(self) -> str:
+        return self.value
+
+
+def check_strategy(strategy: str) -> str:
+    """Return ``strategy`` if it is known, else raise ValueError naming the allowed ones."""
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown aggregation {strategy!r}: choose one of {', '.join(STRATEGIES)}")
+    return strategy
