@@ -23,7 +23,6 @@ critic); padding and action selection are not counted as useful.
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import subprocess
 import sys
@@ -33,13 +32,13 @@ from typing import Callable
 
 import numpy as np
 import torch
-from torch import nn
 
 from wqe import aggregation
 from wqe.envs import VecEnv
 from wqe.rl import presets
 from wqe.rl.config import MemberConfig
 from wqe.rl.ensemble import EnsemblePack
+from wqe.rl.reference import ReferenceEnsemble
 from wqe.rl.replay import OUNoise, ReplayBuffer
 from wqe.study.sampling import sample_ensembles
 
@@ -85,57 +84,11 @@ def peak_gflops(seconds: float) -> float:
 
 
 # ------------------------------------------------------------------------------------ (a) looped reference
-class LoopMember:
-    """The authors' structure: separate modules and optimisers per member."""
-
-    def __init__(self, m: MemberConfig, obs: int, act: int, high: np.ndarray) -> None:
-        def a() -> nn.Module:
-            return nn.ReLU() if m.activation == "relu" else nn.Softmax(dim=-1)
-        self.actor = nn.Sequential(nn.Linear(obs, m.hidden1), a(), nn.Linear(m.hidden1, m.hidden2), a(),
-                                   nn.Linear(m.hidden2, act), nn.Tanh())
-        self.c1 = nn.Sequential(nn.Linear(obs, m.hidden1), a())
-        self.c2 = nn.Sequential(nn.Linear(m.hidden1 + act, m.hidden2), a(), nn.Linear(m.hidden2, 1))
-        self.high, self.m = torch.as_tensor(high, dtype=torch.float32), m
-        self.actor_t, self.c1_t, self.c2_t = (copy.deepcopy(x) for x in (self.actor, self.c1, self.c2))
-        self.oa = torch.optim.Adam(self.actor.parameters(), lr=m.lr_actor)
-        self.oc = torch.optim.Adam(list(self.c1.parameters()) + list(self.c2.parameters()), lr=m.lr_critic)
-        self.n, self.credit = 0, 0
-
-    def mu(self, s: torch.Tensor) -> torch.Tensor:
-        return self.actor(s) * self.high
-
-    def q(self, c1: nn.Module, c2: nn.Module, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        return c2(torch.cat([c1(s), a], -1)).squeeze(-1)
-
-    def update(self, s, a, r, s2, nd) -> torch.Tensor:  # noqa: ANN001
-        with torch.no_grad():
-            y = r * self.m.reward_scale + self.m.discount * nd * self.q(self.c1_t, self.c2_t, s2, self.actor_t(s2) * self.high)
-        q = self.q(self.c1, self.c2, s, a)
-        loss = (q - y).square().mean()
-        self.oc.zero_grad()
-        loss.backward()
-        self.oc.step()
-        la = -self.q(self.c1, self.c2, s, self.mu(s)).mean()
-        self.oa.zero_grad()
-        la.backward()
-        self.oa.step()
-        self.n += 1
-        if self.n % self.m.interval == 0:
-            with torch.no_grad():
-                for net, t in ((self.actor, self.actor_t), (self.c1, self.c1_t), (self.c2, self.c2_t)):
-                    for p, q_ in zip(net.parameters(), t.parameters()):
-                        q_.lerp_(p, self.m.tau)
-        return (y - q).detach()
-
-
-@torch.no_grad()
-def loop_select(members: list[LoopMember], w_raw: np.ndarray, obs: np.ndarray) -> np.ndarray:
-    """The looped ensemble action: every actor proposes, every critic scores the n proposals."""
-    s = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
-    acts = torch.cat([lm.mu(s) for lm in members])
-    q = torch.stack([lm.q(lm.c1, lm.c2, s.expand(len(acts), -1), acts) for lm in members])
-    k = int(aggregation.choose(q, w_raw, "softmax_tderror"))
-    return acts[k].numpy().astype(np.float64)
+# The per-member loop is wqe.rl.reference: the authors' structure (separate modules and optimisers per member),
+# the same code the tests hold the stacked path equal to.
+def loop_select(ensemble: ReferenceEnsemble, obs: np.ndarray) -> np.ndarray:
+    """The looped ensemble action: every actor proposes, every critic scores the n proposals (Eqs. 7-9)."""
+    return ensemble.act(torch.as_tensor(obs, dtype=torch.float32))[0].numpy().astype(np.float64)
 
 
 class Harness:
@@ -165,30 +118,19 @@ class LoopTrainer(Harness):
     def __init__(self, env: str, members: list[MemberConfig]) -> None:
         super().__init__(env, 1)
         torch.manual_seed(0)
-        self.members = [LoopMember(m, self.obs_dim, self.act_dim, self.high) for m in members]
+        self.ensemble = ReferenceEnsemble.build(members, self.obs_dim, self.act_dim, self.high)
         self.gen = torch.Generator().manual_seed(0)
         self.noise = OUNoise(self.act_dim, 0.15, 1.0, np.random.default_rng(0))
-        self.w_raw = np.zeros(len(members))
-        self.bmax, self.bmin = max(m.minibatch for m in members), min(m.minibatch for m in members)
+
+    def sample(self, b: int) -> tuple[torch.Tensor, ...]:
+        """b replayed transitions of the one run."""
+        batch = self.buffer.sample(b, self.gen)
+        return batch.obs[0], batch.act[0], batch.rew[0], batch.next_obs[0], batch.not_done[0]
 
     def step(self) -> None:
-        a = np.clip(loop_select(self.members, self.w_raw, self.obs[0]) + self.noise.sample(), self.low, self.high)
+        a = np.clip(loop_select(self.ensemble, self.obs[0]) + self.noise.sample(), self.low, self.high)
         self.env_step(a[None])
-        due = []
-        for lm in self.members:
-            lm.credit += lm.m.replay_steps
-            due.append(lm.credit // lm.m.minibatch)
-            lm.credit -= due[-1] * lm.m.minibatch
-        for r in range(max(due)):
-            b = self.buffer.sample(self.bmax, self.gen)
-            tds = []
-            for lm, k in zip(self.members, due):
-                n = lm.m.minibatch
-                args = (b.obs[0, :n], b.act[0, :n], b.rew[0, :n], b.next_obs[0, :n], b.not_done[0, :n])
-                tds.append(lm.update(*args)[:self.bmin] if r < k else torch.zeros(self.bmin))
-            d = torch.stack(tds).double().square().sum(1).numpy()
-            w = aggregation.critic_weights(self.w_raw).numpy()
-            self.w_raw = self.w_raw - 1e-4 * np.sign(w * (d - w @ d))  # an Adam-sized step; cost is what counts
+        self.ensemble.train_step(self.sample)
 
 
 # --------------------------------------------------------------------------------------------- (b)-(d) wqe
@@ -214,13 +156,12 @@ def selection_latency(env: str, members: list[MemberConfig], seconds: float) -> 
     venv = VecEnv(env, 1)
     obs_dim, act_dim = venv.observation_space.shape[0], venv.action_space.shape[0]
     high = venv.action_space.high.astype(np.float64)
-    loop = [LoopMember(m, obs_dim, act_dim, high) for m in members]
-    w_raw = np.zeros(len(members))
+    loop = ReferenceEnsemble.build(members, obs_dim, act_dim, high)
     obs = np.random.default_rng(0).normal(size=(8, obs_dim)).astype(np.float32)
     one = EnsemblePack([members], obs_dim, act_dim, high, ["softmax_tderror"], [1e-4], ["scaled"], [0])
     eight = EnsemblePack([members] * 8, obs_dim, act_dim, high, ["softmax_tderror"] * 8, [1e-4] * 8,
                          ["scaled"] * 8, list(range(8)))
-    t_loop = 1e6 / rate(lambda: loop_select(loop, w_raw, obs[0]), seconds, warm=20)
+    t_loop = 1e6 / rate(lambda: loop_select(loop, obs[0]), seconds, warm=20)
     t_one = 1e6 / rate(lambda: one.act(obs[:1]), seconds, warm=20)
     t_eight = 1e6 / rate(lambda: eight.act(obs), seconds, warm=20) / 8
     return t_loop, t_one, t_eight
@@ -319,7 +260,7 @@ def main() -> None:
         print(f"{env + ' ' + group:<22} {t[0]:8.0f} {t[1]:8.0f} {t[2]:13.0f}", flush=True)
 
     if not args.no_compile:
-        import wqe.rl.ensemble as ens_mod
+        import wqe.rl.ddpg as ens_mod  # where the stacked forward passes are called
         import wqe.rl.networks as net_mod
 
         env, group = "pendulum", "3good"

@@ -6,7 +6,6 @@ import json
 import numpy as np
 import pytest
 import sqlalchemy as sa
-import torch
 
 import wqe.rl.ensemble as ensemble_mod
 from wqe.rl import presets
@@ -15,11 +14,6 @@ from wqe.rl.trainer import train, train_runs
 from wqe.study.spec import expand, find_spec, parse_spec
 
 from helpers import small_member
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    torch.set_num_threads(1)
 
 
 # The bad members of the authors' public 1good_2bad files (renata-garcia/wce_ddpg@9b8fbdf,

@@ -69,7 +69,8 @@ g = [{}, {}]
 
 ENDPOINTS = ["/api/studies/{s}", "/api/studies/{s}/tables", "/api/studies/{s}/curves", "/api/studies/{s}/weights",
              "/api/studies/{s}/pairs", "/api/studies/{s}/runs", "/api/runs/{r}", "/api/runs/{r}/points",
-             "/api/studies/{s}/tables/{t}.csv", "/studies/{s}", "/runs/{r}"]
+             "/api/studies/{s}/tables/{t}.csv", "/studies/{s}", "/runs/{r}", "/api/studies/{s}/version",
+             "/api/studies/{s}/runs.csv", "/api/runs/{r}/points.csv"]
 PARAMS = ["env", "group", "aggregation", "mode", "max_points", "ensemble_id", "a", "b", "after_test",
           "after_episode", "status"]
 junk = st.one_of(st.text(max_size=20), st.integers(-10**20, 10**20).map(str), st.sampled_from(

@@ -6,16 +6,11 @@ import pytest
 import torch
 
 from wqe.rl.config import MemberConfig, train_config
-from wqe.rl.ensemble import Ensemble
+from wqe.rl.ensemble import OneRunEnsemble
 from wqe.rl.replay import ReplayBuffer
 from wqe.rl.trainer import pack_key, train, train_runs
 
 from helpers import small_member
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    torch.set_num_threads(1)
 
 
 small = small_member
@@ -71,7 +66,7 @@ def test_a_run_follows_its_documented_random_streams():
         random_returns.append(ret)
     assert [e.ret for e in res.episodes[:2]] == random_returns
 
-    untrained = Ensemble(members, 3, 1, high, strategy=cfg.aggregation, seed=s_init)
+    untrained = OneRunEnsemble(members, 3, 1, high, strategy=cfg.aggregation, seed=s_init)
     obs, _ = env.reset(seed=s_eval)
     ret, done = 0.0, False
     while not done:
@@ -111,8 +106,8 @@ def test_padded_layout_trains_like_separate_groups():
     members = [MemberConfig(hidden1=32, hidden2=24, lr_actor=1e-3, lr_critic=3e-3, interval=2, tau=0.05),
                MemberConfig(hidden1=12, hidden2=8, lr_actor=1e-2, lr_critic=1e-3, interval=1, tau=0.1),
                MemberConfig(hidden1=20, hidden2=24, lr_actor=1e-4, lr_critic=1e-2, interval=3, tau=0.2)]
-    grouped = Ensemble(members, obs, act, high, seed=4, layout="group")
-    padded = Ensemble(members, obs, act, high, seed=4, layout="pad")
+    grouped = OneRunEnsemble(members, obs, act, high, seed=4, layout="group")
+    padded = OneRunEnsemble(members, obs, act, high, seed=4, layout="pad")
     assert len(grouped.groups) == 3 and len(padded.groups) == 1
     rng = np.random.default_rng(0)
     buf = ReplayBuffer(500, obs, act)

@@ -10,11 +10,10 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import pytest
-from sqlalchemy import create_engine, func, select, text
+from sqlalchemy import func, select
 
 from wqe.store.engine import make_engine, sessions
 from wqe.store.models import EpisodeReturn, Run, TestPoint
@@ -23,7 +22,6 @@ from wqe.study import queue
 import helpers
 from helpers import SUBPROCESS_ENV, tiny_spec
 
-PG_ADMIN = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 ENV = SUBPROCESS_ENV
 OUT = Path(os.environ.get("WQE_TEST_OUTPUT", "test-output"))
 
@@ -34,42 +32,6 @@ def record(capsys, line):
         fh.write(line + "\n")
     with capsys.disabled():
         print(f"\n[reliability] {line}")
-
-
-def _pg_available():
-    try:
-        eng = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT", connect_args={"connect_timeout": 3})
-        with eng.connect() as c:
-            c.execute(text("SELECT 1"))
-        eng.dispose()
-        return True
-    except Exception as err:  # noqa: BLE001
-        return str(err).splitlines()[0]
-
-
-@pytest.fixture
-def pg_url():
-    ok = _pg_available()
-    if ok is not True:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"PostgreSQL on 127.0.0.1:5432 is required under CI and is not answering: {ok}")
-        pytest.skip(f"no PostgreSQL server on 127.0.0.1:5432 ({ok})")
-    name = f"wqe_test_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    yield f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
-    # A fresh engine: the server may have been restarted meanwhile.
-    admin = create_engine(PG_ADMIN, isolation_level="AUTOCOMMIT", pool_pre_ping=True)
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
-
-
-@pytest.fixture
-def sqlite_url(tmp_path):
-    return f"sqlite:///{tmp_path / 'wqe.db'}"
 
 
 def new_study(url, runs, steps):
@@ -158,7 +120,7 @@ def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
 
 
 @pytest.mark.parametrize("moment", ["claim committed", "pack finishing"])
-def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatch, moment):
+def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatch, request, moment):
     # The race behind a flaky SIGINT pool test: a Ctrl-C that lands right after a claim commits (before
     # the worker holds the claims) left the runs "running" until their lease expired. Deliver SIGINT to this
     # process at exactly that moment, and at the moment a pack's first run is recorded done.
@@ -177,6 +139,9 @@ def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatc
         return out
 
     monkeypatch.setattr(*target, then_interrupt)
+    # Python's own Ctrl-C handler, even if whatever launched the tests left SIGINT ignored (a background job).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, previous))
     with pytest.raises(KeyboardInterrupt):
         worker.work(sqlite_url, pack=2)
     with sessions(make_engine(sqlite_url))() as s:

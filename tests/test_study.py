@@ -101,6 +101,12 @@ def test_tiny_study_on_two_workers_exports_what_the_curves_say(tmp_path):
     assert again.returncode == 0 and "no pending runs" in again.stdout
 
 
+def default_sigint():
+    # A test launched in the background by a non-interactive shell inherits SIGINT as ignored (POSIX), and so
+    # would the pool it starts; Ctrl-C must reach the pool whatever launched the test.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _wait_for(url, pred, timeout=240):
     Session = sessions(make_engine(url))
     t0 = time.time()
@@ -121,7 +127,7 @@ def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
     assert cli("study", "create", "tiny.toml", "--db", url, cwd=tmp_path).returncode == 0
     proc = subprocess.Popen([sys.executable, "-m", "wqe.cli", "study", "run", "tiny", "--workers", "2", "--db", url],
                             cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=default_sigint)
     # kill while runs are in flight with curve points already written
     _wait_for(url, lambda st, pts: st.get("running", 0) >= 1 and pts >= 3)
     os.killpg(proc.pid, sig)  # the whole pool: the parent and both workers

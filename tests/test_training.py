@@ -14,11 +14,6 @@ from wqe.rl.trainer import train
 from helpers import small_member
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    torch.set_num_threads(1)
-
-
 small = small_member
 
 
@@ -59,7 +54,7 @@ def test_single_member_is_a_valid_ensemble():
 
 
 def test_performance_window():
-    P = trainer_mod.TestPoint
+    P = trainer_mod.TestRecord
     tests = [P(0, 0, -100.0, [], [], [])] + [P(i, i, float(i), [], [], []) for i in range(1, 6)]
     assert performance(tests, 2) == pytest.approx(4.5)
     assert performance(tests[:1], 20) == -100.0

@@ -267,7 +267,7 @@ def study_create(
             study = create_study(s, name or path.stem, path.stem, text, parsed, overrides)
         except QueueError as err:
             fail(str(err))
-        from wqe.study.queue import counts
+        from wqe.study.status import counts
 
         c = counts(s, study.id)
     typer.echo(f"created study {study.name!r}: {c['total']} runs")
@@ -289,13 +289,14 @@ def study_run(
 
     from wqe.store.engine import database_url
     from wqe.study import queue
+    from wqe.study.status import counts
     from wqe.study.worker import run_pool
 
     _, session_factory = _store(db, migrate=True)
     study = _get_study(session_factory, name)
     with session_factory() as s:
         queue.reap(s)
-        pending = queue.counts(s, study.id)["pending"]
+        pending = counts(s, study.id)["pending"]
     n_workers = _worker_count(workers, oversubscribe)
     pack = max(1, min(pack, -(-pending // n_workers)))  # ceil: no worker idles while another holds a big pack
 
@@ -376,7 +377,7 @@ def study_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> 
     from sqlalchemy import select
 
     from wqe.store.models import Study
-    from wqe.study import queue
+    from wqe.study.status import counts
 
     _, session_factory = _store(db)
     with session_factory() as s:
@@ -384,7 +385,7 @@ def study_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> 
         if not studies:
             typer.echo("no studies")
         for st in studies:
-            c = queue.counts(s, st.id)
+            c = counts(s, st.id)
             typer.echo(f"{st.name:<30} spec {st.spec_name:<20} {c['done']}/{c['total']} done, "
                        f"{c['running']} running, {c['failed']} failed")
 

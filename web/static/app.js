@@ -49,7 +49,46 @@ const wqe = (() => {
   };
   const memberName = (m) => esc(`${m.position}: ${m.role ? m.role + " " : ""}${m.label}`);
   const eta = (s) => s === null || s === undefined ? "-" : s > 3600 ? `${(s / 3600).toFixed(1)} h` : `${(s / 60).toFixed(1)} min`;
+  const etaOf = (s) => s.runs.pending + s.runs.running === 0 ? "done" : eta(s.eta_seconds);
   const bar = (frac) => { const b = el("span", null, "bar"); const f = el("span"); f.style.width = `${Math.round(100 * frac)}%`; b.appendChild(f); return b; };
+  // Empty and partial states: a note just before a plot or table says what is missing. hide=true also hides the
+  // target (nothing to show yet); text=null removes the note and shows the target again.
+  const note = (target, text, hide = false, items = []) => {
+    const id = `${target.id}-note`;
+    let p = document.getElementById(id);
+    if (!p) { p = el("div", null, "note"); p.id = id; target.parentNode.insertBefore(p, target); }
+    p.replaceChildren();
+    if (text) {
+      p.appendChild(el("span", text));
+      if (items.length) {
+        const ul = el("ul");
+        const shown = items.slice(0, 12);
+        for (const it of shown) ul.appendChild(el("li", it));
+        if (items.length > shown.length) ul.appendChild(el("li", `... and ${items.length - shown.length} more`));
+        p.appendChild(ul);
+      }
+    }
+    p.hidden = !text;
+    const hidden = Boolean(text) && hide;
+    if (hidden && target.classList.contains("js-plotly-plot")) Plotly.purge(target);
+    target.hidden = hidden;
+    return hidden;
+  };
+  const plot = (target, traces, layout) => {
+    const div = typeof target === "string" ? document.getElementById(target) : target;
+    div.hidden = false;
+    Plotly.react(div, traces, layout, PLOT_CONFIG);
+  };
+  // Run counts of the cells matching f (the API's detail.cells: runs per state in every cell).
+  const tally = (cells, f = () => true) => cells.filter(f).reduce((t, c) => {
+    for (const k of ["total", "done", "running", "pending", "failed"]) t[k] += c[k];
+    return t;
+  }, { total: 0, done: 0, running: 0, pending: 0, failed: 0 });
+  const states = (t) => ["running", "pending", "failed"].filter((k) => t[k]).map((k) => `${t[k]} ${k}`).join(", ");
+  const noRunsYet = (t, what = "finished runs") => `No ${what} yet; ${t.done} of ${t.total} done` + (states(t) ? ` (${states(t)}).` : ".");
+  const cellName = (c) => `${c.env} · ${c.group} · ${c.aggregation} · ${c.mode}`;
+  const partial = (cells) => cells.filter((c) => c.done < c.total).map((c) =>
+    `${cellName(c)}: ${c.done} of ${c.total} runs done` + (states(c) ? ` (${states(c)})` : ""));
   const movingAverage = (ys, k) => ys.map((_, i) => {
     const w = ys.slice(Math.max(0, i - k + 1), i + 1).filter((v) => v !== null);
     return w.length ? w.reduce((a, b) => a + b, 0) / w.length : null;
@@ -60,10 +99,12 @@ const wqe = (() => {
     const tbody = document.querySelector("#studies tbody");
     const refresh = async () => {
       const studies = await api("/api/studies");
+      note(document.getElementById("studies"), studies.length ? null
+        : "No studies in this database yet: create one with `platform study create SPEC` and run it with `platform study run NAME`.", true);
       tbody.replaceChildren(...studies.map((s) => row([
         link(`/studies/${encodeURIComponent(s.name)}`, s.name), s.spec, s.description, s.runs.done, s.runs.running,
         s.runs.failed, s.runs.pending, bar(s.steps_total ? s.steps_done / s.steps_total : 0),
-        s.started_at ? s.started_at.replace("T", " ").slice(0, 19) : "-", eta(s.eta_seconds)])));
+        s.started_at ? s.started_at.replace("T", " ").slice(0, 19) : "-", etaOf(s)])));
       document.getElementById("updated").textContent = `updated ${new Date().toLocaleTimeString()}`;
     };
     await refresh();
@@ -76,17 +117,21 @@ const wqe = (() => {
     const detail = await api(base);
     document.getElementById("title").textContent = `Study ${detail.summary.name}`;
     document.getElementById("description").textContent = detail.summary.description;
-    for (const t of ["regret", "final", "paired", "robust", "curves", "weights"])
+    for (const t of ["regret", "regret_groups", "final", "paired", "robust", "curves", "weights"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;
     document.getElementById("runs-csv").href = `${base}/runs.csv`;
     const state = { detail, running: true };
+    const cells = () => state.detail.cells;
+    const $ = (id) => document.getElementById(id);
 
     const renderProgress = (d) => {
-      const s = d.summary, box = document.getElementById("progress");
+      const s = d.summary, box = $("progress");
+      const rate = s.steps_per_second ? ` · ${fmt(s.steps_per_second, 0)} steps/s` : "";
       box.replaceChildren(el("span", `${s.runs.done} done, ${s.runs.running} running, ${s.runs.failed} failed, ` +
-        `${s.runs.pending} pending of ${s.runs.total} runs · ${s.steps_done}/${s.steps_total} steps · ETA ${eta(s.eta_seconds)} `),
+        `${s.runs.pending} pending of ${s.runs.total} runs · ${s.steps_done}/${s.steps_total} steps${rate} · ETA ${etaOf(s)} `),
         bar(s.steps_total ? s.steps_done / s.steps_total : 0));
-      document.getElementById("failed-summary").textContent = `failed runs (${d.failed.length})`;
+      $("failed-summary").textContent = d.failed.length < s.runs.failed
+        ? `failed runs (${s.runs.failed}, the first ${d.failed.length} listed)` : `failed runs (${s.runs.failed})`;
       document.querySelector("#failed tbody").replaceChildren(...d.failed.map((f) => row([
         link(`/runs/${f.run_id}`, f.run_id), `${f.env} ${f.group} ${f.aggregation} ${f.mode}`, f.seed, f.error || ""])));
       state.running = s.runs.pending + s.runs.running > 0;
@@ -94,21 +139,73 @@ const wqe = (() => {
 
     const renderTables = async () => {
       const t = await api(`${base}/tables`);
-      fillTable(document.getElementById("regret"), ["mode", ...detail.aggregations], t.regret, num);
-      fillTable(document.getElementById("final"), ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"], t.final, num);
-      fillTable(document.getElementById("robust"), ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"], t.robust, num);
-      fillTable(document.getElementById("paired"), ["env", "mode", "a", "b", "n", "mean_diff", "ci_low", "ci_high"], t.paired, num);
-      renderFinalPlots(t.final);
+      const all = tally(cells());
+      const none = all.done === 0 ? noRunsYet(all) : null;
+      // Regret (Table 2) counts a cell once every aggregation has finished runs in it.
+      const complete = (r) => detail.aggregations.every((a) => r[a] !== null && r[a] !== undefined);
+      const regretNote = none
+        ? `${none} Regret needs every aggregation's finished runs in an env × group cell.`
+        : !t.regret_groups.some(complete)
+          ? "No env × group cell has finished runs of every aggregation yet, so there is no regret to sum."
+          : t.regret_groups.every(complete) ? null
+            : `Sums over the ${t.regret_groups.filter(complete).length} of ${t.regret_groups.length} env × group × mode cells ` +
+              "where every aggregation has finished runs; the others join when they have.";
+      const hideRegret = note($("regret"), regretNote, Boolean(none));
+      if (!hideRegret) fillTable($("regret"), t.columns.regret, t.regret, num);
+      renderRegretGroups(t, none);
+      if (!note($("final"), none, true)) fillTable($("final"), t.columns.final, t.final, num);
+      if (!note($("robust"), none, true)) fillTable($("robust"), t.columns.robust, t.robust, num);
+      const noPairs = none || (t.paired.length ? null
+        : "No pairs yet: a pair needs finished runs of both aggregations on the same ensemble and seed.");
+      if (!note($("paired"), noPairs, true)) fillTable($("paired"), t.columns.paired, t.paired, num);
+      renderFinalPlots(t.final, all);
     };
 
-    const renderFinalPlots = (final) => {
-      const box = document.getElementById("final-plots");
-      const panels = [];
-      for (const env of detail.envs) for (const mode of detail.modes) panels.push([env, mode]);
-      for (const [env, mode] of panels) {
+    const clearPlots = (box) => { for (const d of box.querySelectorAll(".js-plotly-plot")) Plotly.purge(d); box.replaceChildren(); };
+
+    const renderRegretGroups = (t, none) => {
+      const box = $("regret-groups-plots");
+      const rows = t.regret_groups;
+      // analysis.tables.regret_groups_table: a row is all numbers, or all null while the cell misses an aggregation.
+      const complete = (r) => detail.aggregations.every((a) => r[a] !== null && r[a] !== undefined);
+      const msg = none ? `${none} Each row needs finished runs of every aggregation in its env × group.`
+        : !rows.some(complete) ? "No env × group cell has finished runs of every aggregation yet." : null;
+      const gaps = rows.filter((r) => !complete(r)).map((r) => `${r.env} · ${r.group} · ${r.mode}`);
+      const hidden = note(box, msg || (gaps.length ? "Blank rows: cells still missing an aggregation's finished runs:" : null),
+        Boolean(msg), msg ? [] : gaps);
+      if (!note($("regret_groups"), msg, true)) fillTable($("regret_groups"), t.columns.regret_groups, rows, num);
+      if (hidden) { clearPlots(box); return; }
+      for (const mode of detail.modes) {
+        const id = `regret-groups-${mode}`;
+        let div = document.getElementById(id);
+        if (!div) { div = el("div", null, "plot"); div.id = id; box.appendChild(div); }
+        const rs = rows.filter((r) => r.mode === mode);
+        if (note(div, rs.some(complete) ? null
+          : `${mode}: no env × group cell has finished runs of every aggregation yet.`, true)) continue;
+        const z = rs.map((r) => detail.aggregations.map((a) => r[a]));
+        plot(div, [{ type: "heatmap", x: detail.aggregations.map(esc), y: rs.map((r) => esc(`${r.env} · ${r.group}`)),
+          z, zmin: 0, zmax: 1, colorscale: [[0, "#1a9850"], [0.5, "#fee08b"], [1, "#d73027"]],
+          text: z.map((zr) => zr.map((v) => v === null ? "" : fmt(v, 2))), texttemplate: "%{text}",
+          hovertemplate: "%{y} · %{x}: %{z:.3f}<extra></extra>", colorbar: { title: { text: "regret" } } }],
+        { title: { text: `relative regret · ${esc(mode)}` }, margin: { t: 40, l: 160 },
+          yaxis: { automargin: true, autorange: "reversed" }, height: Math.max(260, 60 + 28 * rs.length) });
+      }
+    };
+
+    const renderFinalPlots = (final, all) => {
+      const box = $("final-plots");
+      const done = cells().filter((c) => c.done === c.total).length;
+      const parts = partial(cells());
+      // Nothing finished: one note instead of empty axes. Partly done: the plots, and which cells are short.
+      if (note(box, all.done === 0 ? noRunsYet(all) : parts.length
+        ? `Partly done: ${done} of ${cells().length} cells have all their runs; the bars show the runs finished so far. Cells still running:`
+        : null, all.done === 0, all.done === 0 ? [] : parts)) { clearPlots(box); return; }
+      for (const env of detail.envs) for (const mode of detail.modes) {
         const id = `final-${env}-${mode}`;
         let div = document.getElementById(id);
         if (!div) { div = el("div", null, "plot"); div.id = id; box.appendChild(div); }
+        const panel = tally(cells(), (c) => c.env === env && (c.mode === mode || c.aggregation === "best_single"));
+        if (note(div, panel.done ? null : `${env} · ${mode}: ${noRunsYet(panel)}`, true)) continue;
         const rows = final.filter((r) => r.env === env && r.mode === mode && r.aggregation !== "best_single" && r.group !== "random");
         const groups = [...new Set(rows.map((r) => r.group))];
         const traces = detail.aggregations.map((agg, i) => {
@@ -126,30 +223,41 @@ const wqe = (() => {
           shapes.push({ type: "line", xref: "paper", x0: 0, x1: 1, y0: best.mean, y1: best.mean, line: { color: "#000", dash: "dash" } });
           traces.push({ type: "scatter", mode: "lines", name: "best single", x: [null], y: [null], line: { color: "#000", dash: "dash" } });
         }
-        Plotly.react(div, traces, { title: { text: `${esc(env)} · ${esc(mode)}` }, barmode: "group", shapes,
-          yaxis: { title: { text: "final performance" } }, margin: { t: 40, r: 10 } }, PLOT_CONFIG);
+        plot(div, traces, { title: { text: `${esc(env)} · ${esc(mode)}` }, barmode: "group", shapes,
+          yaxis: { title: { text: "final performance" } }, margin: { t: 40, r: 10 } });
       }
     };
 
-    // pairs (random ensembles)
-    const hasRandom = detail.groups.some((g) => g.startsWith("random-"));
-    if (hasRandom && detail.aggregations.length >= 2) {
-      document.getElementById("pairs-section").hidden = false;
-      const [sa, sb, se, sm] = ["pair-a", "pair-b", "pair-env", "pair-mode"].map((i) => document.getElementById(i));
+    // pairs: the paired table's comparison (analysis.tables.paired_comparison), with its units as lines
+    if (detail.aggregations.length >= 2) {
+      $("pairs-section").hidden = false;
+      const [sa, sb, se, sm] = ["pair-a", "pair-b", "pair-env", "pair-mode"].map($);
       setOptions(sa, detail.aggregations); setOptions(sb, detail.aggregations); sb.value = detail.aggregations[1];
       setOptions(se, detail.envs); setOptions(sm, detail.modes);
       state.renderPairs = async () => {
         const q = new URLSearchParams({ a: sa.value, b: sb.value, env: se.value, mode: sm.value });
         const p = await api(`${base}/pairs?${q}`);
+        $("pairs-unit").textContent = p.unit === "ensemble"
+          ? "Unit: the ensemble (random draws). Each line is one ensemble, its replicates finished under both aggregations averaged; n counts ensembles."
+          : "Unit: the run. Each line is one ensemble and seed finished under both aggregations (common random numbers); n counts run pairs.";
+        const side = (agg) => tally(cells(), (c) => c.env === p.env && c.mode === p.mode && c.aggregation === agg);
+        if (note($("pairs-plot"), p.points.length ? null
+          : `No pairs yet for ${p.a} vs ${p.b} on ${p.env} · ${p.mode}: ${p.a} ${side(p.a).done} of ${side(p.a).total} runs done, ` +
+            `${p.b} ${side(p.b).done} of ${side(p.b).total}; a pair needs both finished on the same ensemble and seed.`, true)) {
+          $("pairs-text").textContent = "";
+          return;
+        }
+        const label = (pt) => esc(pt.replicate === null ? pt.group : `${pt.group} seed ${pt.replicate}`);
         const traces = p.points.map((pt) => ({ type: "scatter", mode: "lines+markers", x: [esc(p.a), esc(p.b)], y: [pt.a, pt.b],
-          line: { color: pt.b > pt.a ? "rgba(214,39,40,0.5)" : "rgba(31,119,180,0.5)" }, name: esc(pt.group), showlegend: false }));
+          line: { color: pt.b > pt.a ? "rgba(214,39,40,0.5)" : "rgba(31,119,180,0.5)" }, name: label(pt), showlegend: false }));
+        const bar2 = (ci, m) => ci[1] === null ? 0 : ci[1] - m, bar1 = (ci, m) => ci[0] === null ? 0 : m - ci[0];
         traces.push({ type: "scatter", mode: "markers", name: "mean ± 95% CI", x: [esc(p.a), esc(p.b)], y: [p.mean_a, p.mean_b],
           marker: { size: 14, color: "#000", symbol: "diamond" },
-          error_y: { type: "data", symmetric: false, array: [p.ci_a[1] - p.mean_a, p.ci_b[1] - p.mean_b],
-            arrayminus: [p.mean_a - p.ci_a[0], p.mean_b - p.ci_b[0]] } });
-        Plotly.react("pairs-plot", traces, { title: { text: `per-ensemble performance: ${esc(p.a)} vs ${esc(p.b)}` },
-          yaxis: { title: { text: "performance" } }, margin: { t: 40 } }, PLOT_CONFIG);
-        document.getElementById("pairs-text").textContent = `${p.points.length} ensembles. ${p.a}: ${fmt(p.mean_a)} ` +
+          error_y: { type: "data", symmetric: false, array: [bar2(p.ci_a, p.mean_a), bar2(p.ci_b, p.mean_b)],
+            arrayminus: [bar1(p.ci_a, p.mean_a), bar1(p.ci_b, p.mean_b)] } });
+        plot("pairs-plot", traces, { title: { text: `per-${p.unit} performance: ${esc(p.a)} vs ${esc(p.b)}` },
+          yaxis: { title: { text: "performance" } }, margin: { t: 40 } });
+        $("pairs-text").textContent = `n = ${p.n} ${p.unit === "ensemble" ? "ensembles" : "run pairs"}. ${p.a}: ${fmt(p.mean_a)} ` +
           `[${fmt(p.ci_a[0])}, ${fmt(p.ci_a[1])}]; ${p.b}: ${fmt(p.mean_b)} [${fmt(p.ci_b[0])}, ${fmt(p.ci_b[1])}]; ` +
           `paired difference ${p.a} - ${p.b}: ${fmt(p.mean_diff)} [${fmt(p.ci_diff[0])}, ${fmt(p.ci_diff[1])}]`;
       };
@@ -157,17 +265,25 @@ const wqe = (() => {
     }
 
     // learning curves
-    const cEnv = document.getElementById("curve-env"), smooth = document.getElementById("smooth");
+    const cEnv = $("curve-env"), smooth = $("smooth");
     setOptions(cEnv, detail.envs);
-    const cellBox = document.getElementById("curve-cells");
+    const cellBox = $("curve-cells");
     const cellKey = (c) => `${c.group} | ${c.aggregation} | ${c.mode}`;
     const chosen = new Set();
     let curveData = [];
     const drawCurves = () => {
       const k = Number(smooth.value);
-      document.getElementById("smooth-v").textContent = String(k);
+      $("smooth-v").textContent = String(k);
+      const env = tally(cells(), (c) => c.env === cEnv.value);
+      const picked = curveData.filter((c) => chosen.has(cellKey(c)));
+      const empty = picked.filter((c) => !c.runs).map((c) => `${cellKey(c)}: ${c.runs} of ${tally(cells(), (x) =>
+        x.env === c.env && cellKey(x) === cellKey(c)).total} runs have test points`);
+      const msg = !curveData.some((c) => c.runs)
+        ? `No test points yet on ${cEnv.value}; ${env.done} of ${env.total} runs done` + (states(env) ? ` (${states(env)}).` : ".")
+        : !picked.length ? "Choose a cell above." : empty.length ? "No test points yet in:" : null;
+      if (note($("curves-plot"), msg, !picked.some((c) => c.runs), msg && empty.length ? empty : [])) return;
       const traces = [];
-      curveData.filter((c) => chosen.has(cellKey(c))).forEach((c, i) => {
+      picked.filter((c) => c.runs).forEach((c, i) => {
         const color = COLORS[i % COLORS.length], name = esc(cellKey(c));
         traces.push({ x: c.step.concat([...c.step].reverse()), y: c.ci_high.concat([...c.ci_low].reverse()), fill: "toself",
           type: "scatter", mode: "lines", line: { width: 0 }, fillcolor: color + "33", hoverinfo: "skip",
@@ -177,16 +293,16 @@ const wqe = (() => {
         traces.push({ x: c.step, y: k > 1 ? movingAverage(c.mean, k) : c.mean, type: "scatter", mode: "lines",
           line: { color, width: 2 }, name: `${name} (n=${c.runs})` });
       });
-      Plotly.react("curves-plot", traces, { xaxis: { title: { text: "training steps" } },
-        yaxis: { title: { text: "test return (mean, 95% CI)" } }, margin: { t: 20 } }, PLOT_CONFIG);
+      plot("curves-plot", traces, { xaxis: { title: { text: "training steps" } },
+        yaxis: { title: { text: "test return (mean, 95% CI)" } }, margin: { t: 20 } });
     };
     const loadCurves = async () => {
       curveData = await api(`${base}/curves?env=${encodeURIComponent(cEnv.value)}`);
-      if (!chosen.size) curveData.slice(0, 4).forEach((c) => chosen.add(cellKey(c)));
+      if (!chosen.size) curveData.filter((c) => c.runs).slice(0, 4).forEach((c) => chosen.add(cellKey(c)));
       cellBox.replaceChildren(...curveData.map((c) => {
         const lab = el("label"), box = el("input"); box.type = "checkbox"; box.checked = chosen.has(cellKey(c));
         box.addEventListener("change", () => { box.checked ? chosen.add(cellKey(c)) : chosen.delete(cellKey(c)); drawCurves(); });
-        lab.append(box, document.createTextNode(` ${cellKey(c)}`));
+        lab.append(box, document.createTextNode(` ${cellKey(c)}${c.runs ? "" : " (no points yet)"}`));
         return lab;
       }));
       drawCurves();
@@ -195,7 +311,7 @@ const wqe = (() => {
     smooth.addEventListener("input", drawCurves);
 
     // weights
-    const [wEns, wAgg, wMode] = ["w-ens", "w-agg", "w-mode"].map((i) => document.getElementById(i));
+    const [wEns, wAgg, wMode] = ["w-ens", "w-agg", "w-mode"].map($);
     setOptions(wEns, detail.ensembles.map((e) => [e.id, `${e.env} · ${e.group} (${e.members.length} members)`]));
     const weightAggs = detail.aggregations.concat(detail.groups.includes("best_single") ? ["best_single"] : []);
     setOptions(wAgg, weightAggs);
@@ -203,10 +319,13 @@ const wqe = (() => {
     const pick = detail.aggregations.find((a) => a.includes("tderror"));
     if (pick) wAgg.value = pick;
     const loadWeights = async () => {
-      const q = new URLSearchParams({ ensemble_id: wEns.value, aggregation: wAgg.value,
-        mode: wAgg.value === "best_single" ? "online" : wMode.value });
+      const mode = wAgg.value === "best_single" ? "online" : wMode.value;
+      const q = new URLSearchParams({ ensemble_id: wEns.value, aggregation: wAgg.value, mode });
       let w;
       try { w = await api(`${base}/weights?${q}`); } catch (e) { return; }
+      const cell = tally(cells(), (c) => c.env === w.env && c.group === w.group && c.aggregation === w.aggregation && c.mode === w.mode);
+      if (note($("w-plots"), w.runs ? null : `No test points yet for ${w.env} · ${w.group} · ${w.aggregation} · ${w.mode}; ` +
+        `${cell.done} of ${cell.total} runs done` + (states(cell) ? ` (${states(cell)}).` : "."), true)) return;
       const anyRole = w.members.some((m) => m.role === "good");
       const style = (m, i) => anyRole
         ? (m.role === "good" ? { color: COLORS[i % COLORS.length], width: 3 } : { color: "#9a9a9a", width: 1 })
@@ -215,21 +334,22 @@ const wqe = (() => {
         name: memberName(m), line: style(m, i) }));
       const lay = (t) => ({ title: { text: t }, xaxis: { title: { text: "training steps" } }, margin: { t: 40 },
         legend: { font: { size: 10 } }, yaxis: { range: [0, 1] } });
-      Plotly.react("weights-plot", mk(w.weights), lay(`critic weights W (${w.runs} runs)`), PLOT_CONFIG);
-      Plotly.react("choices-plot", mk(w.choice_fraction), lay("fraction of test steps each actor was chosen"), PLOT_CONFIG);
+      plot("weights-plot", mk(w.weights), lay(`critic weights W (${w.runs} runs)`));
+      plot("choices-plot", mk(w.choice_fraction), lay("fraction of test steps each actor was chosen"));
     };
     for (const s of [wEns, wAgg, wMode]) s.addEventListener("change", loadWeights);
 
     const renderRuns = async () => {
       const runs = await api(`${base}/runs`);
+      note($("runs"), runs.length > 500 ? `The first 500 of ${runs.length} runs; the runs CSV has them all.` : null);
       document.querySelector("#runs tbody").replaceChildren(...runs.slice(0, 500).map((r) => row([
         link(`/runs/${r.id}`, r.id), r.env, r.group, r.aggregation, r.mode, r.seed, r.status,
         `${r.progress_step}/${r.steps_total}`, fmt(r.performance)])));
     };
 
     const refreshAll = async () => {
-      const d = await api(base);
-      renderProgress(d);
+      state.detail = await api(base);
+      renderProgress(state.detail);
       await Promise.all([renderTables(), loadCurves(), loadWeights(), renderRuns(),
         state.renderPairs ? state.renderPairs() : null]);
     };
@@ -253,19 +373,28 @@ const wqe = (() => {
       "discount", "reward_scale", "tau", "interval", "replay_steps", "minibatch"];
     fillTable(document.getElementById("members"), memberCols,
       info.members.map((m) => ({ position: m.position, role: m.role, label: m.label, ...m.config })));
-    const data = { tests: [], episodes: [], nextTest: -1, nextEpisode: 0 };
+    const data = { tests: [], episodes: [], nextTest: -1, nextEpisode: 0, status: info.status, progress: info.progress_step };
+    const why = () => data.status === "pending" ? "the run is pending (not claimed by a worker yet)"
+      : data.status === "failed" ? "the run failed before recording any (its error is above)"
+        : data.status === "running" ? `the run is training (${data.progress}/${info.steps_total} steps)` : "the run recorded none";
     const draw = () => {
-      Plotly.react("returns-plot", [
-        { x: data.episodes.map((e) => e.step), y: data.episodes.map((e) => e.ret), name: "training episodes", mode: "lines", line: { color: "#aaa" } },
-        { x: data.tests.map((t) => t.step), y: data.tests.map((t) => t.ret), name: "greedy tests", mode: "lines+markers", line: { color: COLORS[0] } },
-      ], { xaxis: { title: { text: "training steps" } }, yaxis: { title: { text: "return" } }, margin: { t: 20 } }, PLOT_CONFIG);
+      const $ = (id) => document.getElementById(id);
+      if (!note($("returns-plot"), data.episodes.length || data.tests.length ? null
+        : `No training episodes or test points yet: ${why()}.`, true))
+        plot("returns-plot", [
+          { x: data.episodes.map((e) => e.step), y: data.episodes.map((e) => e.ret), name: "training episodes", mode: "lines", line: { color: "#aaa" } },
+          { x: data.tests.map((t) => t.step), y: data.tests.map((t) => t.ret), name: "greedy tests", mode: "lines+markers", line: { color: COLORS[0] } },
+        ], { xaxis: { title: { text: "training steps" } }, yaxis: { title: { text: "return" } }, margin: { t: 20 } });
+      const noTests = data.tests.length ? null : `No test points yet: ${why()}. W, action choices and |TD| appear at the first test.`;
+      note($("points"), noTests, true);
+      if (note($("w-plots"), noTests, true)) return;
       const steps = data.tests.map((t) => t.step);
       const mk = (f) => info.members.map((m, i) => ({ x: steps, y: data.tests.map((t) => f(t, i)), mode: "lines",
         name: memberName(m),
         line: m.role === "bad" ? { color: "#9a9a9a", width: 1 } : { color: COLORS[i % COLORS.length], width: 2 } }));
       const lay = (t) => ({ title: { text: t }, xaxis: { title: { text: "training steps" } }, margin: { t: 40 }, legend: { font: { size: 10 } } });
-      Plotly.react("weights-plot", mk((t, i) => t.weights[i]), lay("critic weights W"), PLOT_CONFIG);
-      Plotly.react("choices-plot", mk((t, i) => t.choices[i]), lay("actions chosen per test episode"), PLOT_CONFIG);
+      plot("weights-plot", mk((t, i) => t.weights[i]), lay("critic weights W"));
+      plot("choices-plot", mk((t, i) => t.choices[i]), lay("actions chosen per test episode"));
       document.querySelector("#points tbody").replaceChildren(...data.tests.map((t) => row([t.step, t.episode, fmt(t.ret),
         t.weights.map((w) => fmt(w, 3)).join(" "), t.choices.join(" "), t.mean_abs_td.map((x) => fmt(x, 3)).join(" ")])));
     };
@@ -274,9 +403,11 @@ const wqe = (() => {
       const p = await api(`/api/runs/${runId}/points?after_test=${data.nextTest}&after_episode=${data.nextEpisode}`);
       data.tests.push(...p.tests); data.episodes.push(...p.episodes);
       data.nextTest = p.next_test; data.nextEpisode = p.next_episode;
+      const changed = p.tests.length || p.episodes.length || p.status !== data.status;
+      data.status = p.status; data.progress = p.progress_step;
       document.getElementById("state").textContent = `${p.status} · ${p.progress_step}/${info.steps_total} steps` +
         (info.performance !== null ? ` · performance ${fmt(info.performance)}` : "");
-      if (p.tests.length || p.episodes.length) draw();
+      if (changed) draw();
       return p.status;
     };
     document.getElementById("points-csv").href = `/api/runs/${runId}/points.csv`;

@@ -2,7 +2,8 @@
 
 - :func:`mean_ci`: mean and a Student-t 95% confidence interval over runs (the paper's CI over 30 or 10 runs;
   with few runs the t quantile is honest where 1.96 is not).
-- :func:`relative_regret`: Eq. 11, average relative regret summed over envs and groups.
+- :func:`cell_regret`: Eq. 11's relative regret within each (env, group) cell; :func:`relative_regret`
+  sums it over envs and groups (Table 2).
 - :func:`paired_difference`: mean and CI of per-ensemble differences between two aggregations.
 - :func:`iqm`, :func:`stratified_bootstrap_ci`, :func:`probability_of_improvement`: rliable's aggregates
   (Agarwal et al., 2021).
@@ -41,25 +42,42 @@ def mean_ci(x: Sequence[float], level: float = 0.95) -> Estimate:
     return Estimate(n, m, m - half, m + half)
 
 
-def relative_regret(perf: Mapping[tuple[str, str], Mapping[str, float]]) -> dict[str, float]:
-    """Eq. 11: ``R(k) = sum_{e,g} |(max_l p_egl - p_egk) / (max_l p_egl - min_l p_egl)|``.
+CellKey = tuple[str, str]  # (env, group)
 
-    ``perf[(env, group)][aggregation]`` is the cell's mean performance. A cell where every aggregation ties
-    (max = min) adds 0 to every aggregation: nobody is worse than the best there. A cell missing an
-    aggregation (or holding NaN) is skipped for all aggregations, so the sums stay comparable.
+
+def cell_regret(perf: Mapping[CellKey, Mapping[str, float]],
+                aggregations: Sequence[str] | None = None) -> dict[CellKey, dict[str, float]]:
+    """Eq. 11 within each cell: ``|(max_l p_egl - p_egk) / (max_l p_egl - min_l p_egl)|`` per aggregation k.
+
+    ``perf[(env, group)][aggregation]`` is the cell's mean performance; ``aggregations`` defaults to every
+    aggregation seen in any cell. A cell where every aggregation ties (max = min) is 0 for all: nobody is worse
+    than the best there. A cell missing an aggregation (or holding NaN) is NaN for all, since its max and min
+    are not known yet.
     """
-    aggs = sorted({k for cell in perf.values() for k in cell})
-    out = {k: 0.0 for k in aggs}
-    for cell in perf.values():
-        vals = {k: cell.get(k, float("nan")) for k in aggs}
-        if any(not np.isfinite(v) for v in vals.values()):
+    aggs = list(aggregations) if aggregations is not None else sorted({k for cell in perf.values() for k in cell})
+    out: dict[CellKey, dict[str, float]] = {}
+    for key, cell in perf.items():
+        vals = {k: float(cell.get(k, float("nan"))) for k in aggs}
+        if not vals or any(not np.isfinite(v) for v in vals.values()):
+            out[key] = {k: float("nan") for k in aggs}
             continue
         hi, lo = max(vals.values()), min(vals.values())
-        if hi == lo:
-            continue
-        for k, v in vals.items():
-            out[k] += abs((hi - v) / (hi - lo))
+        out[key] = {k: (0.0 if hi == lo else abs((hi - v) / (hi - lo))) for k, v in vals.items()}
     return out
+
+
+def relative_regret(perf: Mapping[CellKey, Mapping[str, float]],
+                    aggregations: Sequence[str] | None = None) -> dict[str, float]:
+    """Eq. 11: ``R(k) = sum_{e,g} |(max_l p_egl - p_egk) / (max_l p_egl - min_l p_egl)|``: cell_regret summed.
+
+    Cells that :func:`cell_regret` leaves NaN (an aggregation missing) are skipped for every aggregation, so
+    the sums stay comparable; with no complete cell at all the regret is NaN (unknown), not 0.
+    """
+    per_cell = [c for c in cell_regret(perf, aggregations).values() if all(np.isfinite(v) for v in c.values())]
+    aggs = list(aggregations) if aggregations is not None else sorted({k for cell in perf.values() for k in cell})
+    if not per_cell:
+        return {k: float("nan") for k in aggs}
+    return {k: float(sum(c[k] for c in per_cell)) for k in aggs}
 
 
 def paired_difference(a: Sequence[float], b: Sequence[float], level: float = 0.95) -> Estimate:

@@ -6,8 +6,11 @@ Column names are stable (they are the CSV exports' headers):
   the study, since a single member acts the same in both modes. Random-ensemble studies add rows with group
   ``random``: every run of every random ensemble pooled (the paper's Swimmer numbers).
 - ``regret``: mode, then one column per aggregation (Eq. 11 summed over envs and groups), one row per mode.
-- ``paired``: env, mode, a, b, n, mean_diff, ci_low, ci_high: per-ensemble differences a - b, for studies
-  where several aggregations ran on the same ensembles and seeds.
+- ``regret_groups``: env, group, mode, then one column per aggregation: Eq. 11 within that one (env, group)
+  cell, so each ``regret`` row is the sum of its mode's ``regret_groups`` rows (empty where a cell is missing
+  an aggregation).
+- ``paired``: env, mode, a, b, unit, n, mean_a, mean_b, mean_diff, ci_low, ci_high: differences a - b over
+  matched units (:func:`paired_comparison`, which the dashboard's paired chart also shows).
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average.
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
 - ``weights``: run_id, env, group, aggregation, mode, seed, step, member, weight, choices, mean_abs_td.
@@ -20,22 +23,24 @@ import csv
 import math
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import IO, Any, Iterator
+from typing import IO, Any, Iterator, Literal, Optional
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from wqe.analysis.stats import (mean_ci, paired_difference, probability_of_improvement, relative_regret,
-                                stratified_bootstrap_ci)
-from wqe.rl.trainer import performance
+from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_difference, probability_of_improvement,
+                                relative_regret, stratified_bootstrap_ci)
+from wqe.measure import performance
 from wqe.store.models import EpisodeReturn, Run, Study, TestPoint
-from wqe.study.spec import BEST_SINGLE
+from wqe.vocab import BEST_SINGLE, RunStatus
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
-PAIRED_COLUMNS = ["env", "mode", "a", "b", "n", "mean_diff", "ci_low", "ci_high"]
+PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high"]
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
 RANDOM_POOL = "random"  # the group name of the pooled random-ensemble rows
+RANDOM_PREFIX = "random-"  # random ensembles are groups random-00, random-01, ... (wqe.study.spec.expand)
+COVERAGE_COLUMNS = ["env", "group", "aggregation", "mode", "total", "pending", "running", "done", "failed"]
 WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "weight", "choices",
                   "mean_abs_td"]
 
@@ -80,36 +85,120 @@ def final_table(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:
     return rows
 
 
+def _cell_means(final: list[dict[str, Any]], mode: str) -> dict[tuple[str, str], dict[str, float]]:
+    """``{(env, group): {aggregation: mean}}`` of one mode's final rows (best single and the random pool left out)."""
+    perf: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)
+    for r in final:
+        if r["mode"] == mode and r["aggregation"] != BEST_SINGLE and r["group"] != RANDOM_POOL:
+            perf[(r["env"], r["group"])][r["aggregation"]] = r["mean"]
+    return perf
+
+
 def regret_table(final: list[dict[str, Any]], modes: list[str], aggregations: list[str]) -> list[dict[str, Any]]:
-    """Table 2: average relative regret per training mode and aggregation (best-single excluded)."""
+    """Table 2: average relative regret (Eq. 11) per training mode and aggregation (best-single excluded).
+
+    A cell counts once every one of ``aggregations`` has finished runs in it; with no such cell yet a mode's
+    regret is NaN (unknown) rather than 0.
+    """
     rows = []
     for mode in modes:
-        perf: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)
-        for r in final:
-            if r["mode"] == mode and r["aggregation"] != BEST_SINGLE and r["group"] != RANDOM_POOL:
-                perf[(r["env"], r["group"])][r["aggregation"]] = r["mean"]
-        reg = relative_regret(perf)
+        reg = relative_regret(_cell_means(final, mode), aggregations)
         rows.append({"mode": mode, **{a: reg.get(a, float("nan")) for a in aggregations}})
     return rows
 
 
-def paired_table(perfs: list[RunPerf], aggregations: list[str]) -> list[dict[str, Any]]:
-    """Per env and mode, for each pair of aggregations: the mean paired difference over matched runs."""
-    by: dict[tuple[str, str, str], dict[tuple[str, int], float]] = defaultdict(dict)
+def regret_groups_table(final: list[dict[str, Any]], modes: list[str],
+                        aggregations: list[str]) -> list[dict[str, Any]]:
+    """Eq. 11 per (env, group, mode) cell, a column per aggregation: the terms that :func:`regret_table` sums."""
+    rows = []
+    for mode in modes:
+        for (env, group), reg in sorted(cell_regret(_cell_means(final, mode), aggregations).items()):
+            rows.append({"env": env, "group": group, "mode": mode, **reg})
+    return sorted(rows, key=lambda r: (r["env"], r["group"], modes.index(r["mode"])))
+
+
+PairUnit = Literal["ensemble", "run"]
+
+
+@dataclass
+class PairPoint:
+    """One pairing unit's performance under aggregations a and b (``replicate`` is None for an ensemble)."""
+
+    group: str
+    replicate: Optional[int]
+    runs: int
+    a: float
+    b: float
+
+
+@dataclass
+class Paired:
+    """Aggregations a and b compared on the same units: the points, each side's mean and the paired a - b."""
+
+    env: str
+    mode: str
+    a: str
+    b: str
+    unit: PairUnit
+    points: list[PairPoint]
+    est_a: Estimate
+    est_b: Estimate
+    diff: Estimate
+
+
+def pair_unit(study: Study) -> PairUnit:
+    """The pairing unit of a study: its ensembles when they are random draws, else its runs (ensemble, seed)."""
+    return "ensemble" if study.spec["members"]["source"] == "random" else "run"
+
+
+def paired_comparison(perfs: list[RunPerf], env: str, mode: str, a: str, b: str,
+                      unit: Optional[PairUnit] = None) -> Paired:
+    """Aggregations a and b on the same ensembles of ``env`` in ``mode``, matched by ensemble and replicate.
+
+    Runs are matched by (ensemble, replicate): the same ensemble with the same seed, i.e. common random numbers.
+    ``unit="run"`` takes each matched run pair as one unit (preset and inline groups: fixed groups whose only
+    randomness is the seed). ``unit="ensemble"`` first averages each ensemble's matched replicates under a and
+    under b, so an ensemble is one unit however many replicates it ran (random ensembles: a sample of
+    ensembles, and replicates of one ensemble are not independent draws of it). The default is "ensemble" when
+    the groups are random ensembles (``random-*``), else "run".
+    """
+    xa: dict[tuple[str, int], float] = {}
+    xb: dict[tuple[str, int], float] = {}
     for p in perfs:
-        by[(p.env, p.mode, p.aggregation)][(p.group, p.replicate)] = p.performance
+        if p.env == env and p.mode == mode and math.isfinite(p.performance) and p.aggregation in (a, b):
+            for agg, x in ((a, xa), (b, xb)):  # a == b pairs a run with itself
+                if p.aggregation == agg:
+                    x[(p.group, p.replicate)] = p.performance
+    keys = sorted(set(xa) & set(xb))
+    if unit is None:
+        unit = "ensemble" if keys and all(g.startswith(RANDOM_PREFIX) for g, _ in keys) else "run"
+    if unit == "run":
+        points = [PairPoint(g, r, 1, xa[(g, r)], xb[(g, r)]) for g, r in keys]
+    else:
+        by: dict[str, list[tuple[str, int]]] = defaultdict(list)
+        for k in keys:
+            by[k[0]].append(k)
+        points = [PairPoint(g, None, len(ks), sum(xa[k] for k in ks) / len(ks), sum(xb[k] for k in ks) / len(ks))
+                  for g, ks in sorted(by.items())]
+    pa, pb = [p.a for p in points], [p.b for p in points]
+    return Paired(env, mode, a, b, unit, points, mean_ci(pa), mean_ci(pb),
+                  paired_difference(pa, pb) if points else mean_ci([]))
+
+
+def paired_table(perfs: list[RunPerf], aggregations: list[str],
+                 unit: Optional[PairUnit] = None) -> list[dict[str, Any]]:
+    """Per env and mode, for each pair of aggregations: :func:`paired_comparison`'s mean difference and CI."""
     rows = []
     envs_modes = sorted({(p.env, p.mode) for p in perfs if p.aggregation != BEST_SINGLE})
     for env, mode in envs_modes:
         for i, a in enumerate(aggregations):
             for b in aggregations[i + 1:]:
-                xa, xb = by.get((env, mode, a), {}), by.get((env, mode, b), {})
-                keys = sorted(set(xa) & set(xb))
-                if not keys:
+                c = paired_comparison(perfs, env, mode, a, b, unit)
+                if not c.points:
                     continue
-                est = paired_difference([xa[k] for k in keys], [xb[k] for k in keys])
-                rows.append(dict(env=env, mode=mode, a=a, b=b, n=est.n, mean_diff=est.mean, ci_low=est.ci_low,
-                                 ci_high=est.ci_high))
+                rows.append(dict(env=env, mode=mode, a=a, b=b, unit=c.unit, n=c.diff.n, mean_a=c.est_a.mean,
+                                 mean_b=c.est_b.mean, mean_diff=c.diff.mean, ci_low=c.diff.ci_low,
+                                 ci_high=c.diff.ci_high))
     return rows
 
 
@@ -175,47 +264,69 @@ def weight_rows(session: Session, study: Study) -> Iterator[dict[str, Any]]:
 def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:
     """Per env, aggregation and mode: mean and CI over all random ensembles (group ``random``)."""
     pooled = [RunPerf(p.run_id, p.env, RANDOM_POOL, p.aggregation, p.mode, p.seed, p.replicate, p.performance)
-              for p in perfs if p.group.startswith("random-")]
+              for p in perfs if p.group.startswith(RANDOM_PREFIX)]
     return final_table(pooled, modes)
 
 
-SUMMARY_TABLES = ("final", "regret", "paired", "robust")
+def coverage(session: Session, study: Study) -> list[dict[str, Any]]:
+    """Runs per state in every cell (env, group, aggregation, mode) of the study: what the tables are made of."""
+    rows: dict[tuple[str, str, str, str], dict[str, Any]] = {}
+    for env, group, agg, mode, status, n in session.execute(
+            select(Run.env, Run.group_name, Run.aggregation, Run.mode, Run.status, func.count())
+            .where(Run.study_id == study.id).group_by(Run.env, Run.group_name, Run.aggregation, Run.mode, Run.status)):
+        row = rows.setdefault((env, group, agg, mode), dict(env=env, group=group, aggregation=agg, mode=mode, total=0,
+                                                            **{s.value: 0 for s in RunStatus}))
+        row[str(status)] = int(n)
+        row["total"] += int(n)
+    return [rows[k] for k in sorted(rows)]
+
+
+SUMMARY_TABLES = ("final", "regret", "regret_groups", "paired", "robust")
 
 
 def study_tables(session: Session, study: Study,
                  names: tuple[str, ...] = SUMMARY_TABLES) -> dict[str, list[dict[str, Any]]]:
-    """The named summary tables of a study (all four by default); only those asked for are computed."""
+    """The named summary tables of a study (all of them by default); only those asked for are computed."""
     modes = list(study.spec["modes"])
     aggs = list(study.spec["aggregations"])
     perfs = run_performances(session, study)
     out: dict[str, list[dict[str, Any]]] = {}
-    if "final" in names or "regret" in names:
+    if {"final", "regret", "regret_groups"} & set(names):
         final = final_table(perfs, modes)
         if study.spec["members"]["source"] == "random":
             final = final + pooled_random_rows(perfs, modes)
         out["final"] = final
         if "regret" in names:
             out["regret"] = regret_table(final, modes, aggs)
+        if "regret_groups" in names:
+            out["regret_groups"] = regret_groups_table(final, modes, aggs)
     if "paired" in names:
-        out["paired"] = paired_table(perfs, aggs)
+        out["paired"] = paired_table(perfs, aggs, pair_unit(study))
     if "robust" in names:  # the bootstrap: the costly one
         out["robust"] = robust_table(perfs, modes, aggs)
     return {k: out[k] for k in names}
 
 
-EXPORTS = ("regret", "final", "paired", "robust", "curves", "weights")
+EXPORTS = ("regret", "regret_groups", "final", "paired", "robust", "curves", "weights")
+
+
+def table_columns(study: Study, table: str) -> list[str]:
+    """The columns of one exportable table of ``study`` (regret tables have one per aggregation)."""
+    aggs = list(study.spec["aggregations"])
+    columns = {"final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS,
+               "weights": WEIGHT_COLUMNS, "regret": ["mode", *aggs], "regret_groups": ["env", "group", "mode", *aggs]}
+    if table not in columns:
+        raise KeyError(f"unknown table {table!r}: choose one of {', '.join(EXPORTS)}")
+    return list(columns[table])
 
 
 def export_table(session: Session, study: Study, table: str) -> tuple[list[str], list[dict[str, Any]]]:
     """Columns and rows of one exportable table (the CSV exports and the dashboard's downloads)."""
+    columns = table_columns(study, table)
     if table == "curves":
-        return CURVE_COLUMNS, list(curve_rows(session, study))
+        return columns, list(curve_rows(session, study))
     if table == "weights":
-        return WEIGHT_COLUMNS, list(weight_rows(session, study))
-    if table not in EXPORTS:
-        raise KeyError(f"unknown table {table!r}: choose one of {', '.join(EXPORTS)}")
-    columns = {"final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS,
-               "regret": ["mode", *study.spec["aggregations"]]}[table]
+        return columns, list(weight_rows(session, study))
     return columns, study_tables(session, study, (table,))[table]
 
 

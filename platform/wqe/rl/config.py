@@ -69,11 +69,6 @@ class MemberConfig(BaseModel):
         return data
 
     @property
-    def updates_per_step(self) -> float:
-        """Gradient updates per environment step: replay_steps / minibatch (may be fractional, e.g. 0.5)."""
-        return self.replay_steps / self.minibatch
-
-    @property
     def architecture(self) -> tuple[int, int, str]:
         """The part of the config that decides the network shapes."""
         return (self.hidden1, self.hidden2, self.activation)

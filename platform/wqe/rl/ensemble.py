@@ -1,14 +1,15 @@
-"""The Online Weighted Q-Ensemble (paper Section 3): n DDPG members, one shared replay buffer, learned W.
+"""The Online Weighted Q-Ensemble (paper Section 3) of R runs in lockstep: acting and the update rounds.
+
+Where each part of the paper lives:
+- the DDPG member update, Eqs. 3-6: ``wqe/rl/ddpg.py`` (:class:`~wqe.rl.ddpg.DDPGGroup`);
+- the vote, Eqs. 7-9: ``wqe/aggregation.py`` (scores), called by :meth:`EnsemblePack.act` here;
+- the critic weights, Eq. 10: ``wqe/rl/weights.py`` (:class:`~wqe.rl.weights.CriticWeights`);
+- stacking members into programs: ``wqe/rl/layout.py``; one readable per-member version of it all:
+  ``wqe/rl/reference.py``.
 
 :class:`EnsemblePack` holds the ensembles of R independent runs that train in lockstep in one process; every
-run has its own members, replay buffer rows, W and aggregation strategy. :class:`Ensemble` is one run's face
-of a pack of one.
-
-Members that share an architecture and an update schedule (hidden sizes, activation, minibatch, replay steps)
-form a :class:`MemberGroup`, across all R runs: one stacked tensor program of ``E = R * e`` members (run-major)
-with per-member hyperparameters as tensors. With ``layout="pad"``, ReLU members of one schedule but different
-widths share a group too, zero-padded to the widest (exact: a padded unit's pre-activation is 0, ReLU passes
-no gradient at 0, so padded weights get zero gradients and stay zero under Adam and the soft update).
+run has its own members, replay buffer rows, W and aggregation strategy. :class:`OneRunEnsemble` is one run's
+face of a pack of one.
 
 Update schedule, per environment step (docs/authors-code.md, "DDPG members", with the authors' bugs fixed):
 - member i makes ``replay_steps_i / minibatch_i`` gradient updates per step; a fractional rate such as
@@ -32,154 +33,13 @@ import torch
 
 from wqe import aggregation
 from wqe.rl.config import MemberConfig
-from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, critic_forward, critic_of_actions,
-                             critic_scores, init_actor, init_critic, per_member, split_w2)
-from wqe.rl.replay import Batch, ReplayBuffer
+from wqe.rl.ddpg import DDPGGroup, shape_key
+from wqe.rl.layout import Layout, _pad_actor, _pad_critic
+from wqe.rl.networks import init_actor, init_critic
+from wqe.rl.replay import ReplayBuffer
+from wqe.rl.weights import CriticWeights
 
-#: A diverged critic's squared TD error (NaN or inf) counts as this much in Eq. 10, so its weight still falls.
-TD_SQ_CAP = 1e30
-Layout = Literal["group", "pad"]
-
-
-def _col(values: list[float], device: torch.device) -> torch.Tensor:
-    return torch.tensor(values, dtype=torch.float32, device=device).reshape(-1, 1)
-
-
-def shape_key(m: MemberConfig) -> tuple:
-    """What must agree for members to share one stacked program: architecture and update schedule."""
-    return (*m.architecture, m.minibatch, m.replay_steps)
-
-
-class _VectorAdam:
-    """Adam (TF/torch defaults: betas 0.9/0.999, eps 1e-8) for the small float64 array W_raw ``[R, n]``."""
-
-    def __init__(self, shape: tuple[int, ...], lr: np.ndarray | float, b1: float = 0.9, b2: float = 0.999,
-                 eps: float = 1e-8) -> None:
-        self.lr, self.b1, self.b2, self.eps = lr, b1, b2, eps
-        self.m, self.v, self.t = np.zeros(shape), np.zeros(shape), 0
-
-    def step(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """Return x after one Adam step along gradient g."""
-        self.t += 1
-        self.m = self.b1 * self.m + (1 - self.b1) * g
-        self.v = self.b2 * self.v + (1 - self.b2) * g * g
-        m_hat = self.m / (1 - self.b1**self.t)
-        v_hat = self.v / (1 - self.b2**self.t)
-        return x - self.lr * m_hat / (np.sqrt(v_hat) + self.eps)
-
-
-def _pad_layer(w: torch.Tensor, b: torch.Tensor, rows: list[tuple[int, int, int]], in_width: int, fan_out: int,
-               out_width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Zero-pad a stacked layer: ``rows`` maps (source start, length, target start) of the input rows."""
-    e = w.shape[0]
-    wp = torch.zeros(e, in_width, out_width)
-    for src, n, dst in rows:
-        wp[:, dst:dst + n, :fan_out] = w[:, src:src + n]
-    bp = torch.zeros(e, 1, out_width)
-    bp[:, :, :fan_out] = b
-    return wp, bp
-
-
-def _pad_actor(p: Params, h1: int, h2: int, obs: int, act: int, w1: int, w2: int) -> Params:
-    return [*_pad_layer(p[0], p[1], [(0, obs, 0)], obs, h1, w1), *_pad_layer(p[2], p[3], [(0, h1, 0)], w1, h2, w2),
-            *_pad_layer(p[4], p[5], [(0, h2, 0)], w2, act, act)]
-
-
-def _pad_critic(p: Params, h1: int, h2: int, obs: int, act: int, w1: int, w2: int) -> Params:
-    # The second layer's input is [h1 units, action]: the action rows move behind the padded units.
-    return [*_pad_layer(p[0], p[1], [(0, obs, 0)], obs, h1, w1),
-            *_pad_layer(p[2], p[3], [(0, h1, 0), (h1, act, w1)], w1 + act, h2, w2),
-            *_pad_layer(p[4], p[5], [(0, h2, 0)], w2, 1, 1)]
-
-
-class MemberGroup:
-    """E = R * e members of one program, stacked run-major: parameters ``[E, ...]``, hyperparameters ``[E, 1]``.
-
-    ``indices`` are the e members' positions within a run. Inputs marked per run (``[R, B, ...]``) are shared
-    by each run's e members; see :func:`wqe.rl.networks.dense`.
-    """
-
-    def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
-                 action_high: torch.Tensor, device: torch.device) -> None:
-        self.members, self.indices, self.runs = members, indices, runs
-        self.e = len(indices)
-        self.batch, self.replay_steps = members[0].minibatch, members[0].replay_steps
-        self.act = activation(members[0].activation)
-        self.action_high = action_high
-        self.actor = [p.to(device).requires_grad_() for p in actor]
-        self.critic = [p.to(device).requires_grad_() for p in critic]
-        # Target networks start as exact copies (the authors' code initialised them independently: docs/authors-code.md B5).
-        self.actor_target = [p.detach().clone() for p in self.actor]
-        self.critic_target = [p.detach().clone() for p in self.critic]
-        # Views of the critic without autograd (Adam updates the parameters in place, so they stay current).
-        self.critic_frozen = [p.detach() for p in self.critic]
-        self.w2_frozen = split_w2(self.critic_frozen, self.critic[0].shape[-1])
-        self.gamma = _col([m.discount for m in members], device)
-        self.reward_scale = _col([m.reward_scale for m in members], device)
-        self.tau = torch.tensor([m.tau for m in members], dtype=torch.float32, device=device)
-        self.intervals = np.array([m.interval for m in members])
-        self.opt_actor = BatchedAdam(self.actor, torch.tensor([m.lr_actor for m in members], device=device))
-        self.opt_critic = BatchedAdam(self.critic, torch.tensor([m.lr_critic for m in members], device=device))
-        self.n_updates = 0
-        self.credit = 0
-
-    def _pm(self, x: torch.Tensor) -> torch.Tensor:
-        # A per-run [R, B] tensor as [E, B] for elementwise use (a run of one broadcasts as it is).
-        return x[0] if self.runs == 1 else per_member(x, self.e)
-
-    def propose(self, s: torch.Tensor) -> torch.Tensor:
-        """Every member's action for its run's states ``s [R, B, obs]``: ``[E, B, act]``."""
-        return actor_forward(self.actor, s, self.act, self.action_high, shared=True)
-
-    def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Every member's critic on its run's ``s [R, N, obs]`` and ``a [R, N, act]``: ``[E, N]``."""
-        return critic_forward(self.critic, s, a, self.act, shared_s=True, shared_a=True)
-
-    def q_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Every member's critic at its run's one state ``s [R, 1, obs]`` for N actions ``a [R, N, act]``: ``[E, N]``."""
-        return critic_scores(self.critic_frozen, s, a, self.act, self.w2_frozen)
-
-    def _target(self, b: Batch) -> torch.Tensor:
-        # Eq. 3: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
-        a2 = actor_forward(self.actor_target, b.next_obs, self.act, self.action_high, shared=True)
-        q2 = critic_forward(self.critic_target, b.next_obs, a2, self.act, shared_s=True)
-        return self._pm(b.rew) * self.reward_scale + self.gamma * self._pm(b.not_done) * q2
-
-    @torch.no_grad()
-    def td(self, b: Batch) -> torch.Tensor:
-        """TD errors ``y - Q(s, a)`` on the replayed actions, without updating: ``[E, B]``."""
-        return self._target(b) - self.q(b.obs, b.act)
-
-    def update(self, b: Batch) -> torch.Tensor:
-        """One DDPG gradient update of every member on its run's ``b``; returns the pre-update TD errors ``[E, B]``."""
-        with torch.no_grad():
-            y = self._target(b)
-        q = self.q(b.obs, b.act)
-        # Sum over members of each member's batch-mean squared error: gradients stay per member.
-        critic_loss = (q - y).square().mean(dim=1).sum()
-        self.opt_critic.step(list(torch.autograd.grad(critic_loss, self.critic)))
-        td = (y - q).detach()
-
-        # Actor step (Eq. 6): ascend Q_i(s, mu_i(s)) through the freshly updated, frozen critic.
-        actor_loss = -critic_of_actions(self.critic_frozen, b.obs, self.propose(b.obs), self.act,
-                                        self.w2_frozen).mean(dim=1).sum()
-        self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
-
-        self.n_updates += 1
-        due = self.n_updates % self.intervals == 0
-        if due.any():
-            rate = (self.tau * torch.from_numpy(due.astype(np.float32)).to(self.tau.device)).reshape(-1, 1, 1)
-            with torch.no_grad():
-                targets, online = self.actor_target + self.critic_target, self.actor + self.critic
-                diffs = torch._foreach_sub(online, targets)
-                torch._foreach_mul_(diffs, [rate] * len(diffs))
-                torch._foreach_add_(targets, diffs)
-        return td
-
-    def parameters(self) -> dict[str, Params]:
-        """The four stacked networks by name."""
-        return {"actor": self.actor, "critic": self.critic,
-                "actor_target": self.actor_target, "critic_target": self.critic_target}
+__all__ = ["EnsemblePack", "OneRunEnsemble", "Layout", "shape_key"]
 
 
 class EnsemblePack:
@@ -232,7 +92,7 @@ class EnsemblePack:
             h1, h2, act, mb, rs = shapes[idx[0]]
             key = ("relu", mb, rs) if layout == "pad" and act == "relu" else shapes[idx[0]]
             merged.setdefault(key, []).append(k)
-        self.groups: list[MemberGroup] = []
+        self.groups: list[DDPGGroup] = []
         for ks in merged.values():
             indices = [i for k in ks for i in subgroups[k]]
             w1 = max(shapes[subgroups[k][0]][0] for k in ks)
@@ -249,7 +109,7 @@ class EnsemblePack:
                     critic.append(c)
             stack = lambda ps: [torch.cat(layer) for layer in zip(*ps)]  # noqa: E731
             configs = [members[r][i] for r in range(runs) for i in indices]
-            self.groups.append(MemberGroup(configs, indices, runs, stack(actor), stack(critic), self.action_high,
+            self.groups.append(DDPGGroup(configs, indices, runs, stack(actor), stack(critic), self.action_high,
                                            self.device))
         order = [i for g in self.groups for i in g.indices]
         self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
@@ -259,23 +119,23 @@ class EnsemblePack:
                                          device=self.device).unsqueeze(-1)  # [R, n, 1]
         self.env_units = torch.tensor([u == "env" for u in td_units], device=self.device)
         self.any_env_units = "env" in td_units
-        # Eq. 8/10: W = softmax(W_raw), W_raw from zeros; learned only by the tderror strategies.
-        self.learn = np.array([s in aggregation.WEIGHTED_STRATEGIES and self.n > 1 for s in self.strategies])
-        self.any_learn = bool(self.learn.any())
-        self.w_raw = np.zeros((runs, self.n))
-        self.w_adam = _VectorAdam((runs, self.n), np.asarray(weight_lrs, dtype=np.float64).reshape(-1, 1))
-        self.td_abs_sum = np.zeros((runs, self.n))
-        self.td_count = 0
+        self.critic_weights = CriticWeights(self.strategies, self.n, weight_lrs)
         self._by_strategy = {s: np.array([r for r in range(runs) if self.strategies[r] == s])
                              for s in dict.fromkeys(self.strategies)}
 
     # ----------------------------------------------------------------------------------------------- acting
+    @property
+    def w_raw(self) -> np.ndarray:
+        """Every run's raw critic weights ``[R, n]`` (Eq. 8: W = softmax(W_raw))."""
+        return self.critic_weights.w_raw
+
+    @w_raw.setter
+    def w_raw(self, value: np.ndarray) -> None:
+        self.critic_weights.w_raw = value
+
     def weights(self) -> np.ndarray:
         """Every run's current critic weights W ``[R, n]`` (uniform for the average strategies)."""
-        w = np.full((self.runs, self.n), 1.0 / self.n)
-        for r in np.flatnonzero(self.learn):
-            w[r] = aggregation.critic_weights(self.w_raw[r]).numpy()
-        return w
+        return self.critic_weights.weights()
 
     def _rows(self, parts: list[torch.Tensor]) -> torch.Tensor:
         # Group outputs [E_g, ...] -> [R, n, ...] in member order.
@@ -351,36 +211,20 @@ class EnsemblePack:
             if self.any_env_units:
                 # The authors' later correction: TD errors in env reward units.
                 td = torch.where(self.env_units.reshape(-1, 1, 1), td / self.reward_scale, td)
-            self._record_td(td)
-            if self.any_learn:
-                self._weight_step(td)
+            self.critic_weights.record(td)
+            if self.critic_weights.any_learn:
+                self.critic_weights.step(td)  # Eq. 10
         return rounds
 
-    def _record_td(self, td: torch.Tensor) -> None:
-        self.td_abs_sum += td.abs().mean(dim=-1).double().cpu().numpy()
-        self.td_count += 1
-
     def _weight_step(self, td: torch.Tensor) -> None:
-        # Eq. 10: L(W_raw) = sum_b sum_i w_i delta_i^2 with w = softmax(W_raw); no gradient reaches the critics.
-        d = td.detach().double().cpu().square().sum(dim=-1).numpy()
-        d = np.minimum(np.nan_to_num(d, nan=TD_SQ_CAP, posinf=TD_SQ_CAP), TD_SQ_CAP)
-        w = aggregation.critic_weights(self.w_raw).numpy()
-        # dL/dW_raw_j = w_j (D_j - sum_i w_i D_i), the softmax Jacobian applied to D.
-        stepped = self.w_adam.step(self.w_raw, w * (d - (w * d).sum(axis=-1, keepdims=True)))
-        self.w_raw = np.where(self.learn[:, None], stepped, self.w_raw)
+        self.critic_weights.step(td)
 
     def pop_mean_abs_td(self) -> list[list[float]]:
         """Each run's mean |TD error| per critic since the last call (NaN before any update), then reset."""
-        if self.td_count == 0:
-            out = [[float("nan")] * self.n for _ in range(self.runs)]
-        else:
-            out = (self.td_abs_sum / self.td_count).tolist()
-        self.td_abs_sum[:] = 0.0
-        self.td_count = 0
-        return out
+        return self.critic_weights.pop_mean_abs_td()
 
 
-class Ensemble:
+class OneRunEnsemble:
     """One run's ensemble: a pack of one, with single-run shapes (no leading run axis)."""
 
     def __init__(self, members: list[MemberConfig], obs_dim: int, act_dim: int, action_high: np.ndarray,
@@ -419,10 +263,6 @@ class Ensemble:
         """The greedy ensemble action (Eq. 9) and the index of the actor that proposed it."""
         a, k = self.pack.act(np.asarray(obs).reshape(1, -1))
         return a[0], int(k[0])
-
-    def member_action(self, obs: np.ndarray, k: int) -> np.ndarray:
-        """Member k's own greedy action (alternate training mode)."""
-        return self.pack.member_actions(np.asarray(obs).reshape(1, -1), [k])[0]
 
     def train_step(self, buffer: ReplayBuffer, gen: torch.Generator) -> int:
         """All gradient updates due after one environment step; returns the number of update rounds."""

@@ -35,7 +35,7 @@ from wqe.rl.replay import OUNoise, ReplayBuffer
 
 
 @dataclass
-class TestPoint:
+class TestRecord:
     """One greedy test episode: its return, W, how often each actor was chosen, mean |TD| per critic."""
 
     __test__ = False  # not a pytest class
@@ -64,7 +64,7 @@ class RunResult:
     config: dict[str, Any]
     members: list[dict[str, Any]]
     episodes: list[EpisodeRecord] = field(default_factory=list)
-    tests: list[TestPoint] = field(default_factory=list)
+    tests: list[TestRecord] = field(default_factory=list)
     performance: float = float("nan")
     wall_seconds: float = 0.0
     steps: int = 0
@@ -89,7 +89,7 @@ class Callback(Protocol):
 
     def on_episode(self, rec: EpisodeRecord) -> None: ...
 
-    def on_test(self, point: TestPoint) -> None: ...
+    def on_test(self, point: TestRecord) -> None: ...
 
 
 def resolve_device(device: str) -> torch.device:
@@ -208,7 +208,7 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
             done = _lockstep_done(terminated, truncated)
         weights, tds = pack.weights(), pack.pop_mean_abs_td()
         for i in range(runs):
-            point = TestPoint(step, episode, float(ret[i]), weights[i].tolist(), choices[i].tolist(), tds[i])
+            point = TestRecord(step, episode, float(ret[i]), weights[i].tolist(), choices[i].tolist(), tds[i])
             results[i].tests.append(point)
             if callbacks[i]:
                 callbacks[i].on_test(point)

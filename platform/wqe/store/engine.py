@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, event, inspect, text
+from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
@@ -130,17 +130,3 @@ def check_schema(engine: Engine) -> None:
 def sessions(engine: Engine) -> sessionmaker[Session]:
     """A session factory bound to ``engine``."""
     return sessionmaker(engine, expire_on_commit=False)
-
-
-def table_names(engine: Engine) -> list[str]:
-    """The tables present (for diagnostics and tests)."""
-    return inspect(engine).get_table_names()
-
-
-def ping(engine: Engine) -> None:
-    """Raise StoreError if the database does not answer."""
-    try:
-        with engine.connect() as conn:
-            conn.execute(text("SELECT 1"))
-    except Exception as err:  # noqa: BLE001
-        raise StoreError(f"database does not answer: {str(err).splitlines()[0]}") from None

@@ -214,29 +214,9 @@ def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | Non
     return count
 
 
-def counts(session: Session, study_id: int) -> dict[str, int]:
-    """Runs per state for a study, plus the total."""
-    from wqe.study.status import counts as _counts
-
-    return _counts(session, study_id)
-
-
 def pending_count(session: Session, study_ids: list[int] | None = None) -> int:
     """Pending runs of ``study_ids`` (or of every study)."""
     q = select(func.count()).select_from(Run).where(Run.status == RunStatus.pending)
     if study_ids is not None:
         q = q.where(Run.study_id.in_(study_ids))
     return int(session.scalar(q))
-
-
-def progress(session: Session, study_id: int) -> dict[str, Any]:
-    """Counts, steps done and total, and started time of a study (for status and the live display)."""
-    c = counts(session, study_id)
-    steps_total = session.scalar(select(func.coalesce(func.sum(Run.steps_total), 0)).where(Run.study_id == study_id))
-    done_steps = session.scalar(select(func.coalesce(func.sum(Run.steps_total), 0)).where(
-        Run.study_id == study_id, Run.status.in_(("done", "failed"))))
-    running_steps = session.scalar(select(func.coalesce(func.sum(Run.progress_step), 0)).where(
-        Run.study_id == study_id, Run.status == RunStatus.running))
-    started = session.scalar(select(func.min(Run.started_at)).where(Run.study_id == study_id))
-    return {"runs": c, "steps_total": int(steps_total), "steps_done": int(done_steps) + int(running_steps),
-            "started_at": started.isoformat() if started else None}

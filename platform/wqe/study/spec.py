@@ -278,6 +278,13 @@ def find_spec(name: str) -> Path:
 
 
 def shipped_spec_dirs() -> list[Path]:
-    """Folders holding the specs that come with wqe (the repo's ``studies/``, or the installed copy)."""
+    """Folders holding the specs that come with wqe: the repo's ``studies/``, or the wheel's ``wqe.assets.studies``."""
+    import importlib
+
     here = Path(__file__).resolve()
-    return [here.parents[3] / "studies", Path(sys.prefix) / "share" / "wqe" / "studies"]
+    dirs = [here.parents[3] / "studies"]
+    try:  # a namespace package (data only, no __init__): its folder is its one path entry
+        dirs.append(Path(next(iter(importlib.import_module("wqe.assets.studies").__path__))))
+    except ModuleNotFoundError:
+        pass
+    return dirs

@@ -13,6 +13,7 @@ import math
 import multiprocessing as mp
 import os
 import signal
+import sys
 import threading
 import time
 import traceback
@@ -28,6 +29,8 @@ from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
 from wqe.study import queue
 
 FLUSH_SECONDS = 2.0
+#: A worker process stopped by Ctrl-C exits with this code (the shell's 128 + SIGINT).
+INTERRUPTED = 130
 #: Retrying the database: the first wait, its growth factor, its ceiling, and the total patience.
 RETRY_FIRST_S, RETRY_FACTOR, RETRY_MAX_S, RETRY_BUDGET_S = 0.2, 2.0, 5.0, 120.0
 T = TypeVar("T")
@@ -63,8 +66,8 @@ def with_retry(fn: Callable[[], T], what: str, budget_s: float = RETRY_BUDGET_S)
 class StoreWriter:
     """Trainer callback that batches a run's episodes and test points into the store."""
 
-    def __init__(self, Session, claim: queue.Claim, worker: str, beat: "Heartbeat | None" = None) -> None:  # noqa: N803
-        self.Session, self.claim, self.worker, self.beat = Session, claim, worker, beat
+    def __init__(self, session_factory, claim: queue.Claim, worker: str, beat: "Heartbeat | None" = None) -> None:
+        self.session_factory, self.claim, self.worker, self.beat = session_factory, claim, worker, beat
         self.episodes: list[EpisodeReturn] = []
         self.tests: list[TestPoint] = []
         self.n_tests = 0
@@ -90,7 +93,7 @@ class StoreWriter:
             raise LeaseLost(f"run {self.claim.run_id}: lease lost")
 
         def write() -> None:
-            with self.Session() as s:
+            with self.session_factory() as s:
                 if not queue.renew(s, self.claim, self.worker, self.step):
                     s.rollback()
                     raise LeaseLost(f"run {self.claim.run_id}: lease lost")
@@ -105,16 +108,16 @@ class StoreWriter:
 class Heartbeat(threading.Thread):
     """Renews the leases of a pack's claims every quarter lease while it trains, even inside a long episode."""
 
-    def __init__(self, Session, claims: list[queue.Claim], worker: str) -> None:  # noqa: N803
+    def __init__(self, session_factory, claims: list[queue.Claim], worker: str) -> None:
         super().__init__(daemon=True)
-        self.Session, self.claims, self.worker = Session, claims, worker
+        self.session_factory, self.claims, self.worker = session_factory, claims, worker
         self.stop = threading.Event()
         self.lost_runs: set[int] = set()
 
     def run(self) -> None:
         while not self.stop.wait(queue.LEASE_SECONDS / 4):
             try:
-                with self.Session() as s:
+                with self.session_factory() as s:
                     for c in self.claims:
                         if c.run_id not in self.lost_runs and not queue.renew(s, c, self.worker):
                             log.warning("run %d: lease lost (another worker owns it now); stopping its writes",
@@ -155,22 +158,22 @@ class _RunGuard:
         self._call(self.writer.flush)
 
 
-def train_claimed(Session, claims: queue.Claim | list[queue.Claim], worker: str, device: str = "cpu") -> None:  # noqa: N803
+def train_claimed(session_factory, claims: queue.Claim | list[queue.Claim], worker: str, device: str = "cpu") -> None:
     """Train claimed runs as one lockstep pack and record each done or failed (with its error)."""
     claims = [claims] if isinstance(claims, queue.Claim) else list(claims)
-    beat = Heartbeat(Session, claims, worker)
+    beat = Heartbeat(session_factory, claims, worker)
     beat.start()
     try:
-        _train_claimed(Session, claims, worker, device, beat)
+        _train_claimed(session_factory, claims, worker, device, beat)
     finally:
         beat.stop.set()
 
 
-def _train_claimed(Session, claims: list[queue.Claim], worker: str, device: str, beat: Heartbeat) -> None:  # noqa: N803
+def _train_claimed(session_factory, claims: list[queue.Claim], worker: str, device: str, beat: Heartbeat) -> None:
     from wqe.rl.trainer import train_runs
 
     cfgs, members, by_ensemble = [], [], {}
-    with Session() as s:
+    with session_factory() as s:
         for c in claims:
             run = s.get(Run, c.run_id)
             if run.ensemble_id not in by_ensemble:  # a pack's runs share one ensemble: load its members once
@@ -178,7 +181,7 @@ def _train_claimed(Session, claims: list[queue.Claim], worker: str, device: str,
                     select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
             members.append(by_ensemble[run.ensemble_id])
             cfgs.append(TrainConfig(**run.config))
-    guards = [_RunGuard(StoreWriter(Session, c, worker, beat)) for c in claims]
+    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat)) for c in claims]
     try:
         results = train_runs(cfgs, members, device=device, callbacks=guards)
         for g in guards:
@@ -189,18 +192,18 @@ def _train_claimed(Session, claims: list[queue.Claim], worker: str, device: str,
         log.error("runs %s failed: %s", [c.run_id for c in claims], msg)
         for c, g in zip(claims, guards):
             if not g.lost:
-                with_retry(lambda c=c: _finish(Session, c, worker, None, msg), "recording a failure")
+                with_retry(lambda c=c: _finish(session_factory, c, worker, None, msg), "recording a failure")
         return
     for c, g, res in zip(claims, guards, results):
         if g.lost:
             continue
         perf = res.performance if math.isfinite(res.performance) else None
         log.info("run %d done: performance %s", c.run_id, perf)
-        with_retry(lambda c=c, perf=perf: _finish(Session, c, worker, perf, None), f"finishing run {c.run_id}")
+        with_retry(lambda c=c, perf=perf: _finish(session_factory, c, worker, perf, None), f"finishing run {c.run_id}")
 
 
-def _finish(Session, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
-    with Session() as s:
+def _finish(session_factory, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
+    with session_factory() as s:
         queue.finish(s, claim, worker, perf, error)
 
 
@@ -230,7 +233,7 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
     torch.set_num_threads(1)
     engine = make_engine(url)
     check_schema(engine)
-    Session = sessions(engine)  # noqa: N806
+    session_factory = sessions(engine)
     me = queue.worker_id()
     n = 0
     last_reap = 0.0
@@ -238,19 +241,19 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
     try:
         while True:
             if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
-                with Session() as s:
+                with session_factory() as s:
                     with_retry(lambda: queue.reap(s), "reaping expired leases")
                 last_reap = time.monotonic()
             # Ctrl-C between a claim's commit and this assignment would strand the runs as "running" until
             # their lease expired: the claim is one uninterruptible step.
-            with interrupts_deferred(), Session() as s:
+            with interrupts_deferred(), session_factory() as s:
                 claims = with_retry(lambda: queue.claim_pack(s, me, study_ids, pack), "claiming runs")
             if claims:
                 log.info("%s claimed runs %s (attempts %s)", me, [c.run_id for c in claims],
                          [c.attempt for c in claims])
             if not claims:
                 # Before calling the queue empty, return runs of dead workers to it (they may be ours to finish).
-                with Session() as s:
+                with session_factory() as s:
                     if with_retry(lambda: queue.reap(s), "reaping expired leases"):
                         last_reap = time.monotonic()
                         continue
@@ -258,7 +261,7 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                     return n
                 time.sleep(poll_s)
                 continue
-            train_claimed(Session, claims, me, device)
+            train_claimed(session_factory, claims, me, device)
             n += len(claims)
             claims = []
     except KeyboardInterrupt:
@@ -266,12 +269,12 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
             log.info("%s interrupted: giving runs %s back to the queue", me, [c.run_id for c in claims])
             with interrupts_deferred():
                 for c in claims:
-                    with_retry(lambda c=c: _release(Session, c, me), f"releasing run {c.run_id}")
+                    with_retry(lambda c=c: _release(session_factory, c, me), f"releasing run {c.run_id}")
         raise
 
 
-def _release(Session, claim: queue.Claim, worker: str) -> None:  # noqa: N803
-    with Session() as s:  # a fresh session per try: a failed one must not be reused
+def _release(session_factory, claim: queue.Claim, worker: str) -> None:
+    with session_factory() as s:  # a fresh session per try: a failed one must not be reused
         queue.release(s, claim, worker)
 
 
@@ -284,7 +287,7 @@ def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int =
     try:
         work(url, study_ids, device=device, pack=pack)
     except KeyboardInterrupt:
-        pass
+        sys.exit(INTERRUPTED)  # its runs went back to the queue; tell the pool it was stopped, not done
 
 
 def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = "cpu",
@@ -292,11 +295,13 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
     """Start ``workers`` local worker processes on the studies and wait for the queue to drain.
 
     ``on_tick`` is called about every ``tick_s`` seconds (the live progress display). A worker that dies is
-    reaped at once (its run goes back to the queue) and replaced while work remains.
+    reaped at once (its run goes back to the queue) and replaced while work remains. A worker stopped by
+    Ctrl-C stops the pool (KeyboardInterrupt), even if this process did not see the signal itself: on a busy
+    machine the pool must never mistake its interrupted workers for a drained queue.
     """
     ctx = mp.get_context("spawn")
     engine = make_engine(url)
-    Session = sessions(engine)  # noqa: N806
+    session_factory = sessions(engine)
 
     def start() -> mp.Process:
         p = ctx.Process(target=_worker_main, args=(url, study_ids, device, pack), daemon=False)
@@ -311,22 +316,33 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
             if on_tick:
                 on_tick()
             if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
-                with Session() as s:
+                with session_factory() as s:
                     with_retry(lambda: queue.reap(s), "reaping expired leases")
                 last_reap = time.monotonic()
-            alive = []
+            alive, interrupted = [], False
             for p in procs:
                 if p.is_alive():
                     alive.append(p)
+                elif p.exitcode == INTERRUPTED:
+                    interrupted = True
                 elif p.exitcode not in (0, None):
                     log.warning("worker process %d died (exit code %s); reaping its runs", p.pid, p.exitcode)
-                    with Session() as s:
+                    with session_factory() as s:
                         queue.reap(s)
                         pending = queue.pending_count(s, study_ids)
                     if pending:
                         alive.append(start())
             procs = alive
+            if interrupted:
+                log.info("a worker was interrupted: stopping the pool")
+                raise KeyboardInterrupt
     except KeyboardInterrupt:
+        deadline = time.monotonic() + 5
+        for p in procs:  # the workers saw the same Ctrl-C and are giving their runs back
+            p.join(timeout=max(0.0, deadline - time.monotonic()))
+        for p in procs:  # one that did not (it was not in the terminal's process group): ask it to
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGINT)
         for p in procs:
             p.join(timeout=30)
         raise

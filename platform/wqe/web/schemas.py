@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 from pydantic import BaseModel
+
+from wqe.vocab import RunStatus
+
+
+class NotFound(BaseModel):
+    """The body of a 404: which study, run, ensemble or table does not exist."""
+
+    detail: str
 
 
 class Counts(BaseModel):
@@ -28,6 +36,7 @@ class StudySummary(BaseModel):
     runs: Counts
     steps_done: int
     steps_total: int
+    steps_per_second: Optional[float]
     eta_seconds: Optional[float]
 
 
@@ -54,6 +63,16 @@ class FailedRun(Cell):
     error: Optional[str]
 
 
+class CellCoverage(Cell):
+    """Runs per state in one cell: what the cell's statistics are made of so far."""
+
+    total: int
+    pending: int
+    running: int
+    done: int
+    failed: int
+
+
 class MemberInfo(BaseModel):
     """One member of an ensemble, labelled by its hyperparameters."""
 
@@ -73,7 +92,7 @@ class EnsembleInfo(BaseModel):
 
 
 class StudyDetail(BaseModel):
-    """A study: summary, spec, its axes, its ensembles and failed runs."""
+    """A study: summary, spec, its axes, its ensembles, its cells' run counts and (the first 100) failed runs."""
 
     summary: StudySummary
     spec: dict[str, Any]
@@ -83,14 +102,17 @@ class StudyDetail(BaseModel):
     aggregations: list[str]
     modes: list[str]
     ensembles: list[EnsembleInfo]
+    cells: list[CellCoverage]
     failed: list[FailedRun]
 
 
 class Tables(BaseModel):
-    """The analysis tables of a study (column names as in the CSV exports)."""
+    """The analysis tables of a study (column names as in the CSV exports; non-finite numbers are null)."""
 
+    columns: dict[str, list[str]]
     final: list[dict[str, Any]]
     regret: list[dict[str, Any]]
+    regret_groups: list[dict[str, Any]]
     paired: list[dict[str, Any]]
     robust: list[dict[str, Any]]
 
@@ -117,20 +139,25 @@ class WeightTrace(Cell):
 
 
 class PairPoint(BaseModel):
-    """One ensemble's mean performance under two aggregations."""
+    """One pairing unit's performance under two aggregations: an ensemble (mean of ``runs`` matched replicates)
+    or one run pair (``replicate`` set)."""
 
     group: str
+    replicate: Optional[int]
+    runs: int
     a: float
     b: float
 
 
 class Pairs(BaseModel):
-    """Per-ensemble paired points for two aggregations, with means, CIs and the paired difference."""
+    """Paired points for two aggregations, with means, CIs and the paired difference (the paired table's row)."""
 
     env: str
     mode: str
     a: str
     b: str
+    unit: Literal["ensemble", "run"]
+    n: int
     points: list[PairPoint]
     mean_a: Optional[float]
     ci_a: list[Optional[float]]
@@ -145,7 +172,7 @@ class RunRow(Cell):
 
     id: int
     seed: int
-    status: str
+    status: RunStatus
     progress_step: int
     steps_total: int
     performance: Optional[float]
@@ -170,7 +197,7 @@ class TestPointOut(BaseModel):
     idx: int
     step: int
     episode: int
-    ret: float
+    ret: Optional[float]
     weights: list[Optional[float]]
     choices: list[int]
     mean_abs_td: list[Optional[float]]
@@ -181,13 +208,13 @@ class EpisodeOut(BaseModel):
 
     episode: int
     step: int
-    ret: float
+    ret: Optional[float]
 
 
 class RunPoints(BaseModel):
     """Points of a run after the given cursors; pass ``next_test``/``next_episode`` back to get only new ones."""
 
-    status: str
+    status: RunStatus
     progress_step: int
     tests: list[TestPointOut]
     episodes: list[EpisodeOut]

@@ -1,0 +1,117 @@
+"""The DDPG member update (paper Section 2.1, Eqs. 3-6), for many members at once.
+
+A :class:`DDPGGroup` is every member that shares one network architecture and update schedule, across the R
+runs of a pack: one stacked tensor program of ``E = R * e`` members (run-major), each member its own matrix in
+the batched products, with per-member learning rates, tau, discount and reward scale as tensors. Read
+:meth:`DDPGGroup.update` top to bottom for one DDPG step; ``wqe.rl.reference.ReferenceMember`` is the same step
+written for one member with plain modules, and the tests hold the two equal.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from wqe.rl.config import MemberConfig
+from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, critic_forward, critic_of_actions,
+                             critic_scores, per_member, split_w2)
+from wqe.rl.replay import Batch
+
+
+def _col(values: list[float], device: torch.device) -> torch.Tensor:
+    return torch.tensor(values, dtype=torch.float32, device=device).reshape(-1, 1)
+
+
+def shape_key(m: MemberConfig) -> tuple:
+    """What must agree for members to share one stacked program: architecture and update schedule."""
+    return (*m.architecture, m.minibatch, m.replay_steps)
+
+
+class DDPGGroup:
+    """E = R * e members of one program, stacked run-major: parameters ``[E, ...]``, hyperparameters ``[E, 1]``.
+
+    ``indices`` are the e members' positions within a run. Inputs marked per run (``[R, B, ...]``) are shared
+    by each run's e members; see :func:`wqe.rl.networks.dense`.
+    """
+
+    def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
+                 action_high: torch.Tensor, device: torch.device) -> None:
+        self.members, self.indices, self.runs = members, indices, runs
+        self.e = len(indices)
+        self.batch, self.replay_steps = members[0].minibatch, members[0].replay_steps
+        self.act = activation(members[0].activation)
+        self.action_high = action_high
+        self.actor = [p.to(device).requires_grad_() for p in actor]
+        self.critic = [p.to(device).requires_grad_() for p in critic]
+        # Target networks start as exact copies (the authors' code initialised them independently: docs/authors-code.md B5).
+        self.actor_target = [p.detach().clone() for p in self.actor]
+        self.critic_target = [p.detach().clone() for p in self.critic]
+        # Views of the critic without autograd (Adam updates the parameters in place, so they stay current).
+        self.critic_frozen = [p.detach() for p in self.critic]
+        self.w2_frozen = split_w2(self.critic_frozen, self.critic[0].shape[-1])
+        self.gamma = _col([m.discount for m in members], device)
+        self.reward_scale = _col([m.reward_scale for m in members], device)
+        self.tau = torch.tensor([m.tau for m in members], dtype=torch.float32, device=device)
+        self.intervals = np.array([m.interval for m in members])
+        self.opt_actor = BatchedAdam(self.actor, torch.tensor([m.lr_actor for m in members], device=device))
+        self.opt_critic = BatchedAdam(self.critic, torch.tensor([m.lr_critic for m in members], device=device))
+        self.n_updates = 0
+        self.credit = 0
+
+    def _pm(self, x: torch.Tensor) -> torch.Tensor:
+        # A per-run [R, B] tensor as [E, B] for elementwise use (a run of one broadcasts as it is).
+        return x[0] if self.runs == 1 else per_member(x, self.e)
+
+    def propose(self, s: torch.Tensor) -> torch.Tensor:
+        """Every member's action for its run's states ``s [R, B, obs]``: ``[E, B, act]``."""
+        return actor_forward(self.actor, s, self.act, self.action_high, shared=True)
+
+    def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Every member's critic on its run's ``s [R, N, obs]`` and ``a [R, N, act]``: ``[E, N]``."""
+        return critic_forward(self.critic, s, a, self.act, shared_s=True, shared_a=True)
+
+    def q_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Every member's critic at its run's one state ``s [R, 1, obs]`` for N actions ``a [R, N, act]``: ``[E, N]``."""
+        return critic_scores(self.critic_frozen, s, a, self.act, self.w2_frozen)
+
+    def _target(self, b: Batch) -> torch.Tensor:
+        # Eq. 3: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
+        a2 = actor_forward(self.actor_target, b.next_obs, self.act, self.action_high, shared=True)
+        q2 = critic_forward(self.critic_target, b.next_obs, a2, self.act, shared_s=True)
+        return self._pm(b.rew) * self.reward_scale + self.gamma * self._pm(b.not_done) * q2
+
+    @torch.no_grad()
+    def td(self, b: Batch) -> torch.Tensor:
+        """TD errors ``y - Q(s, a)`` on the replayed actions, without updating: ``[E, B]``."""
+        return self._target(b) - self.q(b.obs, b.act)
+
+    def update(self, b: Batch) -> torch.Tensor:
+        """One DDPG gradient update of every member on its run's ``b``; returns the pre-update TD errors ``[E, B]``."""
+        with torch.no_grad():
+            y = self._target(b)
+        q = self.q(b.obs, b.act)
+        # Sum over members of each member's batch-mean squared error: gradients stay per member.
+        critic_loss = (q - y).square().mean(dim=1).sum()
+        self.opt_critic.step(list(torch.autograd.grad(critic_loss, self.critic)))
+        td = (y - q).detach()
+
+        # Actor step (Eq. 6): ascend Q_i(s, mu_i(s)) through the freshly updated, frozen critic.
+        actor_loss = -critic_of_actions(self.critic_frozen, b.obs, self.propose(b.obs), self.act,
+                                        self.w2_frozen).mean(dim=1).sum()
+        self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
+
+        self.n_updates += 1
+        due = self.n_updates % self.intervals == 0
+        if due.any():
+            rate = (self.tau * torch.from_numpy(due.astype(np.float32)).to(self.tau.device)).reshape(-1, 1, 1)
+            with torch.no_grad():
+                targets, online = self.actor_target + self.critic_target, self.actor + self.critic
+                diffs = torch._foreach_sub(online, targets)
+                torch._foreach_mul_(diffs, [rate] * len(diffs))
+                torch._foreach_add_(targets, diffs)
+        return td
+
+    def parameters(self) -> dict[str, Params]:
+        """The four stacked networks by name."""
+        return {"actor": self.actor, "critic": self.critic,
+                "actor_target": self.actor_target, "critic_target": self.critic_target}

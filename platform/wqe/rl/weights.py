@@ -1,0 +1,82 @@
+"""The critic weights W of each run (paper Section 3.2, Eq. 10): W = softmax(W_raw), learned from TD errors.
+
+``L(W_raw) = sum over the minibatch and critics of w_i delta_i^2``; its gradient is the softmax Jacobian
+applied to the summed squared TD errors, and Adam takes one step per update round. W is float64 numpy: it is
+tiny, and a diverged critic's huge or NaN error must still move its weight down (it counts as ``TD_SQ_CAP``).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from wqe import aggregation
+
+#: A diverged critic's squared TD error (NaN or inf) counts as this much in Eq. 10, so its weight still falls.
+TD_SQ_CAP = 1e30
+
+
+class _VectorAdam:
+    """Adam (TF/torch defaults: betas 0.9/0.999, eps 1e-8) for the small float64 array W_raw ``[R, n]``."""
+
+    def __init__(self, shape: tuple[int, ...], lr: np.ndarray | float, b1: float = 0.9, b2: float = 0.999,
+                 eps: float = 1e-8) -> None:
+        self.lr, self.b1, self.b2, self.eps = lr, b1, b2, eps
+        self.m, self.v, self.t = np.zeros(shape), np.zeros(shape), 0
+
+    def step(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """Return x after one Adam step along gradient g."""
+        self.t += 1
+        self.m = self.b1 * self.m + (1 - self.b1) * g
+        self.v = self.b2 * self.v + (1 - self.b2) * g * g
+        m_hat = self.m / (1 - self.b1**self.t)
+        v_hat = self.v / (1 - self.b2**self.t)
+        return x - self.lr * m_hat / (np.sqrt(v_hat) + self.eps)
+
+
+class CriticWeights:
+    """W_raw ``[R, n]`` of R runs, each with its own strategy and W learning rate; plus the |TD| record."""
+
+    def __init__(self, strategies: Sequence[str], n: int, weight_lrs: Sequence[float]) -> None:
+        runs = len(strategies)
+        self.runs, self.n = runs, n
+        # Eqs. 8 and 10: W = softmax(W_raw), W_raw from zeros; learned only by the tderror strategies.
+        self.learn = np.array([s in aggregation.WEIGHTED_STRATEGIES and n > 1 for s in strategies])
+        self.any_learn = bool(self.learn.any())
+        self.w_raw = np.zeros((runs, n))
+        self.adam = _VectorAdam((runs, n), np.asarray(weight_lrs, dtype=np.float64).reshape(-1, 1))
+        self.td_abs_sum = np.zeros((runs, n))
+        self.td_count = 0
+
+    def weights(self) -> np.ndarray:
+        """Every run's current critic weights W ``[R, n]`` (uniform for the average strategies)."""
+        w = np.full((self.runs, self.n), 1.0 / self.n)
+        for r in np.flatnonzero(self.learn):
+            w[r] = aggregation.critic_weights(self.w_raw[r]).numpy()
+        return w
+
+    def step(self, td: torch.Tensor) -> None:
+        """One Adam step of Eq. 10 on the TD errors ``[R, n, B]`` (no gradient reaches the critics)."""
+        d = td.detach().double().cpu().square().sum(dim=-1).numpy()
+        d = np.minimum(np.nan_to_num(d, nan=TD_SQ_CAP, posinf=TD_SQ_CAP), TD_SQ_CAP)
+        w = aggregation.critic_weights(self.w_raw).numpy()
+        # dL/dW_raw_j = w_j (D_j - sum_i w_i D_i), the softmax Jacobian applied to D.
+        stepped = self.adam.step(self.w_raw, w * (d - (w * d).sum(axis=-1, keepdims=True)))
+        self.w_raw = np.where(self.learn[:, None], stepped, self.w_raw)
+
+    def record(self, td: torch.Tensor) -> None:
+        """Add one round's mean |TD error| per critic ``[R, n, B]`` to the record shown at test points."""
+        self.td_abs_sum += td.abs().mean(dim=-1).double().cpu().numpy()
+        self.td_count += 1
+
+    def pop_mean_abs_td(self) -> list[list[float]]:
+        """Each run's mean |TD error| per critic since the last call (NaN before any update), then reset."""
+        if self.td_count == 0:
+            out = [[float("nan")] * self.n for _ in range(self.runs)]
+        else:
+            out = (self.td_abs_sum / self.td_count).tolist()
+        self.td_abs_sum[:] = 0.0
+        self.td_count = 0
+        return out
