@@ -241,22 +241,21 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
     try:
         while True:
             if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
-                with session_factory() as s:
-                    with_retry(lambda: queue.reap(s), "reaping expired leases")
+                with_retry(lambda: _in_session(session_factory, queue.reap), "reaping expired leases")
                 last_reap = time.monotonic()
             # Ctrl-C between a claim's commit and this assignment would strand the runs as "running" until
             # their lease expired: the claim is one uninterruptible step.
-            with interrupts_deferred(), session_factory() as s:
-                claims = with_retry(lambda: queue.claim_pack(s, me, study_ids, pack), "claiming runs")
+            with interrupts_deferred():
+                claims = with_retry(lambda: _in_session(session_factory, queue.claim_pack, me, study_ids, pack),
+                                    "claiming runs")
             if claims:
                 log.info("%s claimed runs %s (attempts %s)", me, [c.run_id for c in claims],
                          [c.attempt for c in claims])
             if not claims:
                 # Before calling the queue empty, return runs of dead workers to it (they may be ours to finish).
-                with session_factory() as s:
-                    if with_retry(lambda: queue.reap(s), "reaping expired leases"):
-                        last_reap = time.monotonic()
-                        continue
+                if with_retry(lambda: _in_session(session_factory, queue.reap), "reaping expired leases"):
+                    last_reap = time.monotonic()
+                    continue
                 if not forever:
                     return n
                 time.sleep(poll_s)
@@ -274,8 +273,13 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
 
 
 def _release(session_factory, claim: queue.Claim, worker: str) -> None:
-    with session_factory() as s:  # a fresh session per try: a failed one must not be reused
-        queue.release(s, claim, worker)
+    _in_session(session_factory, queue.release, claim, worker)
+
+
+def _in_session(session_factory, fn: Callable[..., T], *args: Any) -> T:
+    """``fn(session, *args)`` in a fresh session: with_retry must never reuse a session whose transaction failed."""
+    with session_factory() as s:
+        return fn(s, *args)
 
 
 def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1) -> None:
@@ -316,8 +320,7 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
             if on_tick:
                 on_tick()
             if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
-                with session_factory() as s:
-                    with_retry(lambda: queue.reap(s), "reaping expired leases")
+                with_retry(lambda: _in_session(session_factory, queue.reap), "reaping expired leases")
                 last_reap = time.monotonic()
             alive, interrupted = [], False
             for p in procs:
@@ -327,9 +330,9 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
                     interrupted = True
                 elif p.exitcode not in (0, None):
                     log.warning("worker process %d died (exit code %s); reaping its runs", p.pid, p.exitcode)
-                    with session_factory() as s:
-                        queue.reap(s)
-                        pending = queue.pending_count(s, study_ids)
+                    with_retry(lambda: _in_session(session_factory, queue.reap), "reaping a dead worker's runs")
+                    pending = with_retry(lambda: _in_session(session_factory, queue.pending_count, study_ids),
+                                         "counting pending runs")
                     if pending:
                         alive.append(start())
             procs = alive
