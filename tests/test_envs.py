@@ -14,7 +14,7 @@ from wqe.envs.grl import (BatchCartPole, BatchPendulum, CartPoleParams, Pendulum
 from wqe.study.spec import find_spec, parse_spec
 
 # --- an independent reference: scalar equations typed from GRL's pendulum.cpp and cart_pole.cpp (permalinks in
-# --- docs/authors-code.md, "GRL's tasks"), integrated with a fine fixed-step midpoint rule (a different method,
+# --- docs/upstream-code.md, "GRL's tasks"), integrated with a fine fixed-step midpoint rule (a different method,
 # --- 200 sub-steps per control step).
 
 

@@ -1,6 +1,6 @@
 """The GRL swing-up tasks of the paper (Section 4), with batched dynamics.
 
-Constants, equations, integration and rewards follow GRL (``wcaarls/grl``; docs/authors-code.md, section
+Constants, equations, integration and rewards follow GRL (``wcaarls/grl``; docs/upstream-code.md, section
 "GRL's tasks", gives the permalinks). The physics works on arrays of shape ``[R, state_dim]`` so that R
 environments step in one array operation; :class:`GRLSwingupEnv` is the thin gymnasium face (R = 1).
 

@@ -43,7 +43,7 @@ class DDPGGroup:
         self.action_high = action_high
         self.actor = [p.to(device).requires_grad_() for p in actor]
         self.critic = [p.to(device).requires_grad_() for p in critic]
-        # Target networks start as exact copies (the authors' code initialised them independently: docs/authors-code.md B5).
+        # Target networks start as exact copies (the authors' code initialised them independently: docs/upstream-code.md B5).
         self.actor_target = [p.detach().clone() for p in self.actor]
         self.critic_target = [p.detach().clone() for p in self.critic]
         # Views of the critic without autograd (Adam updates the parameters in place, so they stay current).

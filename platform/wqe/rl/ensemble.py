@@ -11,7 +11,7 @@ Where each part of the paper lives:
 run has its own members, replay buffer rows, W and aggregation strategy. :class:`OneRunEnsemble` is one run's
 face of a pack of one.
 
-Update schedule, per environment step (docs/authors-code.md, "DDPG members", with the authors' bugs fixed):
+Update schedule, per environment step (docs/upstream-code.md, "DDPG members", with the authors' bugs fixed):
 - member i makes ``replay_steps_i / minibatch_i`` gradient updates per step; a fractional rate such as
   64/128 = 0.5 is kept with a credit counter (one update every second step), so the long-run rate is exact;
 - every update *round* draws one minibatch of the largest member batch size per run; a member with batch b

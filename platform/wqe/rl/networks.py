@@ -4,7 +4,7 @@ Every weight has a leading member dimension: a layer is ``W [E, in, out]`` and `
 ``baddbmm``. Members of R runs fold into E (run-major), so nothing here assumes that E is one ensemble; an
 input can be one per member or one per run, shared by the run's members.
 
-Layouts, as the authors built them (docs/authors-code.md, "DDPG members"):
+Layouts, as the authors built them (docs/upstream-code.md, "DDPG members"):
 - actor: ``L1 -> L2 -> tanh * action_high``;
 - critic: ``L1(s)``, then the action concatenated, ``-> L2 -> linear``.
 Initialisation is Keras' default, which the authors used: Glorot-uniform kernels, zero biases.

@@ -2,7 +2,7 @@
 
 Members are written in the authors' notation: ``lr_actor/lr_critic activation L1-L2 i<interval> g<discount>
 rs<reward scale>``. They come from the agent YAMLs of ``renata-garcia/wce_ddpg@9b8fbdf``
-(``cfg/agent_{pd,cp,hc}_{3good,1good_1bad,1good_2bad,1good_7bad}_j0.yaml``; docs/authors-code.md lists them
+(``cfg/agent_{pd,cp,hc}_{3good,1good_1bad,1good_2bad,1good_7bad}_j0.yaml``; docs/upstream-code.md lists them
 with permalinks). Member 0 of every ``1good*`` group is the good one, and the ``best_single`` baseline is that
 good member alone.
 
