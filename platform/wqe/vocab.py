@@ -16,6 +16,8 @@ Strategy = Literal["average", "softmax_average", "tderror", "softmax_tderror"]
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
 WEIGHTED_STRATEGIES: tuple[str, ...] = ("tderror", "softmax_tderror")
 BEST_SINGLE = "best_single"
+#: A run's aggregation in studies and tables: a strategy, or the single-member baseline.
+Aggregation = Literal[Strategy, "best_single"]
 Mode = Literal["online", "alternate"]
 MODES: tuple[str, ...] = get_args(Mode)
 

@@ -25,22 +25,21 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import IO, Any, Iterator, Literal, Optional
 
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_difference, probability_of_improvement,
                                 relative_regret, stratified_bootstrap_ci)
 from wqe.measure import performance
 from wqe.store.models import EpisodeReturn, Run, Study, TestPoint
-from wqe.vocab import BEST_SINGLE, RunStatus
+from wqe.study.spec import RANDOM_PREFIX
+from wqe.vocab import BEST_SINGLE
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high"]
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
 RANDOM_POOL = "random"  # the group name of the pooled random-ensemble rows
-RANDOM_PREFIX = "random-"  # random ensembles are groups random-00, random-01, ... (wqe.study.spec.expand)
-COVERAGE_COLUMNS = ["env", "group", "aggregation", "mode", "total", "pending", "running", "done", "failed"]
 WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "weight", "choices",
                   "mean_abs_td"]
 
@@ -268,19 +267,6 @@ def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str,
     return final_table(pooled, modes)
 
 
-def coverage(session: Session, study: Study) -> list[dict[str, Any]]:
-    """Runs per state in every cell (env, group, aggregation, mode) of the study: what the tables are made of."""
-    rows: dict[tuple[str, str, str, str], dict[str, Any]] = {}
-    for env, group, agg, mode, status, n in session.execute(
-            select(Run.env, Run.group_name, Run.aggregation, Run.mode, Run.status, func.count())
-            .where(Run.study_id == study.id).group_by(Run.env, Run.group_name, Run.aggregation, Run.mode, Run.status)):
-        row = rows.setdefault((env, group, agg, mode), dict(env=env, group=group, aggregation=agg, mode=mode, total=0,
-                                                            **{s.value: 0 for s in RunStatus}))
-        row[str(status)] = int(n)
-        row["total"] += int(n)
-    return [rows[k] for k in sorted(rows)]
-
-
 SUMMARY_TABLES = ("final", "regret", "regret_groups", "paired", "robust")
 
 
@@ -293,7 +279,7 @@ def study_tables(session: Session, study: Study,
     out: dict[str, list[dict[str, Any]]] = {}
     if {"final", "regret", "regret_groups"} & set(names):
         final = final_table(perfs, modes)
-        if study.spec["members"]["source"] == "random":
+        if pair_unit(study) == "ensemble":  # a random-ensemble study
             final = final + pooled_random_rows(perfs, modes)
         out["final"] = final
         if "regret" in names:

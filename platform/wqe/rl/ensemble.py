@@ -216,9 +216,6 @@ class EnsemblePack:
                 self.critic_weights.step(td)  # Eq. 10
         return rounds
 
-    def _weight_step(self, td: torch.Tensor) -> None:
-        self.critic_weights.step(td)
-
     def pop_mean_abs_td(self) -> list[list[float]]:
         """Each run's mean |TD error| per critic since the last call (NaN before any update), then reset."""
         return self.critic_weights.pop_mean_abs_td()
@@ -269,7 +266,7 @@ class OneRunEnsemble:
         return self.pack.train_step(buffer, gen)
 
     def _weight_step(self, td: torch.Tensor) -> None:
-        self.pack._weight_step(td.unsqueeze(0))
+        self.pack.critic_weights.step(td.unsqueeze(0))
 
     def pop_mean_abs_td(self) -> list[float]:
         """Mean |TD error| per critic since the last call (NaN before any update), then reset."""

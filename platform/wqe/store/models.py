@@ -9,10 +9,22 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any, Optional
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String, Text
+from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from wqe.vocab import RunStatus
+
+class UTCDateTime(TypeDecorator):
+    """A timezone-aware UTC timestamp on every database: SQLite hands back naive datetimes, so they get UTC here,
+    once, instead of at every place that compares or prints one."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_result_value(self, value: Optional[datetime], dialect: Any) -> Optional[datetime]:
+        """Attach UTC to a naive value read back."""
+        return value.replace(tzinfo=timezone.utc) if value is not None and value.tzinfo is None else value
+
 
 def utcnow() -> datetime:
     """Timezone-aware now, stored as UTC."""
@@ -35,7 +47,7 @@ class Study(Base):
     spec_text: Mapped[str] = mapped_column(Text)
     spec: Mapped[dict[str, Any]] = mapped_column(JSON)
     overrides: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     ensembles: Mapped[list["Ensemble"]] = relationship(back_populates="study", cascade="all, delete-orphan")
 
 
@@ -80,9 +92,9 @@ class Run(Base):
     status: Mapped[str] = mapped_column(String(20), default=RunStatus.pending.value)  # a wqe.vocab.RunStatus
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     worker: Mapped[Optional[str]] = mapped_column(String(200), nullable=True)
-    lease_expires: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True), nullable=True)
-    started_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True), nullable=True)
-    finished_at: Mapped[Optional[datetime]] = mapped_column(DateTime(timezone=True), nullable=True)
+    lease_expires: Mapped[Optional[datetime]] = mapped_column(UTCDateTime(), nullable=True)
+    started_at: Mapped[Optional[datetime]] = mapped_column(UTCDateTime(), nullable=True)
+    finished_at: Mapped[Optional[datetime]] = mapped_column(UTCDateTime(), nullable=True)
     progress_step: Mapped[int] = mapped_column(Integer, default=0)
     steps_total: Mapped[int] = mapped_column(Integer)
     performance: Mapped[Optional[float]] = mapped_column(Float, nullable=True)

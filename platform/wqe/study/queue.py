@@ -12,7 +12,7 @@ import logging
 import os
 import socket
 from dataclasses import dataclass
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
@@ -196,8 +196,6 @@ def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | Non
     count = 0
     for run in session.scalars(select(Run).where(Run.status == RunStatus.running)).all():
         expires = run.lease_expires
-        if expires is not None and expires.tzinfo is None:
-            expires = expires.replace(tzinfo=timezone.utc)  # SQLite hands back naive datetimes
         w_host, _, w_pid = (run.worker or "").rpartition(":")
         dead_local = w_host == host and w_pid.isdigit() and not _pid_alive(int(w_pid))
         if not (dead_local or expires is None or expires < now):

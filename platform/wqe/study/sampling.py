@@ -27,9 +27,9 @@ def _sampler(kind: str, seed: int):  # noqa: ANN202
 BATCH_FIELDS = ("replay_steps", "minibatch")
 
 
-def sample_members(n: int, sampler: str = "random", seed: int = 0, space: dict | None = None) -> list[MemberConfig]:
-    """Draw ``n`` member configs from paper Table 1 (``wqe.rl.presets.SEARCH_SPACE``, or ``space``)."""
-    return [MemberConfig(**p) for p in _draw(n, sampler, seed, space or SEARCH_SPACE)]
+def sample_members(n: int, sampler: str = "random", seed: int = 0) -> list[MemberConfig]:
+    """Draw ``n`` member configs from paper Table 1 (``wqe.rl.presets.SEARCH_SPACE``)."""
+    return [MemberConfig(**p) for p in _draw(n, sampler, seed, SEARCH_SPACE)]
 
 
 def _draw(n: int, sampler: str, seed: int, space: dict) -> list[dict]:

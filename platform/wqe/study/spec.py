@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from wqe.envs import resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
+from wqe.resources import shipped_folders
 from wqe.vocab import BEST_SINGLE, Mode, Strategy
 
 if sys.version_info >= (3, 11):
@@ -32,6 +33,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SEED_STRIDE = 100_000
+#: Random ensembles are the groups random-00, random-01, ... of their study.
+RANDOM_PREFIX = "random-"
 
 
 class SpecError(ValueError):
@@ -231,7 +234,7 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
         else:
             drawn = sample_ensembles(m.ensembles, m.size, m.sampler, m.seed + spec.envs.index(env), m.batch_draw)
             width = len(str(m.ensembles))
-            ensembles += [EnsemblePlan(env, f"random-{k:0{width}d}", members) for k, members in enumerate(drawn)]
+            ensembles += [EnsemblePlan(env, f"{RANDOM_PREFIX}{k:0{width}d}", members) for k, members in enumerate(drawn)]
     runs: list[RunPlan] = []
 
     random = isinstance(m, RandomMembers)
@@ -279,12 +282,4 @@ def find_spec(name: str) -> Path:
 
 def shipped_spec_dirs() -> list[Path]:
     """Folders holding the specs that come with wqe: the repo's ``studies/``, or the wheel's ``wqe.assets.studies``."""
-    import importlib
-
-    here = Path(__file__).resolve()
-    dirs = [here.parents[3] / "studies"]
-    try:  # a namespace package (data only, no __init__): its folder is its one path entry
-        dirs.append(Path(next(iter(importlib.import_module("wqe.assets.studies").__path__))))
-    except ModuleNotFoundError:
-        pass
-    return dirs
+    return shipped_folders("studies")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from typing import Any
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -47,32 +48,44 @@ class StudyStatus:
     failed: list[FailedRun] = field(default_factory=list)
 
 
-def _aware(t: datetime) -> datetime:
-    return t if t.tzinfo is not None else t.replace(tzinfo=timezone.utc)  # SQLite hands back naive datetimes
-
-
-def counts(session: Session, study_id: int) -> dict[str, int]:
-    """Runs per state for a study, plus the total."""
-    rows = session.execute(select(Run.status, func.count()).where(Run.study_id == study_id).group_by(Run.status)).all()
+def _tally(rows: list[tuple[str, int]]) -> dict[str, int]:
+    """Runs per state from (status, count) rows: every state present (0 if none), plus the total."""
     out = {s.value: 0 for s in RunStatus}
     out.update({str(s): int(n) for s, n in rows})
     out["total"] = sum(out[s.value] for s in RunStatus)
     return out
 
 
+def counts(session: Session, study_id: int) -> dict[str, int]:
+    """Runs per state for a study, plus the total."""
+    return _tally(session.execute(select(Run.status, func.count()).where(Run.study_id == study_id)
+                                  .group_by(Run.status)).all())
+
+
+def coverage(session: Session, study: Study) -> list[dict[str, Any]]:
+    """Runs per state in every cell (env, group, aggregation, mode) of the study: what the tables are made of."""
+    cells: dict[tuple[str, str, str, str], list[tuple[str, int]]] = {}
+    for env, group, agg, mode, status, n in session.execute(
+            select(Run.env, Run.group_name, Run.aggregation, Run.mode, Run.status, func.count())
+            .where(Run.study_id == study.id).group_by(Run.env, Run.group_name, Run.aggregation, Run.mode, Run.status)):
+        cells.setdefault((env, group, agg, mode), []).append((status, n))
+    return [dict(env=e, group=g, aggregation=a, mode=m, **_tally(cells[(e, g, a, m)]))
+            for e, g, a, m in sorted(cells)]
+
+
 def study_status(session: Session, study: Study, now: datetime | None = None, failed_limit: int = 100) -> StudyStatus:
     """Counts, steps done of steps total, current steps/s, ETA and the failed runs of ``study``."""
-    now = _aware(now or datetime.now(timezone.utc))
-    c = counts(session, study.id)
-    steps_total = int(session.scalar(select(func.coalesce(func.sum(Run.steps_total), 0)).where(
-        Run.study_id == study.id)))
-    finished = int(session.scalar(select(func.coalesce(func.sum(Run.steps_total), 0)).where(
-        Run.study_id == study.id, Run.status.in_((RunStatus.done, RunStatus.failed)))))
+    now = now or datetime.now(timezone.utc)
+    by_status = session.execute(select(Run.status, func.count(), func.coalesce(func.sum(Run.steps_total), 0))
+                                .where(Run.study_id == study.id).group_by(Run.status)).all()  # one query
+    c = _tally([(s, n) for s, n, _ in by_status])
+    steps_total = sum(int(t) for _, _, t in by_status)
+    finished = sum(int(t) for s, _, t in by_status if s in (RunStatus.done, RunStatus.failed))
     running = session.execute(select(Run.progress_step, Run.started_at).where(
         Run.study_id == study.id, Run.status == RunStatus.running)).all()
     steps_done = finished + sum(int(p or 0) for p, _ in running)
-    rate = sum(p / (now - _aware(t)).total_seconds() for p, t in running
-               if p and t is not None and (now - _aware(t)).total_seconds() > 0)
+    rate = sum(p / (now - t).total_seconds() for p, t in running
+               if p and t is not None and (now - t).total_seconds() > 0)
     left = steps_total - steps_done
     eta = left / rate if rate > 0 and left > 0 else (0.0 if left <= 0 else None)
     started = session.scalar(select(func.min(Run.started_at)).where(Run.study_id == study.id))
@@ -80,7 +93,7 @@ def study_status(session: Session, study: Study, now: datetime | None = None, fa
               for r in session.scalars(select(Run).where(Run.study_id == study.id, Run.status == RunStatus.failed)
                                        .order_by(Run.id).limit(failed_limit))]
     return StudyStatus(name=study.name, spec=study.spec_name, description=study.spec.get("description", ""),
-                       created_at=_aware(study.created_at).isoformat(),
-                       started_at=_aware(started).isoformat() if started else None, runs=c, steps_done=steps_done,
+                       created_at=study.created_at.isoformat(),
+                       started_at=started.isoformat() if started else None, runs=c, steps_done=steps_done,
                        steps_total=steps_total, steps_per_second=rate if running else None, eta_seconds=eta,
                        failed=failed)

@@ -14,27 +14,17 @@ from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
+from wqe.resources import shipped_folders
 from wqe.store.engine import make_engine, sessions
 from wqe.web.routers import pages, runs, studies
 
 
 def web_dir() -> Path:
     """The dashboard's templates and static files: the repo's ``web/``, or the wheel's ``wqe.assets.web``."""
-    here = Path(__file__).resolve()
-    for d in (here.parents[3] / "web", _package_data("wqe.assets.web")):
-        if d is not None and (d / "templates").is_dir():
+    for d in shipped_folders("web"):
+        if (d / "templates").is_dir():
             return d
     raise RuntimeError("the dashboard's web/ folder is missing from this installation")
-
-
-def _package_data(package: str) -> Path | None:
-    """The folder of a data-only package shipped in the wheel (None when it is not installed)."""
-    import importlib
-
-    try:  # a namespace package (data only, no __init__): its folder is its one path entry
-        return Path(next(iter(importlib.import_module(package).__path__)))
-    except ModuleNotFoundError:
-        return None
 
 
 def create_app(db_url: str | None = None) -> FastAPI:

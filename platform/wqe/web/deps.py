@@ -7,7 +7,7 @@ by its path parameter (a 404 when there is none), and the query parameters' voca
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Iterator, Literal
+from typing import Annotated, Any, Iterator
 
 from fastapi import Depends, HTTPException, Path, Query, Request
 from fastapi.templating import Jinja2Templates
@@ -15,7 +15,6 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from wqe.store.models import Ensemble, Run, Study
-from wqe.vocab import Strategy
 from wqe.web import schemas as S  # noqa: N812
 
 #: Largest id or cursor a database integer column holds; larger values are a 422, not a driver overflow.
@@ -23,8 +22,6 @@ DB_INT = 2**63 - 1
 #: Points a curve or trace is downsampled to by default.
 MAX_POINTS = 400
 
-#: A run's aggregation: one of the four strategies, or the single-member baseline (``wqe.vocab.BEST_SINGLE``).
-Aggregation = Literal[Strategy, "best_single"]
 
 #: The 404 a route documents when its path names a study, run, ensemble or table that does not exist. The
 #: schema is spelled out with its media type because FastAPI would give a ``model=`` the route's own media type,

@@ -10,14 +10,15 @@ from typing import Annotated, Optional
 
 from fastapi import APIRouter, Path, Query
 from sqlalchemy import func, select
+from sqlalchemy.orm import selectinload
 
 from wqe.analysis import series
 from wqe.analysis import tables as T  # noqa: N812
 from wqe.store.models import Ensemble, Run, Study, TestPoint
-from wqe.study.status import counts, study_status
-from wqe.vocab import Mode, Strategy
+from wqe.study.status import counts, coverage, study_status
+from wqe.vocab import Aggregation, Mode, Strategy
 from wqe.web import schemas as S  # noqa: N812
-from wqe.web.deps import (DB_INT, MAX_POINTS, NOT_FOUND, Aggregation, MaxPoints, SessionDep, StudyDep, ensemble_of,
+from wqe.web.deps import (DB_INT, MAX_POINTS, NOT_FOUND, MaxPoints, SessionDep, StudyDep, ensemble_of,
                           not_found)
 from wqe.web.serialize import (CSV_CONTENT, CSVResponse, csv_response, finite, finite_rows, interval, member_infos,
                                summary)
@@ -35,13 +36,14 @@ def list_studies(session: SessionDep) -> list[S.StudySummary]:
 def get_study(study: StudyDep, session: SessionDep) -> S.StudyDetail:
     """A study: spec, axes, ensembles, runs per state in every cell, failed runs."""
     status = study_status(session, study)
-    ens = session.scalars(select(Ensemble).where(Ensemble.study_id == study.id).order_by(Ensemble.id)).all()
+    ens = session.scalars(select(Ensemble).where(Ensemble.study_id == study.id).order_by(Ensemble.id)
+                          .options(selectinload(Ensemble.members))).all()  # not one query per ensemble
     return S.StudyDetail(summary=summary(status), spec=study.spec, overrides=study.overrides or {},
                          envs=list(study.spec["envs"]), groups=list(dict.fromkeys(e.group_name for e in ens)),
                          aggregations=list(study.spec["aggregations"]), modes=list(study.spec["modes"]),
                          ensembles=[S.EnsembleInfo(id=e.id, env=e.env, group=e.group_name, members=member_infos(e))
                                     for e in ens],
-                         cells=[S.CellCoverage(**c) for c in T.coverage(session, study)],
+                         cells=[S.CellCoverage(**c) for c in coverage(session, study)],
                          failed=[S.FailedRun(**vars(f)) for f in status.failed])
 
 
