@@ -34,7 +34,8 @@ import numpy as np
 import torch
 
 from wqe import aggregation
-from wqe.envs import VecEnv
+from wqe.envs import resolve_env
+from wqe.envs.vector import final_observations, make_vector
 from wqe.rl import presets
 from wqe.rl.config import MemberConfig
 from wqe.rl.ensemble import EnsemblePack
@@ -95,21 +96,21 @@ class Harness:
     """R env copies and their replay rows, filled with ``FILL`` random transitions: what both trainers step."""
 
     def __init__(self, env: str, runs: int) -> None:
-        self.venv, self.runs = VecEnv(env, runs), runs
-        self.obs_dim, self.act_dim = self.venv.observation_space.shape[0], self.venv.action_space.shape[0]
-        self.low = self.venv.action_space.low.astype(np.float64)
-        self.high = self.venv.action_space.high.astype(np.float64)
+        self.venv, self.runs = make_vector(env, runs), runs
+        space = self.venv.single_action_space
+        self.obs_dim, self.act_dim = self.venv.single_observation_space.shape[0], space.shape[0]
+        self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
         self.buffer = ReplayBuffer(50_000, self.obs_dim, self.act_dim, runs=runs)
-        self.obs = self.venv.reset(list(range(runs)))
+        self.obs = self.venv.reset(seed=list(range(runs)))[0]
         rng = np.random.default_rng(1)
         for _ in range(FILL):
             self.env_step(rng.uniform(self.low, self.high, size=(runs, self.act_dim)))
 
     def env_step(self, a: np.ndarray) -> None:
         """Step every copy with actions ``[R, act]`` and store the transitions."""
-        nxt, r, term, trunc = self.venv.step(a.astype(np.float32))
-        self.buffer.add(self.obs, a, r, nxt, term)
-        self.obs = self.venv.reset([None] * self.runs) if trunc.all() else nxt
+        nxt, r, term, trunc, info = self.venv.step(a.astype(np.float32))
+        self.buffer.add(self.obs, a, r, final_observations(nxt, info), term)
+        self.obs = nxt  # autoreset: where an episode ended, nxt is the next episode's first observation
 
 
 class LoopTrainer(Harness):
@@ -153,9 +154,9 @@ class PackTrainer(Harness):
 # ----------------------------------------------------------------------------------------- action selection
 def selection_latency(env: str, members: list[MemberConfig], seconds: float) -> tuple[float, float, float]:
     """Microseconds per ensemble action: looped, batched (one run), and per run in a pack of 8."""
-    venv = VecEnv(env, 1)
-    obs_dim, act_dim = venv.observation_space.shape[0], venv.action_space.shape[0]
-    high = venv.action_space.high.astype(np.float64)
+    venv = make_vector(env, 1)
+    obs_dim, act_dim = venv.single_observation_space.shape[0], venv.single_action_space.shape[0]
+    high = venv.single_action_space.high.astype(np.float64)
     loop = ReferenceEnsemble.build(members, obs_dim, act_dim, high)
     obs = np.random.default_rng(0).normal(size=(8, obs_dim)).astype(np.float32)
     one = EnsemblePack([members], obs_dim, act_dim, high, ["softmax_tderror"], [1e-4], ["scaled"], [0])
@@ -283,7 +284,7 @@ def main() -> None:
         print("\nStable-Baselines3 DDPG, the good member's hyperparameters, one run (training phase)")
         for env, group in (("pendulum", "3good"), ("halfcheetah", "3good")):
             m = case_members(env, group)[0]
-            env_id = VecEnv(env, 1).info.env_id
+            env_id = resolve_env(env).env_id
             v = sb3_rate(env_id, m, 300 if env == "pendulum" else 150)
             single = rate(PackTrainer(env, [m], 1).step, args.seconds)
             eight = rate(PackTrainer(env, [m], 8).step, args.seconds)

@@ -230,24 +230,28 @@ def test_unknown_env():
 def test_vec_env_rows_equal_separate_gymnasium_envs(name):
     # A lockstep pack's R env copies must behave as R independently seeded gymnasium envs: the same resets
     # (the cart-pole start draws from each copy's own stream), observations, rewards and truncation.
-    from wqe.envs import VecEnv
+    # The vector env autoresets (gymnasium's SAME_STEP mode): the last observation comes in final_obs.
+    from wqe.envs.vector import final_observations, make_vector
 
     seeds = [3, 8, 21]
-    vec = VecEnv(name, 3, **({"random_start": True} if name == "pendulum" else {}))
-    singles = [make_env(name, **({"random_start": True} if name == "pendulum" else {})) for _ in seeds]
+    options = {"random_start": True} if name == "pendulum" else {}
+    vec = make_vector(name, 3, **options)
+    singles = [make_env(name, **options) for _ in seeds]
     rng = np.random.default_rng(0)
-    high = vec.action_space.high
+    high = vec.single_action_space.high
+    obs, _ = vec.reset(seed=seeds)
     for episode in range(2):
-        obs = vec.reset(seeds if episode == 0 else [None] * 3)
-        ref = [e.reset(seed=s if episode == 0 else None)[0] for e, s in zip(singles, seeds)]
-        np.testing.assert_array_equal(obs, np.stack(ref))
+        # float64 observations (MuJoCo's) come as float32, what the networks and the replay buffer hold
+        ref = np.stack([e.reset(seed=s if episode == 0 else None)[0] for e, s in zip(singles, seeds)]).astype(np.float32)
+        np.testing.assert_array_equal(obs, ref)
         done = False
         while not done:
             a = rng.uniform(-high, high, size=(3, len(high))).astype(np.float32)
-            obs, r, term, trunc = vec.step(a)
+            obs, r, term, trunc, info = vec.step(a)
             out = [e.step(a[i]) for i, e in enumerate(singles)]
-            np.testing.assert_array_equal(obs, np.stack([o[0] for o in out]))
+            np.testing.assert_array_equal(final_observations(obs, info), np.stack([o[0] for o in out]).astype(np.float32))
             np.testing.assert_array_equal(r, [o[1] for o in out])
             assert list(trunc) == [o[3] for o in out] and list(term) == [o[2] for o in out]
             done = bool(trunc.all())
+        assert obs.dtype == np.float32 and not np.array_equal(obs, final_observations(obs, info))
     assert not np.array_equal(obs[0], obs[1])  # the copies are different episodes

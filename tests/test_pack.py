@@ -25,13 +25,13 @@ def curves(res):
             [t.choices for t in res.tests], res.performance)
 
 
-@pytest.mark.parametrize("env", ["cartpole", "swimmer"])
-def test_packed_runs_equal_the_same_runs_trained_alone(env):
+@pytest.mark.parametrize("env, steps", [("cartpole", 400), ("swimmer", 1000)])
+def test_packed_runs_equal_the_same_runs_trained_alone(env, steps):
     # Different seeds, modes, aggregations and member hyperparameters share one pack; each run must come out
     # exactly as when it trains alone (every member is its own matrix in the batched products, every run has
     # its own random streams), so a study's numbers do not depend on how the scheduler packed it.
     other = [small(lr_actor=1e-4), MEMBERS[1].model_copy(update={"reward_scale": 1.0}), MEMBERS[2]]
-    cfgs = [train_config(env=env, steps=400, seed=s, mode=m, aggregation=a, test_interval=1)
+    cfgs = [train_config(env=env, steps=steps, seed=s, mode=m, aggregation=a, test_interval=1)
             for s, m, a in ((1, "online", "softmax_tderror"), (2, "alternate", "average"), (3, "online", "tderror"))]
     members = [MEMBERS, MEMBERS, other]
     packed = train_runs(cfgs, members, device="cpu")

@@ -60,18 +60,26 @@ def test_performance_window():
     assert performance(tests[:1], 20) == -100.0
 
 
-class ActionRecorder(trainer_mod.VecEnv):
+class ActionRecorder:
     """Every action the trainer sends to an environment (training and test envs alike)."""
 
     seen = []
 
+    def __init__(self, env):
+        self.env = env
+
     def step(self, actions):
-        ActionRecorder.seen.extend(np.array(actions))
-        return super().step(actions)
+        ActionRecorder.seen.extend(np.array(actions).reshape(-1, 1))
+        return self.env.step(actions)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
 
 
 def test_diverging_member_does_not_crash_or_poison(monkeypatch):
-    monkeypatch.setattr(trainer_mod, "VecEnv", ActionRecorder)
+    make_vector, make_contained = trainer_mod.make_vector, trainer_mod.make_contained
+    monkeypatch.setattr(trainer_mod, "make_vector", lambda *a, **k: ActionRecorder(make_vector(*a, **k)))
+    monkeypatch.setattr(trainer_mod, "make_contained", lambda *a, **k: ActionRecorder(make_contained(*a, **k)))
     ActionRecorder.seen = []
     absurd = small(lr_actor=1e8, lr_critic=1e8)
     cfg = train_config(env="pendulum", aggregation="softmax_tderror", steps=1200, seed=0, test_interval=2)

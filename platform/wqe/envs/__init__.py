@@ -1,23 +1,30 @@
-"""The paper's four tasks: two GRL swing-ups (ours, batched) and two gymnasium MuJoCo tasks.
+"""Tasks: any registered gymnasium task with a Box action space, and the paper's four as named aliases.
 
-Cart-pole comes twice: ``cartpole`` is GRL's dynamics as the paper ran them, ``cartpole-corrected`` the
-textbook physics (docs/method.md, Environments).
+The paper's tasks are two GRL swing-ups (ours, batched) and two gymnasium MuJoCo tasks. Cart-pole comes
+twice: ``cartpole`` is GRL's dynamics as the paper ran them, ``cartpole-corrected`` the textbook physics
+(docs/method.md, Environments).
 
 The paper used Swimmer-v2 and HalfCheetah-v2 (mujoco-py, MuJoCo 1.5/2.0), which no longer install; we use
 gymnasium's ``-v5`` versions on ``mujoco==4.0.1``. v5 has the same observation and action spaces and reward
 terms, but newer MuJoCo physics, so absolute returns are not comparable with the paper's.
+
+Any other task: a gymnasium id (``Hopper-v5``), gymnasium's own ``module:EnvId`` form (the module is imported
+first and registers the id), or an id that modules named in ``env_modules`` register. ``import wqe``
+registers the ``wqe/`` tasks, as gymnasium plugin packages do.
 """
 
 from __future__ import annotations
 
+import difflib
+import importlib
+import os
+import sys
 from dataclasses import dataclass
 from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.utils import seeding
-
-from wqe.envs.grl import GRLSwingupEnv
+from gymnasium import spaces
 
 PENDULUM_ID = "wqe/PendulumSwingup-v0"
 #: GRL's cart-pole as the paper ran it (its theta^2 centripetal term): alias ``cartpole``.
@@ -29,26 +36,32 @@ CARTPOLE_CORRECTED_ID = "wqe/CartPoleSwingupCorrected-v0"
 RENAMED: dict[str, str] = {"wqe/CartPoleSwingup-v0": CARTPOLE_CORRECTED_ID}
 
 
+class EnvError(ValueError):
+    """A task cannot be used: unknown, not importable, or with spaces wqe does not support. One line."""
+
+
 @dataclass(frozen=True)
 class EnvInfo:
     """What the platform needs to know about a task beyond its gymnasium face."""
 
-    env_id: str
-    key: str  # short name used by presets and studies
-    episode_steps: int
+    env_id: str  # what gym.make takes: a registered id, or module:EnvId
+    key: str  # short name used by presets and studies: the alias of a paper task, else the name as given
+    episode_steps: int | None  # the time limit, None if the task has none
+    paper: bool = False
 
 
 ENVS: dict[str, EnvInfo] = {
-    PENDULUM_ID: EnvInfo(PENDULUM_ID, "pendulum", 100),
-    CARTPOLE_ID: EnvInfo(CARTPOLE_ID, "cartpole", 200),
-    CARTPOLE_CORRECTED_ID: EnvInfo(CARTPOLE_CORRECTED_ID, "cartpole-corrected", 200),
-    "Swimmer-v5": EnvInfo("Swimmer-v5", "swimmer", 1000),
-    "HalfCheetah-v5": EnvInfo("HalfCheetah-v5", "halfcheetah", 1000),
+    PENDULUM_ID: EnvInfo(PENDULUM_ID, "pendulum", 100, True),
+    CARTPOLE_ID: EnvInfo(CARTPOLE_ID, "cartpole", 200, True),
+    CARTPOLE_CORRECTED_ID: EnvInfo(CARTPOLE_CORRECTED_ID, "cartpole-corrected", 200, True),
+    "Swimmer-v5": EnvInfo("Swimmer-v5", "swimmer", 1000, True),
+    "HalfCheetah-v5": EnvInfo("HalfCheetah-v5", "halfcheetah", 1000, True),
 }
 ALIASES: dict[str, str] = {info.key: env_id for env_id, info in ENVS.items()}
 
 
-def _register() -> None:
+def register_envs() -> None:
+    """Register the ``wqe/`` tasks with gymnasium (idempotent; ``import wqe`` calls it)."""
     if PENDULUM_ID not in gym.registry:
         gym.register(PENDULUM_ID, entry_point="wqe.envs.grl:GRLSwingupEnv",
                      kwargs={"task": "pendulum"}, max_episode_steps=100)
@@ -58,25 +71,84 @@ def _register() -> None:
                          kwargs={"task": "cartpole", "dynamics": dynamics}, max_episode_steps=200)
 
 
-_register()
+register_envs()
 
 
-def resolve_env(name: str) -> EnvInfo:
-    """Map a gymnasium id or a short alias (pendulum, cartpole, swimmer, halfcheetah) to its EnvInfo."""
+def import_env_modules(modules: Sequence[str]) -> None:
+    """Import the modules that register a user's tasks; the working folder is searched last, as ``python -m``
+    would search it first (the ``platform`` command does not put it on ``sys.path``)."""
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name != name.split(".")[0] or os.getcwd() in sys.path:
+                raise EnvError(f"env module {name!r} could not be imported: {err}") from None
+            sys.path.append(os.getcwd())
+            try:
+                importlib.import_module(name)
+            except ModuleNotFoundError as err2:
+                raise EnvError(f"env module {name!r} could not be imported: {err2}") from None
+        except Exception as err:  # noqa: BLE001 - a user's module may raise anything at import
+            raise EnvError(f"env module {name!r} raised on import: {type(err).__name__}: {first_line(err)}") from None
+
+
+def first_line(err: BaseException) -> str:
+    """An exception's message in one line (its type's name if it has none)."""
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def resolve_env(name: str, modules: Sequence[str] = ()) -> EnvInfo:
+    """Map an alias, a gymnasium id or ``module:EnvId`` to its EnvInfo, importing ``modules`` first."""
     env_id = RENAMED.get(name, ALIASES.get(name, name))
-    if env_id not in ENVS:
-        known = ", ".join(list(ENVS) + list(ALIASES))
-        raise ValueError(f"unknown env {name!r}: choose one of {known}")
-    return ENVS[env_id]
+    if env_id in ENVS:
+        return ENVS[env_id]
+    import_env_modules(modules)
+    module, _, bare = env_id.rpartition(":")
+    if module:
+        import_env_modules([module])
+    spec = gym.registry.get(bare)
+    if spec is None:
+        close = difflib.get_close_matches(bare, list(gym.registry) + list(ALIASES), n=3, cutoff=0.5)
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        raise EnvError(f"unknown env {name!r}: not a paper task ({', '.join(ALIASES)}) nor a registered gymnasium "
+                       f"id{hint}; a task of your own: module:EnvId, or name its module in env_modules")
+    return EnvInfo(env_id, env_id, spec.max_episode_steps)
 
 
-def make_env(name: str, **kwargs: object) -> gym.Env:
-    """Create one of the paper's tasks by id or alias; extra kwargs go to the environment."""
-    env_id = resolve_env(name).env_id
-    if "dynamics" in kwargs:  # the physics is part of the task's name, so results of the two never mix
-        raise ValueError("the cart-pole dynamics is chosen by the env, not an option: use cartpole (GRL's, "
-                         "as the paper ran it) or cartpole-corrected")
-    return gym.make(env_id, **kwargs)
+def check_spaces(env: gym.Env, name: str) -> None:
+    """Raise EnvError unless the task has a Box observation and a bounded Box action space (what DDPG needs)."""
+    obs, act = env.observation_space, env.action_space
+    if not isinstance(obs, spaces.Box):
+        raise EnvError(f"env {name!r} has a {type(obs).__name__} observation space: wqe supports Box observations "
+                       "(flatten a Dict observation with gymnasium.wrappers.FlattenObservation)")
+    if not isinstance(act, spaces.Box):
+        raise EnvError(f"env {name!r} has a {type(act).__name__} action space: wqe's members are continuous-control "
+                       "agents and need a Box action space")
+    if not (np.isfinite(act.low).all() and np.isfinite(act.high).all()):
+        raise EnvError(f"env {name!r} has an unbounded action space (low {act.low}, high {act.high}): wqe needs "
+                       "finite action bounds (wrap the task with gymnasium.wrappers.RescaleAction)")
+    if not (act.high > act.low).all():
+        raise EnvError(f"env {name!r} has an empty action range (low {act.low}, high {act.high})")
+
+
+def make_env(name: str, modules: Sequence[str] = (), **kwargs: object) -> gym.Env:
+    """Create a task by alias, id or ``module:EnvId``; extra kwargs go to the environment. Raises EnvError
+    (one line) for an unknown task, a task that fails to construct, or unsupported spaces."""
+    info = resolve_env(name, modules)
+    if "dynamics" in kwargs and info.paper:  # the physics is part of the task's name, so results never mix
+        raise EnvError("the cart-pole dynamics is chosen by the env, not an option: use cartpole (GRL's, "
+                       "as the paper ran it) or cartpole-corrected")
+    try:
+        env = gym.make(info.env_id, **kwargs)
+    except Exception as err:  # noqa: BLE001 - the task's own error, in one line
+        raise EnvError(f"env {name!r} failed to construct: {type(err).__name__}: {first_line(err)}") from None
+    try:
+        check_spaces(env, name)
+    except EnvError:
+        env.close()
+        raise
+    return env
 
 
 #: Options that only shape training episodes; test episodes run without them (GRL randomises the pendulum's
@@ -87,55 +159,3 @@ TRAIN_ONLY_OPTIONS = frozenset({"random_start"})
 def eval_options(options: dict[str, Any]) -> dict[str, Any]:
     """The env options of test episodes: the training options less :data:`TRAIN_ONLY_OPTIONS`."""
     return {k: v for k, v in options.items() if k not in TRAIN_ONLY_OPTIONS}
-
-
-class VecEnv:
-    """R copies of one task stepped together, one per run in a lockstep pack.
-
-    The GRL swing-ups step as one array operation over R (their batched dynamics); MuJoCo tasks as R
-    gymnasium instances. Each copy has its own random stream, seeded like a gymnasium env: ``reset`` with a
-    seed reseeds that copy, ``None`` keeps its stream. Episodes of every task here have a fixed length, so the
-    copies stay in step.
-    """
-
-    def __init__(self, name: str, runs: int, **options: Any) -> None:
-        self.info = resolve_env(name)
-        self.runs = runs
-        probe = make_env(self.info.env_id, **options)
-        self.observation_space, self.action_space = probe.observation_space, probe.action_space
-        if isinstance(probe.unwrapped, GRLSwingupEnv):
-            self.batch = probe.unwrapped.make_batch(runs)
-            self.envs: list[gym.Env] = []
-            self._rngs = [seeding.np_random(None)[0] for _ in range(runs)]
-            self.episode_steps = self.batch.p.episode_steps
-            probe.close()
-        else:
-            self.batch = None
-            self.envs = [probe] + [make_env(self.info.env_id, **options) for _ in range(runs - 1)]
-        self._t = 0
-
-    def reset(self, seeds: Sequence[int | None]) -> np.ndarray:
-        """Start a new episode in every copy; returns observations ``[R, obs]`` (float32)."""
-        if self.batch is not None:
-            for r, seed in enumerate(seeds):
-                if seed is not None:
-                    self._rngs[r] = seeding.np_random(seed)[0]
-            self._t = 0
-            return self.batch.reset(self._rngs).astype(np.float32)
-        return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seeds)])
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Apply ``[R, act]`` actions; returns observations, raw rewards, terminated and truncated flags ``[R]``."""
-        if self.batch is not None:
-            obs, rew = self.batch.step(np.asarray(actions, dtype=np.float64))
-            self._t += 1
-            trunc = np.full(self.runs, self._t >= self.episode_steps)
-            return obs.astype(np.float32), np.asarray(rew, dtype=np.float64), np.zeros(self.runs, bool), trunc
-        out = [env.step(a) for env, a in zip(self.envs, actions)]
-        return (np.stack([o[0] for o in out]), np.array([float(o[1]) for o in out]),
-                np.array([bool(o[2]) for o in out]), np.array([bool(o[3]) for o in out]))
-
-    def close(self) -> None:
-        """Close every copy."""
-        for env in self.envs:
-            env.close()

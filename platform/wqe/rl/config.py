@@ -27,6 +27,8 @@ def describe_validation_error(err: ValidationError, where: str) -> str:
             parts.append(f"unknown {noun} {e.get('input')!r}: choose one of {e['ctx']['expected']}")
         elif e["type"] == "extra_forbidden":
             parts.append(f"unknown field {loc!r}")
+        elif e["type"] == "value_error" and not e["loc"]:  # a check across fields: its own message says it all
+            parts.append(str(e["msg"]).removeprefix("Value error, "))
         elif e["type"] == "missing":
             parts.append(f"field {loc!r} is required")
         else:
@@ -94,13 +96,18 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    env: str = Field("wqe/PendulumSwingup-v0", description="gymnasium id or alias of the task (pendulum, cartpole, "
-                     "cartpole-corrected, swimmer, halfcheetah; platform envs lists them)")
+    env: str = Field("wqe/PendulumSwingup-v0", description="the task: an alias of a paper task (pendulum, cartpole, "
+                     "cartpole-corrected, swimmer, halfcheetah), any gymnasium id with a Box action space, or "
+                     "module:EnvId")
+    env_modules: tuple[str, ...] = Field((), description="modules to import before making the env (they register "
+                                         "a user's own tasks with gymnasium)")
     aggregation: Strategy = Field("softmax_tderror", description="action scoring strategy (paper Eqs. 7-9)")
     mode: Mode = Field("online", description="who acts in training episodes: the ensemble, or members in turn")
     steps: int = Field(20_000, ge=1, description="training environment steps (test episodes not counted)")
     seed: int = Field(0, ge=0, lt=2**63, description="seed of every random stream of the run")
-    test_interval: int = Field(10, ge=1, description="training episodes between greedy test episodes")
+    test_interval: int = Field(10, ge=1, description="training episodes between greedy test episodes (per run)")
+    test_steps: int | None = Field(None, ge=1, description="if set, a greedy test every this many training steps "
+                                   "instead (for tasks whose episodes vary in length)")
     metric_window: int = Field(20, ge=1, description="last test returns averaged into the performance")
     weight_lr: float = Field(1e-4, gt=0.0, description="Adam learning rate of W_raw (Eq. 10)")
     td_units: Literal["scaled", "env"] = Field("scaled", description="TD errors for W in scaled or env reward units")
@@ -108,12 +115,15 @@ class TrainConfig(BaseModel):
                                   description="online mode: chance per training step of acting with a uniformly "
                                               "chosen member's action instead of the ensemble's (authors: 0.05)")
     env_options: dict[str, Any] = Field(default_factory=dict, description="extra kwargs for the environment")
+    vector_env: Literal["sync", "async"] = Field("sync", description="how a pack's copies of a gymnasium task "
+                                                 "step: in this process, or one subprocess each (slow tasks); "
+                                                 "results are the same")
 
     @model_validator(mode="after")
     def _check(self) -> "TrainConfig":
         from wqe.envs import resolve_env
 
-        resolve_env(self.env)
+        resolve_env(self.env, self.env_modules)
         return self
 
 

@@ -35,12 +35,12 @@ class DDPGGroup:
     """
 
     def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
-                 action_high: torch.Tensor, device: torch.device) -> None:
+                 action_scale: torch.Tensor, device: torch.device, action_center: torch.Tensor | None = None) -> None:
         self.members, self.indices, self.runs = members, indices, runs
         self.e = len(indices)
         self.batch, self.replay_steps = members[0].minibatch, members[0].replay_steps
         self.act = activation(members[0].activation)
-        self.action_high = action_high
+        self.action_scale, self.action_center = action_scale, action_center
         self.actor = [p.to(device).requires_grad_() for p in actor]
         self.critic = [p.to(device).requires_grad_() for p in critic]
         # Target networks start as exact copies (the authors' code initialised them independently: docs/upstream-code.md B5).
@@ -64,7 +64,8 @@ class DDPGGroup:
 
     def propose(self, s: torch.Tensor) -> torch.Tensor:
         """Every member's action for its run's states ``s [R, B, obs]``: ``[E, B, act]``."""
-        return actor_forward(self.actor, s, self.act, self.action_high, shared=True)
+        return actor_forward(self.actor, s, self.act, self.action_scale, shared=True,
+                             action_center=self.action_center)
 
     def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Every member's critic on its run's ``s [R, N, obs]`` and ``a [R, N, act]``: ``[E, N]``."""
@@ -76,7 +77,8 @@ class DDPGGroup:
 
     def _target(self, b: Batch) -> torch.Tensor:
         # Eq. 3: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
-        a2 = actor_forward(self.actor_target, b.next_obs, self.act, self.action_high, shared=True)
+        a2 = actor_forward(self.actor_target, b.next_obs, self.act, self.action_scale, shared=True,
+                           action_center=self.action_center)
         q2 = critic_forward(self.critic_target, b.next_obs, a2, self.act, shared_s=True)
         return self._pm(b.rew) * self.reward_scale + self.gamma * self._pm(b.not_done) * q2
 

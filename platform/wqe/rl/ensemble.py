@@ -53,7 +53,7 @@ class EnsemblePack:
     def __init__(self, members: Sequence[Sequence[MemberConfig]], obs_dim: int, act_dim: int,
                  action_high: np.ndarray, strategies: Sequence[str], weight_lrs: Sequence[float],
                  td_units: Sequence[str], seeds: Sequence[int], device: torch.device | str = "cpu",
-                 layout: Layout = "group") -> None:
+                 layout: Layout = "group", action_low: np.ndarray | None = None) -> None:
         runs = len(members)
         if runs == 0 or not members[0]:
             raise ValueError("an ensemble needs at least one member")
@@ -71,7 +71,13 @@ class EnsemblePack:
         self.runs, self.members, self.n = runs, [list(ms) for ms in members], len(shapes)
         self.strategies = [aggregation.check_strategy(s) for s in strategies]
         self.device = torch.device(device)
-        self.action_high = torch.as_tensor(np.asarray(action_high), dtype=torch.float32, device=self.device)
+        high = np.asarray(action_high, dtype=np.float64)
+        low = -high if action_low is None else np.asarray(action_low, dtype=np.float64)
+        if not (np.isfinite(low).all() and np.isfinite(high).all() and (high > low).all()):
+            raise ValueError(f"the action box needs finite bounds with low < high, got low {low}, high {high}")
+        tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=self.device)  # noqa: E731
+        self.action_scale = tensor((high - low) / 2)  # == high for a symmetric box
+        self.action_center = tensor((high + low) / 2) if np.any(high + low != 0) else None
 
         exact: dict[tuple, list[int]] = {}
         for i, key in enumerate(shapes):
@@ -109,8 +115,8 @@ class EnsemblePack:
                     critic.append(c)
             stack = lambda ps: [torch.cat(layer) for layer in zip(*ps)]  # noqa: E731
             configs = [members[r][i] for r in range(runs) for i in indices]
-            self.groups.append(DDPGGroup(configs, indices, runs, stack(actor), stack(critic), self.action_high,
-                                           self.device))
+            self.groups.append(DDPGGroup(configs, indices, runs, stack(actor), stack(critic), self.action_scale,
+                                         self.device, self.action_center))
         order = [i for g in self.groups for i in g.indices]
         self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
         self.batch_max = max(m.minibatch for m in members[0])
@@ -216,9 +222,9 @@ class EnsemblePack:
                 self.critic_weights.step(td)  # Eq. 10
         return rounds
 
-    def pop_mean_abs_td(self) -> list[list[float]]:
-        """Each run's mean |TD error| per critic since the last call (NaN before any update), then reset."""
-        return self.critic_weights.pop_mean_abs_td()
+    def pop_mean_abs_td(self, rows: Sequence[int] | None = None) -> list[list[float]]:
+        """Each run's (or the listed runs') mean |TD error| per critic since its last pop, then reset."""
+        return self.critic_weights.pop_mean_abs_td(rows)
 
 
 class OneRunEnsemble:
@@ -227,11 +233,12 @@ class OneRunEnsemble:
     def __init__(self, members: list[MemberConfig], obs_dim: int, act_dim: int, action_high: np.ndarray,
                  strategy: str = "softmax_tderror", weight_lr: float = 1e-4,
                  td_units: Literal["scaled", "env"] = "scaled", seed: int = 0,
-                 device: torch.device | str = "cpu", layout: Layout = "group") -> None:
+                 device: torch.device | str = "cpu", layout: Layout = "group",
+                 action_low: np.ndarray | None = None) -> None:
         if not members:
             raise ValueError("an ensemble needs at least one member")
         self.pack = EnsemblePack([members], obs_dim, act_dim, action_high, [strategy], [weight_lr], [td_units],
-                                 [seed], device, layout)
+                                 [seed], device, layout, action_low)
         self.members, self.n, self.strategy = list(members), self.pack.n, strategy
         self.groups = self.pack.groups
 

@@ -5,7 +5,7 @@ Every weight has a leading member dimension: a layer is ``W [E, in, out]`` and `
 input can be one per member or one per run, shared by the run's members.
 
 Layouts, as the authors built them (docs/upstream-code.md, "DDPG members"):
-- actor: ``L1 -> L2 -> tanh * action_high``;
+- actor: ``L1 -> L2 -> center + scale * tanh`` onto the action box (``scale = high`` for a symmetric one);
 - critic: ``L1(s)``, then the action concatenated, ``-> L2 -> linear``.
 Initialisation is Keras' default, which the authors used: Glorot-uniform kernels, zero biases.
 """
@@ -67,12 +67,16 @@ def per_member(x: torch.Tensor, e: int) -> torch.Tensor:
     return x.unsqueeze(1).expand(x.shape[0], e, *x.shape[1:]).reshape(x.shape[0] * e, *x.shape[1:])
 
 
-def actor_forward(p: Params, s: torch.Tensor, act: Activation, action_high: torch.Tensor,
-                  shared: bool = False) -> torch.Tensor:
-    """mu(s) for every member: ``[E, B, act_dim]``; ``shared``: ``s`` is per run (see :func:`dense`)."""
+def actor_forward(p: Params, s: torch.Tensor, act: Activation, action_scale: torch.Tensor,
+                  shared: bool = False, action_center: torch.Tensor | None = None) -> torch.Tensor:
+    """mu(s) for every member: ``[E, B, act_dim]``; ``shared``: ``s`` is per run (see :func:`dense`).
+
+    The tanh output maps onto the action box: ``center + scale * tanh``, with ``scale = (high - low) / 2``
+    and ``center = (high + low) / 2`` (None for a symmetric box, the paper's tasks)."""
     h = act(dense(s, p[0], p[1], shared))
     h = act(dense(h, p[2], p[3]))
-    return torch.tanh(dense(h, p[4], p[5])) * action_high
+    a = torch.tanh(dense(h, p[4], p[5])) * action_scale
+    return a if action_center is None else a + action_center
 
 
 def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation, shared_s: bool = False,

@@ -28,18 +28,22 @@ def hidden_activation(name: str) -> Callable[[torch.Tensor], torch.Tensor]:
 
 
 class Actor(nn.Module):
-    """mu(s) = tanh(L3(act(L2(act(L1(s)))))) * action_high."""
+    """mu(s) = center + scale * tanh(L3(act(L2(act(L1(s)))))), onto the action box [low, high]."""
 
-    def __init__(self, obs_dim: int, act_dim: int, m: MemberConfig, action_high: np.ndarray) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, m: MemberConfig, action_high: np.ndarray,
+                 action_low: np.ndarray | None = None) -> None:
         super().__init__()
         self.l1, self.l2, self.l3 = nn.Linear(obs_dim, m.hidden1), nn.Linear(m.hidden1, m.hidden2), \
             nn.Linear(m.hidden2, act_dim)
         self.act = hidden_activation(m.activation)
-        self.register_buffer("high", torch.as_tensor(action_high, dtype=torch.float32))
+        high = np.asarray(action_high, dtype=np.float64)
+        low = -high if action_low is None else np.asarray(action_low, dtype=np.float64)
+        self.register_buffer("scale", torch.as_tensor((high - low) / 2, dtype=torch.float32))
+        self.register_buffer("center", torch.as_tensor((high + low) / 2, dtype=torch.float32))
 
     def forward(self, s: torch.Tensor) -> torch.Tensor:
         """The deterministic action at states ``s [..., obs]``."""
-        return torch.tanh(self.l3(self.act(self.l2(self.act(self.l1(s)))))) * self.high
+        return self.center + self.scale * torch.tanh(self.l3(self.act(self.l2(self.act(self.l1(s))))))
 
 
 class Critic(nn.Module):
@@ -112,9 +116,9 @@ class ReferenceEnsemble:
 
     @classmethod
     def build(cls, configs: list[MemberConfig], obs_dim: int, act_dim: int, action_high: np.ndarray,
-              **kw: object) -> "ReferenceEnsemble":
+              action_low: np.ndarray | None = None, **kw: object) -> "ReferenceEnsemble":
         """Freshly initialised members (torch's default initialisation; tests copy weights in instead)."""
-        members = [ReferenceMember(m, Actor(obs_dim, act_dim, m, action_high), Critic(obs_dim, act_dim, m))
+        members = [ReferenceMember(m, Actor(obs_dim, act_dim, m, action_high, action_low), Critic(obs_dim, act_dim, m))
                    for m in configs]
         return cls(members, **kw)  # type: ignore[arg-type]
 

@@ -1,20 +1,30 @@
 """Training one ensemble on one task: the loop of paper Section 3.2, readable top to bottom.
 
 Choices where the paper is silent (docs/method.md lists them with what the authors' code did):
-- ``steps`` counts training environment steps; greedy test episodes come on top and are not stored.
-- A test episode (greedy ensemble action, no noise, separate env instance) runs before training (step 0, the
-  untrained policy) and after every ``test_interval`` training episodes. The performance is the mean return
-  of the last ``metric_window`` tests after step 0 (the step-0 test counts only if it is the only one).
+- ``steps`` counts training environment steps, and training stops after exactly that many (a last episode
+  cut short is not recorded); greedy test episodes come on top and are not stored.
+- Episodes end by termination (a terminal state: stored without bootstrap) or truncation (the time limit:
+  stored with bootstrap). Every run of a pack has its own episodes: a run whose episode ends is reset at once
+  (gymnasium's SAME_STEP autoreset) while its pack-mates go on, so every step is one transition per run.
+- A test episode (greedy ensemble action, no noise, a separate env copy per run) runs before training (step
+  0, the untrained policy) and then, per run, after every ``test_interval`` of that run's training episodes;
+  or, with ``test_steps`` set, for every run after every ``test_steps`` training steps. Episode counts are
+  the paper's schedule and suit fixed-length tasks; on tasks whose episodes vary from tens of steps to the
+  time limit (Hopper falls early, stands late) a schedule in steps keeps the test points evenly spread over
+  training and equal across runs, so the last-``metric_window`` metric always covers the same share of
+  training. The performance is the mean return of the run's last ``metric_window`` tests after step 0 (the
+  step-0 test counts only if it is the only one).
+- A run whose task raises, or returns a NaN, stops there and is recorded with the task's error; the other
+  runs of its pack go on.
 - The first ``observation_steps`` transitions (the largest over members) come from a uniformly random policy
   and nothing trains before them. Afterwards exploration is OU noise added to the acting action, then clipped
   to the action bounds before the env step and before storing. The OU parameters are the acting member's in
   alternate mode and the members' mean in online mode (every preset gives them all theta 0.15, sigma 1).
-- Alternate mode: member ``k = e mod n`` acts for the whole training episode number ``e`` (0-based, test
-  episodes excluded, so every member gets equal turns, unlike the authors' code).
+- Alternate mode: member ``k = e mod n`` acts for the whole training episode number ``e`` of its run
+  (0-based, test episodes excluded, so every member gets equal turns, unlike the authors' code).
 - Online mode: the ensemble acts (Eq. 9), except that with probability ``member_epsilon`` per training step
   (after the random phase) a uniformly chosen member's actor acts instead, as in the authors' code (0.05 in
   the reproduction specs, 0 by default); the OU noise is added either way.
-- Training runs whole episodes until at least ``steps`` training steps are done.
 """
 
 from __future__ import annotations
@@ -27,7 +37,8 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 import torch
 
-from wqe.envs import VecEnv, eval_options, resolve_env
+from wqe.envs import eval_options, resolve_env
+from wqe.envs.vector import errors, final_observations, make_contained, make_vector
 from wqe.measure import performance
 from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
 from wqe.rl.ensemble import EnsemblePack, Layout, shape_key
@@ -68,6 +79,7 @@ class RunResult:
     performance: float = float("nan")
     wall_seconds: float = 0.0
     steps: int = 0
+    error: str | None = None  # why the run stopped early (its task raised), None if it trained to the end
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (non-finite numbers become None)."""
@@ -110,7 +122,7 @@ def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> tuple:
     Seeds, aggregation, mode, W settings and every member hyperparameter that is not a shape may differ.
     """
     shared = {k: v for k, v in config.model_dump().items() if k not in PER_RUN_FIELDS}
-    shared["env"] = resolve_env(config.env).env_id  # an alias and its id are one task
+    shared["env"] = resolve_env(config.env, config.env_modules).env_id  # an alias and its id are one task
     return (repr(sorted(shared.items())), tuple(shape_key(m) for m in members),
             max(m.observation_steps for m in members), max(m.memory_size for m in members))
 
@@ -160,18 +172,40 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
            callbacks: list[Callback | None], layout: Layout) -> list[RunResult]:
     dev = resolve_device(device)
     cfg0, runs = configs[0], len(configs)
-    info = resolve_env(cfg0.env)
+    info = resolve_env(cfg0.env, cfg0.env_modules)
     s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps = zip(*(_stream_seeds(c.seed) for c in configs))
 
-    env = VecEnv(info.env_id, runs, **cfg0.env_options)
-    eval_env = VecEnv(info.env_id, runs, **eval_options(cfg0.env_options))  # e.g. no random starts
-    obs_dim = int(np.prod(env.observation_space.shape))
-    act_dim = int(np.prod(env.action_space.shape))
-    low = env.action_space.low.astype(np.float64)
-    high = env.action_space.high.astype(np.float64)
+    env = make_vector(info.env_id, runs, cfg0.env_modules, cfg0.vector_env, **cfg0.env_options)
+    try:
+        # Test episodes: one copy per run, stepped only while that run tests (runs of a pack test at their
+        # own times when episodes vary), without training-only options such as random starts.
+        test_envs = [make_contained(info.env_id, cfg0.env_modules, **eval_options(cfg0.env_options))
+                     for _ in range(runs)]
+    except BaseException:
+        env.close()
+        raise
+    try:
+        return _loop(configs, members, dev, callbacks, layout, env, test_envs,
+                     (s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps))
+    finally:
+        env.close()
+        for e in test_envs:
+            e.close()
+
+
+def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: torch.device,
+          callbacks: list[Callback | None], layout: Layout, env: Any, test_envs: list[Any],
+          seeds: tuple) -> list[RunResult]:
+    cfg0, runs = configs[0], len(configs)
+    s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps = seeds
+    obs_dim = int(np.prod(env.single_observation_space.shape))
+    act_dim = int(np.prod(env.single_action_space.shape))
+    low = env.single_action_space.low.astype(np.float64)
+    high = env.single_action_space.high.astype(np.float64)
 
     pack = EnsemblePack(members, obs_dim, act_dim, high, [c.aggregation for c in configs],
-                        [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout)
+                        [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout,
+                        action_low=low)
     n = pack.n
     buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
     replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
@@ -195,78 +229,93 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
         return k
 
     results = [RunResult(config=c.model_dump(), members=[m.model_dump() for m in ms]) for c, ms in zip(configs, members)]
+    alive = np.ones(runs, dtype=bool)  # a run whose task failed stops here; its pack-mates go on
     started = time.perf_counter()
 
-    def test(step: int, episode: int, seeds: list[int | None]) -> None:
-        obs = eval_env.reset(seeds)
-        ret, choices, done = np.zeros(runs), np.zeros((runs, n), dtype=np.int64), False
-        while not done:
+    def fail(i: int, error: str) -> None:
+        if alive[i]:
+            alive[i] = False
+            results[i].error, results[i].steps = error, step
+
+    def test(step: int, episodes: np.ndarray, rows: list[int], first: bool = False) -> None:
+        # Greedy test episodes of the runs in ``rows``: the ensemble's action (Eq. 9), no noise, not stored.
+        obs = np.zeros((runs, obs_dim), dtype=np.float32)
+        for i in rows:
+            obs[i], reset_info = test_envs[i].reset(seed=s_eval[i] if first else None)
+            if "wqe_error" in reset_info:
+                fail(i, reset_info["wqe_error"])
+        active = [i for i in rows if alive[i]]
+        ret, choices = np.zeros(runs), np.zeros((runs, n), dtype=np.int64)
+        while active:
             a, k = pack.act(obs)
-            choices[np.arange(runs), k] += 1
-            obs, r, terminated, truncated = eval_env.step(np.clip(a, low, high).astype(np.float32))
-            ret += r
-            done = _lockstep_done(terminated, truncated)
-        weights, tds = pack.weights(), pack.pop_mean_abs_td()
-        for i in range(runs):
-            point = TestRecord(step, episode, float(ret[i]), weights[i].tolist(), choices[i].tolist(), tds[i])
+            a = np.clip(a, low, high).astype(np.float32)
+            for i in list(active):
+                choices[i, k[i]] += 1
+                obs[i], r, terminated, truncated, step_info = test_envs[i].step(a[i])
+                ret[i] += r
+                if "wqe_error" in step_info:
+                    fail(i, step_info["wqe_error"])
+                if terminated or truncated:
+                    active.remove(i)
+        rows = [i for i in rows if alive[i]]
+        weights, tds = pack.weights(), pack.pop_mean_abs_td(rows)
+        for i, td in zip(rows, tds):
+            point = TestRecord(step, int(episodes[i]), float(ret[i]), weights[i].tolist(), choices[i].tolist(), td)
             results[i].tests.append(point)
             if callbacks[i]:
                 callbacks[i].on_test(point)
 
-    test(0, 0, list(s_eval))
-    step, episode = 0, 0
-    obs = env.reset(list(s_env))
-    while step < cfg0.steps:
-        for noise in noises:
-            noise.reset()
-        actor = episode % n
-        ret, done = np.zeros(runs), False
-        while not done:
-            if len(buffer) < observation_steps:
-                a = np.stack([rng.uniform(low, high) for rng in policy_rngs])
+    episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per run
+    step = 0
+    test(0, episodes, list(range(runs)), first=True)
+    obs, _ = env.reset(seed=list(s_env))
+    ret = np.zeros(runs)
+    while step < cfg0.steps and alive.any():
+        actor = episodes % n  # alternate mode: member e mod n acts for the run's whole episode e
+        if len(buffer) < observation_steps:
+            a = np.stack([rng.uniform(low, high) for rng in policy_rngs])
+        else:
+            if online.all():
+                a = pack.act(obs, explore_members())[0]
+            elif not online.any():
+                a = pack.member_actions(obs, actor)
             else:
-                if online.all():
-                    a = pack.act(obs, explore_members())[0]
-                elif not online.any():
-                    a = pack.member_actions(obs, [actor] * runs)
-                else:
-                    a = np.where(online[:, None], pack.act(obs, explore_members())[0],
-                                 pack.member_actions(obs, [actor] * runs))
-                noise = np.stack([nz.sample() if on else nz.sample(ms[actor].ou_theta, ms[actor].ou_sigma)
-                                  for nz, on, ms in zip(noises, online, members)])
-                a = np.clip(a + noise, low, high)
-            next_obs, r, terminated, truncated = env.step(a.astype(np.float32))
-            buffer.add(obs, a, r, next_obs, terminated)
-            obs = next_obs
-            ret += r
-            step += 1
-            done = _lockstep_done(terminated, truncated)
-            if len(buffer) >= observation_steps:
-                pack.train_step(buffer, replay_gens)
-        episode += 1
-        obs = env.reset([None] * runs)
-        for i in range(runs):
-            rec = EpisodeRecord(episode, step, float(ret[i]))
+                a = np.where(online[:, None], pack.act(obs, explore_members())[0], pack.member_actions(obs, actor))
+            noise = np.stack([nz.sample() if on else nz.sample(ms[k].ou_theta, ms[k].ou_sigma)
+                              for nz, on, ms, k in zip(noises, online, members, actor)])
+            a = np.clip(a + noise, low, high)
+        next_obs, r, terminated, truncated, step_info = env.step(a.astype(np.float32))
+        # A terminated transition is stored without bootstrap, a truncated one with it (replay.py).
+        buffer.add(obs, a, r, final_observations(next_obs, step_info), terminated)
+        obs = next_obs  # the autoreset already started the next episode where one ended
+        ret += r
+        step += 1
+        for i, error in enumerate(errors(step_info, runs)):
+            if error:
+                fail(i, error)
+        if len(buffer) >= observation_steps:
+            pack.train_step(buffer, replay_gens)
+        due = []
+        for i in np.flatnonzero((terminated | truncated) & alive):
+            episodes[i] += 1
+            rec = EpisodeRecord(int(episodes[i]), step, float(ret[i]))
             results[i].episodes.append(rec)
             if callbacks[i]:
                 callbacks[i].on_episode(rec)
-        if episode % cfg0.test_interval == 0:
-            test(step, episode, [None] * runs)
+            ret[i] = 0.0
+            noises[i].reset()
+            if cfg0.test_steps is None and episodes[i] % cfg0.test_interval == 0:
+                due.append(int(i))
+        if cfg0.test_steps is not None and step % cfg0.test_steps == 0:
+            due = [i for i in range(runs) if alive[i]]
+        if due:
+            test(step, episodes, due)
 
     wall = time.perf_counter() - started
     for res, c in zip(results, configs):
-        res.steps = step
-        res.performance = performance(res.tests, c.metric_window)
+        res.steps = step if res.error is None else res.steps
+        res.performance = performance(res.tests, c.metric_window) if res.error is None else float("nan")
         res.wall_seconds = wall
-    env.close()
-    eval_env.close()
     return results
 
 
-def _lockstep_done(terminated: np.ndarray, truncated: np.ndarray) -> bool:
-    # Every task here ends episodes by time limit only, so the runs of a pack end them together.
-    done = terminated | truncated
-    if done.any() and not done.all():
-        raise RuntimeError("runs of one pack ended an episode at different steps; lockstep packing needs "
-                           "fixed-length episodes")
-    return bool(done.all())

@@ -48,7 +48,7 @@ class CriticWeights:
         self.w_raw = np.zeros((runs, n))
         self.adam = _VectorAdam((runs, n), np.asarray(weight_lrs, dtype=np.float64).reshape(-1, 1))
         self.td_abs_sum = np.zeros((runs, n))
-        self.td_count = 0
+        self.td_count = np.zeros(runs, dtype=np.int64)
 
     def weights(self) -> np.ndarray:
         """Every run's current critic weights W ``[R, n]`` (uniform for the average strategies)."""
@@ -71,12 +71,15 @@ class CriticWeights:
         self.td_abs_sum += td.abs().mean(dim=-1).double().cpu().numpy()
         self.td_count += 1
 
-    def pop_mean_abs_td(self) -> list[list[float]]:
-        """Each run's mean |TD error| per critic since the last call (NaN before any update), then reset."""
-        if self.td_count == 0:
-            out = [[float("nan")] * self.n for _ in range(self.runs)]
-        else:
-            out = (self.td_abs_sum / self.td_count).tolist()
-        self.td_abs_sum[:] = 0.0
-        self.td_count = 0
+    def pop_mean_abs_td(self, rows: Sequence[int] | None = None) -> list[list[float]]:
+        """Each run's mean |TD error| per critic since its last pop (NaN before any update), then reset.
+
+        ``rows``: only these runs (in this order); runs of a pack test at their own times when episodes vary."""
+        rows = list(range(self.runs)) if rows is None else list(rows)
+        out = []
+        for r in rows:
+            count = self.td_count[r]
+            out.append([float("nan")] * self.n if count == 0 else (self.td_abs_sum[r] / count).tolist())
+            self.td_abs_sum[r] = 0.0
+            self.td_count[r] = 0
         return out

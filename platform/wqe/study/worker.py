@@ -20,10 +20,12 @@ import traceback
 from contextlib import contextmanager
 from typing import Any, Callable, Iterator, TypeVar
 
+from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.exc import DBAPIError, OperationalError
 
-from wqe.rl.config import MemberConfig, TrainConfig
+from wqe.envs import EnvError
+from wqe.rl.config import ConfigError, MemberConfig, TrainConfig, describe_validation_error
 from wqe.store.engine import check_schema, make_engine, sessions
 from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
 from wqe.study import queue
@@ -172,23 +174,14 @@ def train_claimed(session_factory, claims: queue.Claim | list[queue.Claim], work
 def _train_claimed(session_factory, claims: list[queue.Claim], worker: str, device: str, beat: Heartbeat) -> None:
     from wqe.rl.trainer import train_runs
 
-    cfgs, members, by_ensemble = [], [], {}
-    with session_factory() as s:
-        for c in claims:
-            run = s.get(Run, c.run_id)
-            if run.ensemble_id not in by_ensemble:  # a pack's runs share one ensemble: load its members once
-                by_ensemble[run.ensemble_id] = [MemberConfig(**m.config) for m in s.scalars(
-                    select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
-            members.append(by_ensemble[run.ensemble_id])
-            cfgs.append(TrainConfig(**run.config))
     guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat)) for c in claims]
     try:
+        cfgs, members = _load_pack(session_factory, claims)
         results = train_runs(cfgs, members, device=device, callbacks=guards)
         for g in guards:
             g.flush()
     except Exception as err:  # noqa: BLE001 - a pack that raises is recorded as failed, the queue goes on
-        last = traceback.extract_tb(err.__traceback__)[-1]
-        msg = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''} (at {last.filename.rsplit('/', 1)[-1]}:{last.lineno})"
+        msg = _failure_line(err)
         log.error("runs %s failed: %s", [c.run_id for c in claims], msg)
         for c, g in zip(claims, guards):
             if not g.lost:
@@ -197,9 +190,40 @@ def _train_claimed(session_factory, claims: list[queue.Claim], worker: str, devi
     for c, g, res in zip(claims, guards, results):
         if g.lost:
             continue
+        if res.error is not None:  # its task failed mid-run; its pack-mates trained on
+            log.error("run %d failed: %s", c.run_id, res.error)
+            with_retry(lambda c=c, e=res.error: _finish(session_factory, c, worker, None, e), "recording a failure")
+            continue
         perf = res.performance if math.isfinite(res.performance) else None
         log.info("run %d done: performance %s", c.run_id, perf)
         with_retry(lambda c=c, perf=perf: _finish(session_factory, c, worker, perf, None), f"finishing run {c.run_id}")
+
+
+def _load_pack(session_factory, claims: list[queue.Claim]) -> tuple[list[TrainConfig], list[list[MemberConfig]]]:  # noqa: ANN001
+    """The claimed runs' configs and members (a pack's runs share one ensemble: its members load once)."""
+    cfgs, members, by_ensemble = [], [], {}
+    with session_factory() as s:
+        for c in claims:
+            run = s.get(Run, c.run_id)
+            if run.ensemble_id not in by_ensemble:
+                by_ensemble[run.ensemble_id] = [MemberConfig(**m.config) for m in s.scalars(
+                    select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
+            members.append(by_ensemble[run.ensemble_id])
+            try:
+                cfgs.append(TrainConfig(**run.config))
+            except ValidationError as err:  # e.g. a task this worker cannot import
+                raise ConfigError(describe_validation_error(err, "run config")) from None
+    return cfgs, members
+
+
+def _failure_line(err: Exception) -> str:
+    """What a failed run records: the error's one line; where it came from, unless it is a task or config error
+    (those say what is wrong themselves)."""
+    text = str(err).splitlines()[0] if str(err) else ""
+    if isinstance(err, (EnvError, ConfigError)):
+        return text
+    last = traceback.extract_tb(err.__traceback__)[-1]
+    return f"{type(err).__name__}: {text} (at {last.filename.rsplit('/', 1)[-1]}:{last.lineno})"
 
 
 def _finish(session_factory, claim, worker, perf, error) -> None:  # noqa: ANN001, N803

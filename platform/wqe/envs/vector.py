@@ -1,0 +1,168 @@
+"""R copies of one task, one per run of a lockstep pack, behind gymnasium's vector API.
+
+- Gymnasium tasks (MuJoCo, a user's own) step as :class:`gymnasium.vector.SyncVectorEnv` (or
+  :class:`~gymnasium.vector.AsyncVectorEnv`, one subprocess per copy, for slow tasks) in gymnasium's
+  ``SAME_STEP`` autoreset mode: a copy whose episode ends is reset within the same ``step`` call and its last
+  observation comes back in ``info["final_obs"]``. Every ``step`` is a real transition for every run, so runs
+  whose episodes end at different steps stay in step.
+- The GRL swing-ups step as one array operation over R (:class:`GRLVectorEnv`), behind the same interface.
+
+Each copy has its own random stream: ``reset(seed=[s_0, ..., s_R-1])`` seeds copy r with s_r, as a gymnasium
+env is seeded, and autoresets keep each copy's stream. A run's transitions therefore do not depend on which
+runs share its pack.
+
+Every copy of a gymnasium task is wrapped in :class:`Contained`: float32 flat observations, and an exception
+or a non-finite number from the task ends that run (``info["wqe_error"]``), not the pack.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Literal, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from wqe.envs import first_line, make_env
+from wqe.envs.grl import GRLSwingupEnv
+
+VectorKind = Literal["sync", "async"]
+
+
+class Contained(gym.Wrapper):
+    """One copy of a task as a run sees it: float32 flat observations, errors contained.
+
+    An exception in ``reset``/``step``, or a NaN/inf observation or reward, sets :attr:`error` (one line) and
+    from then on the copy answers every call with a zero observation, reward 0, ``terminated`` and
+    ``info["wqe_error"]``: the trainer records that run failed and the pack's other runs go on. The task's own
+    info dicts are dropped (the trainer does not read them, and merging them costs time every step).
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        box = env.observation_space
+        self.observation_space = spaces.Box(np.asarray(box.low, np.float32).reshape(-1),
+                                            np.asarray(box.high, np.float32).reshape(-1), dtype=np.float32)
+        self.error: str | None = None
+        self.steps = 0
+        self._zero = np.zeros(self.observation_space.shape, dtype=np.float32)
+
+    def _fail(self, where: str, err: BaseException | str) -> None:
+        what = err if isinstance(err, str) else f"{type(err).__name__}: {first_line(err)}"
+        self.error = f"the task failed in {where} after {self.steps} steps: {what}"
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """Reset the task; a failed copy stays failed."""
+        if self.error is None:
+            try:
+                obs, _ = self.env.reset(seed=seed, options=options)
+                obs = np.asarray(obs, dtype=np.float32).reshape(-1)
+                if np.isfinite(obs).all():
+                    return obs, {}
+                self._fail("reset", "a non-finite observation")
+            except Exception as err:  # noqa: BLE001 - a task's error ends its run, never the pack
+                self._fail("reset", err)
+        return self._zero.copy(), {"wqe_error": self.error}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """Step the task; a failed copy answers with a terminal zero transition and its error."""
+        if self.error is None:
+            try:
+                obs, reward, terminated, truncated, _ = self.env.step(action)
+                self.steps += 1
+                obs = np.asarray(obs, dtype=np.float32).reshape(-1)
+                reward = float(reward)
+                if np.isfinite(obs).all() and np.isfinite(reward):
+                    return obs, reward, bool(terminated), bool(truncated), {}
+                self._fail("step", "a non-finite observation or reward")
+            except Exception as err:  # noqa: BLE001 - a task's error ends its run, never the pack
+                self._fail("step", err)
+        return self._zero.copy(), 0.0, True, False, {"wqe_error": self.error}
+
+
+def make_contained(name: str, modules: Sequence[str] = (), **options: Any) -> Contained:
+    """One copy of a task, wrapped in :class:`Contained` (construction errors still raise EnvError)."""
+    return Contained(make_env(name, modules, **options))
+
+
+class GRLVectorEnv(VectorEnv):
+    """R copies of a GRL swing-up stepped as one array operation, with the vector API of SAME_STEP autoreset.
+
+    Its episodes have a fixed length and never terminate, so every copy resets at the same step.
+    """
+
+    def __init__(self, single: GRLSwingupEnv, runs: int) -> None:
+        self.num_envs = runs
+        self.single_observation_space = single.observation_space
+        self.single_action_space = single.action_space
+        self.observation_space = batch_space(single.observation_space, runs)
+        self.action_space = batch_space(single.action_space, runs)
+        self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+        self.batch = single.make_batch(runs)
+        self.episode_steps = self.batch.p.episode_steps
+        self._rngs = [seeding.np_random(None)[0] for _ in range(runs)]
+        self._t = 0
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        """Start every copy's episode; seeds as gymnasium's vector envs take them (None keeps a stream)."""
+        if isinstance(seed, int):
+            seed = [seed + r for r in range(self.num_envs)]
+        for r, s in enumerate(seed if seed is not None else [None] * self.num_envs):
+            if s is not None:
+                self._rngs[r] = seeding.np_random(s)[0]
+        self._t = 0
+        return self.batch.reset(self._rngs).astype(np.float32), {}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Apply ``[R, act]`` actions; at the time limit every copy resets and ``final_obs`` holds the last."""
+        obs, reward = self.batch.step(np.asarray(actions, dtype=np.float64))
+        self._t += 1
+        obs = obs.astype(np.float32)
+        never = np.zeros(self.num_envs, dtype=bool)
+        if self._t < self.episode_steps:
+            return obs, np.asarray(reward, dtype=np.float64), never, never, {}
+        final = np.empty(self.num_envs, dtype=object)
+        final[:] = list(obs)
+        info = {"final_obs": final, "_final_obs": np.ones(self.num_envs, dtype=bool)}
+        obs, _ = self.reset()
+        return obs, np.asarray(reward, dtype=np.float64), never, ~never, info
+
+
+def make_vector(name: str, runs: int, modules: Sequence[str] = (), kind: VectorKind = "sync",
+                **options: Any) -> VectorEnv:
+    """R copies of a task for a lockstep pack (see the module docstring); ``options`` go to each copy."""
+    if kind not in ("sync", "async"):
+        raise ValueError(f"unknown vector env kind {kind!r}: choose sync or async")
+    probe = make_env(name, modules, **options)
+    try:
+        if isinstance(probe.unwrapped, GRLSwingupEnv):
+            return GRLVectorEnv(probe.unwrapped, runs)
+    finally:
+        probe.close()
+    fns = [partial(make_contained, name, tuple(modules), **options) for _ in range(runs)]
+    if kind == "async":
+        return AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    return SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def final_observations(next_obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    """The observations each copy actually reached this step: ``next_obs``, with the last observation of an
+    episode that ended (and was autoreset) put back in its row. This is what the replay buffer stores."""
+    if "_final_obs" not in info:
+        return next_obs
+    out = np.array(next_obs, copy=True)
+    for r in np.flatnonzero(info["_final_obs"]):
+        out[r] = info["final_obs"][r]
+    return out
+
+
+def errors(info: dict[str, Any], runs: int) -> list[str | None]:
+    """Each copy's contained error from this step's info (None where it is healthy)."""
+    if "_wqe_error" not in info:
+        return [None] * runs
+    return [str(info["wqe_error"][r]) if info["_wqe_error"][r] else None for r in range(runs)]
