@@ -85,7 +85,14 @@ def members_from_toml(path: Path) -> list:
 @app.command()
 def train(
     env: str = _field("env"),
-    group: str = typer.Option("1good3bad", help="preset member group (3good, 1good1bad, 1good2bad, 1good3bad, 1good7bad, best_single)"),
+    env_module: list[str] = typer.Option([], "--env-module", help="a module to import first, which registers "
+                                         "your own task with gymnasium (repeatable)"),
+    group: Optional[str] = typer.Option(None, help="member group: a paper preset (3good, 1good1bad, 1good2bad, "
+                                        "1good3bad, 1good7bad, best_single), or for any task random (--size "
+                                        "members drawn from Table 1 with --seed) or paper-good; default "
+                                        "1good3bad where the task has presets, else paper-good "
+                                        "(platform presets --env ENV shows them)"),
+    size: int = typer.Option(4, min=1, max=64, help="members of --group random"),
     members: Optional[Path] = typer.Option(None, help="TOML file with \\[\\[members]] tables, instead of --group"),
     aggregation: Strategy = _field("aggregation"),
     mode: Mode = _field("mode"),
@@ -96,6 +103,8 @@ def train(
                                help="group: one stacked program per member architecture; pad: ReLU "
                                "members of one schedule zero-padded into one (exact, sometimes faster)"),
     test_interval: int = _field("test_interval", min=1),
+    test_steps: Optional[int] = _field("test_steps", min=1),
+    vector_env: Literal["sync", "async"] = _field("vector_env"),
     metric_window: int = _field("metric_window", min=1),
     td_units: Literal["scaled", "env"] = _field("td_units"),
     weight_lr: float = _field("weight_lr"),
@@ -110,27 +119,33 @@ def train(
     """Train one ensemble (or several seeds of it in lockstep) and print the final performance."""
     import torch
 
-    from wqe.envs import resolve_env
-    from wqe.rl import presets
+    from wqe.envs import make_env, resolve_env
     from wqe.rl.config import ConfigError, train_config
     from wqe.rl.trainer import train_runs
+    from wqe.study.sampling import members_for
 
     try:
-        cfg = train_config(env=env, aggregation=aggregation, mode=mode, steps=steps, seed=seed,
-                           test_interval=test_interval, metric_window=metric_window, td_units=td_units,
-                           weight_lr=weight_lr, member_epsilon=member_epsilon,
-                           env_options={"random_start": True} if random_start else {})
+        cfg = train_config(env=env, env_modules=tuple(env_module), aggregation=aggregation, mode=mode, steps=steps,
+                           seed=seed, test_interval=test_interval, test_steps=test_steps, metric_window=metric_window,
+                           td_units=td_units, weight_lr=weight_lr, member_epsilon=member_epsilon,
+                           vector_env=vector_env, env_options={"random_start": True} if random_start else {})
     except (ConfigError, ValueError) as err:
         fail(str(err))
-    if random_start and resolve_env(cfg.env).key != "pendulum":
+    info = resolve_env(cfg.env, cfg.env_modules)
+    if random_start and info.key != "pendulum":
         fail("--random-start is an option of the pendulum swing-up only")
+    try:  # a task that cannot be made, or has spaces wqe does not support, fails here in one line
+        make_env(cfg.env, cfg.env_modules, **cfg.env_options).close()
+    except ValueError as err:
+        fail(str(err))
     if members is not None:
         member_list = members_from_toml(members)
     else:
         try:
-            member_list = presets.group(resolve_env(cfg.env).key, group)
+            group, member_list = members_for(info.key, group, seed, size)
         except ValueError as err:
             fail(str(err))
+        typer.echo(f"members: group {group} ({len(member_list)} members)", err=True)
     if threads < 1:
         fail("--threads must be at least 1")
     cfgs = [cfg.model_copy(update={"seed": seed + k}) for k in range(seeds)]
@@ -159,9 +174,12 @@ def train(
             fail(str(err))
     for c, result in zip(cfgs, results):
         prefix = f"seed {c.seed}: " if seeds > 1 else ""
+        if result.error is not None:
+            typer.echo(f"{prefix}failed after {result.steps} steps: {result.error}", err=True)
+            continue
         typer.echo(f"{prefix}performance (mean of last {cfg.metric_window} test returns): {result.performance:.3f}")
         typer.echo(f"{prefix}final W: {', '.join(f'{w:.3f}' for w in result.tests[-1].weights)}")
-    if seeds > 1:
+    if seeds > 1 and all(r.error is None for r in results):
         from wqe.analysis.stats import mean_ci
 
         est = mean_ci([r.performance for r in results])
@@ -170,24 +188,47 @@ def train(
         data = results[0].to_dict() if seeds == 1 else {"runs": [r.to_dict() for r in results]}
         out.write_text(json.dumps(data, indent=1))
         typer.echo(f"wrote {out}")
+    if any(r.error is not None for r in results):
+        raise typer.Exit(1)
 
 
 @app.command()
 def envs() -> None:
-    """List the tasks and their aliases."""
+    """List the paper's tasks and their aliases (any gymnasium task with a Box action space runs too)."""
     from wqe.envs import ENVS
 
     notes = {"cartpole": "GRL's dynamics, as the paper ran them", "cartpole-corrected": "textbook physics"}
     for env_id, info in ENVS.items():
         note = f"  ({notes[info.key]})" if info.key in notes else ""
         typer.echo(f"{env_id:<32} alias {info.key:<18} episode {info.episode_steps} steps{note}")
+    typer.echo("any other gymnasium id with a Box action space also runs (e.g. Hopper-v5, Walker2d-v5, "
+               "InvertedPendulum-v5), and a task of your own as module:EnvId or with --env-module")
 
 
 @app.command("presets")
-def list_presets() -> None:
-    """List the paper's preset member groups per env."""
+def list_presets(env: Optional[str] = typer.Option(None, help="show the groups a run of this task can use, "
+                                                   "and which one platform train uses by default"),
+                 env_module: list[str] = typer.Option([], "--env-module", help="a module that registers the task"),
+                 seed: int = typer.Option(0, help="the seed of the random group's draw"),
+                 size: int = typer.Option(4, min=1, max=64, help="members of the random group")) -> None:
+    """List the paper's preset member groups per env, or what a given task would use."""
+    from wqe.envs import resolve_env
     from wqe.rl import presets
+    from wqe.study.sampling import members_for
 
+    if env is not None:
+        try:
+            key = resolve_env(env, tuple(env_module)).key
+        except ValueError as err:
+            fail(str(err))
+        default = members_for(key)[0]
+        names = (presets.GROUP_NAMES if key in presets.preset_envs() else ()) + presets.GENERIC_GROUPS
+        for name in names:
+            label = f"random, {size} members drawn from Table 1 with seed {seed}" if name == "random" else name
+            typer.echo(f"{key} {label}{'  (platform train default)' if name == default else ''}:")
+            for m in members_for(key, name, seed, size)[1]:
+                typer.echo(f"    [{m.role or '-':>4}] {m.short()}")
+        return
     for env_key in presets.preset_envs():
         if env_key in presets.PRESETS_OF:
             typer.echo(f"{env_key}: the {presets.PRESETS_OF[env_key]} groups")
@@ -252,12 +293,13 @@ def study_create(
 ) -> None:
     """Expand a study spec into ensembles and runs and store them (sampling random ensembles)."""
     from wqe.study.queue import QueueError, create_study
-    from wqe.study.spec import SpecError, apply_overrides, find_spec, parse_spec
+    from wqe.study.spec import SpecError, apply_overrides, check_envs, find_spec, parse_spec
 
     try:
         path = find_spec(spec)
         text = path.read_text()
         parsed = apply_overrides(parse_spec(text, str(path)), steps=steps, runs=runs)
+        check_envs(parsed)
     except SpecError as err:
         fail(str(err))
     overrides = {k: v for k, v in (("steps", steps), ("runs", runs), ("name", name)) if v is not None}

@@ -70,6 +70,14 @@ _GROUPS: dict[str, dict[str, list[str]]] = {
 
 GROUP_NAMES: tuple[str, ...] = ("3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "best_single")
 
+#: Groups for any task, including one without presets. ``random``: members drawn from Table 1 with a seed
+#: (the paper's premise: no tuning at all; drawn by ``wqe.study.sampling``). ``paper-good``: the settings the
+#: authors tuned for the paper's tasks, one per task (member 0 of its 3good group, with that task's update
+#: schedule), a transfer guess for a new task.
+GENERIC_GROUPS: tuple[str, ...] = ("random", "paper-good")
+#: Members of a ``random`` group unless asked otherwise (the paper's groups have 3 to 8).
+RANDOM_SIZE = 4
+
 #: Envs that use another env's preset members: the corrected cart-pole is the same task with other physics.
 PRESETS_OF: dict[str, str] = {"cartpole-corrected": "cartpole"}
 
@@ -87,14 +95,15 @@ def _bad_members(g: dict[str, list[str]], name: str) -> list[str]:
     return bad7
 
 
-def parse_member(text: str, replay_steps: int, minibatch: int, **extra: Any) -> MemberConfig:
-    """Parse ``"1e-4/1e-3 relu 400-300 i10 g0.99 rs0.1"`` into a MemberConfig."""
+def parse_member(text: str, replay_steps: int, minibatch: int, extra_label: str = "", **extra: Any) -> MemberConfig:
+    """Parse ``"1e-4/1e-3 relu 400-300 i10 g0.99 rs0.1"`` into a MemberConfig (``extra_label`` prefixes its label)."""
     lrs, act, layers, interval, gamma, rs = text.split()
     lr_a, lr_c = (float(x) for x in lrs.split("/"))
     h1, h2 = (int(x) for x in layers.split("-"))
     return MemberConfig(lr_actor=lr_a, lr_critic=lr_c, activation=act, hidden1=h1, hidden2=h2,
                         interval=int(interval[1:]), discount=float(gamma[1:]), reward_scale=float(rs[2:]),
-                        replay_steps=replay_steps, minibatch=minibatch, label=text, **extra)
+                        replay_steps=replay_steps, minibatch=minibatch,
+                        label=f"{extra_label}: {text}" if extra_label else text, **extra)
 
 
 def preset_envs() -> tuple[str, ...]:
@@ -102,11 +111,20 @@ def preset_envs() -> tuple[str, ...]:
     return tuple(_GROUPS) + tuple(PRESETS_OF)
 
 
+def paper_good() -> list[MemberConfig]:
+    """The ``paper-good`` group: each paper task's good member, with its task's replay_steps / minibatch."""
+    return [parse_member(g["3good"][0], *ENV_REPLAY[env_key], extra_label=env_key)
+            for env_key, g in _GROUPS.items()]
+
+
 def group(env_key: str, name: str) -> list[MemberConfig]:
-    """The members of preset group ``name`` (see GROUP_NAMES) for env ``env_key``."""
+    """The members of preset group ``name`` (see GROUP_NAMES, and ``paper-good``) for env ``env_key``."""
+    if name == "paper-good":
+        return paper_good()
     env_key = PRESETS_OF.get(env_key, env_key)
     if env_key not in _GROUPS:
-        raise ValueError(f"no preset groups for env {env_key!r}: presets exist for {', '.join(preset_envs())}")
+        raise ValueError(f"no preset groups for env {env_key!r} (presets exist for {', '.join(preset_envs())}): "
+                         f"use a generic group ({', '.join(GENERIC_GROUPS)}) or your own members")
     if name not in GROUP_NAMES:
         raise ValueError(f"unknown group {name!r}: choose one of {', '.join(GROUP_NAMES)}")
     g = _GROUPS[env_key]

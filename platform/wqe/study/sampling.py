@@ -9,7 +9,8 @@ from __future__ import annotations
 import warnings
 
 from wqe.rl.config import MemberConfig
-from wqe.rl.presets import SEARCH_SPACE
+from wqe.rl.presets import RANDOM_SIZE, SEARCH_SPACE, preset_envs
+from wqe.rl.presets import group as preset_group
 
 
 def _sampler(kind: str, seed: int):  # noqa: ANN202
@@ -74,3 +75,15 @@ def sample_ensembles(n_ensembles: int, size: int, sampler: str = "random", seed:
                 for i, row in enumerate(rows)]
     ensembles = [flat[k * size:(k + 1) * size] for k in range(n_ensembles)]
     return [[m.model_copy(update={"label": f"#{j} {m.short()}"}) for j, m in enumerate(e)] for e in ensembles]
+
+
+def members_for(env_key: str, group: str | None = None, seed: int = 0, size: int = RANDOM_SIZE) -> tuple[str, list[MemberConfig]]:
+    """The group a run of ``env_key`` uses and its members: ``group``, or by default the paper's 1good3bad
+    where the task has presets and ``paper-good`` elsewhere. ``random``: ``size`` members drawn from Table 1
+    with ``seed``. (A random draw can be all bad members: seed 0 draws four softmax members, so it is the
+    premise to test in a study, not a default to learn with.)"""
+    if group is None:
+        group = "1good3bad" if env_key in preset_envs() else "paper-good"
+    if group == "random":
+        return group, sample_ensembles(1, size, "random", seed)[0]
+    return group, preset_group(env_key, group)

@@ -17,9 +17,9 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, Union
+from typing import Annotated, Any, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from wqe.envs import resolve_env
 from wqe.rl import presets
@@ -49,7 +49,9 @@ class PresetMembers(_Strict):
     """Members from the paper's preset groups (``platform presets``)."""
 
     source: Literal["presets"]
-    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad"]] = Field(min_length=1)
+    #: paper-good is generic (any task); the others need a task with presets.
+    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "paper-good"]] = Field(
+        min_length=1)
 
 
 class InlineMembers(_Strict):
@@ -80,6 +82,8 @@ class StudySpec(_Strict):
     """A validated study spec."""
 
     description: str = ""
+    #: Modules to import before the envs are looked up (they register a user's own tasks with gymnasium).
+    env_modules: list[str] = Field(default_factory=list)
     envs: list[str] = Field(min_length=1)
     members: MemberSource
     aggregations: list[Strategy] = Field(min_length=1)
@@ -87,6 +91,7 @@ class StudySpec(_Strict):
     runs: Union[int, dict[str, int]] = 1
     steps: Union[int, dict[str, int]]
     test_interval: int = Field(10, ge=1)
+    test_steps: Optional[int] = Field(None, ge=1)
     metric_window: int = Field(20, ge=1)
     best_single: bool = False
     seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)
@@ -97,8 +102,8 @@ class StudySpec(_Strict):
 
     @field_validator("envs")
     @classmethod
-    def _envs(cls, v: list[str]) -> list[str]:
-        keys = [resolve_env(e).key for e in v]
+    def _envs(cls, v: list[str], info: ValidationInfo) -> list[str]:
+        keys = [resolve_env(e, info.data.get("env_modules", ())).key for e in v]
         if len(set(keys)) != len(keys):
             raise ValueError("each env may appear only once")
         return keys
@@ -129,17 +134,19 @@ class StudySpec(_Strict):
                                  f" (missing {missing}, extra {extra})")
             if any((not isinstance(n, int)) or n < 1 for n in per_env.values()):
                 raise ValueError(f"{name} must be positive integers")
-        if isinstance(self.members, PresetMembers):
+        if isinstance(self.members, PresetMembers) and set(self.members.groups) - set(presets.GENERIC_GROUPS):
             for e in self.envs:
                 if e not in presets.preset_envs():
                     raise ValueError(f"env {e!r} has no preset groups (presets exist for "
-                                     f"{', '.join(presets.preset_envs())}): use random or inline members")
+                                     f"{', '.join(presets.preset_envs())}): use random, inline or paper-good "
+                                     "members")
         if isinstance(self.members, RandomMembers):
             most = self.members.ensembles * max(self.runs_for(e) for e in self.envs)
             if most > SEED_STRIDE:
                 raise ValueError(f"random ensembles x runs = {most} needs more than the {SEED_STRIDE} seeds of "
                                  "one study seed")
-        if self.best_single and not isinstance(self.members, PresetMembers):
+        if self.best_single and (not isinstance(self.members, PresetMembers)
+                                 or any(e not in presets.preset_envs() for e in self.envs)):
             raise ValueError("best_single needs preset members (it is the preset's good member alone)")
         bad_opts = [e for e in self.env_options if e not in self.envs]
         if bad_opts:
@@ -182,6 +189,18 @@ def validate_spec(data: dict[str, Any], where: str = "study spec") -> StudySpec:
                 except ConfigError as err:
                     raise SpecError(str(err)) from None
     return spec
+
+
+def check_envs(spec: StudySpec) -> None:
+    """Construct each of the study's tasks once (with its options), so a task that cannot be made or has spaces
+    wqe does not support is a SpecError at creation, not a failed run later."""
+    from wqe.envs import EnvError, make_env
+
+    for env in spec.envs:
+        try:
+            make_env(env, spec.env_modules, **spec.env_options.get(env, {})).close()
+        except EnvError as err:
+            raise SpecError(str(err)) from None
 
 
 def apply_overrides(spec: StudySpec, steps: int | None = None, runs: int | None = None) -> StudySpec:
@@ -250,6 +269,7 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
             seed = spec.seed * SEED_STRIDE + offset + r
             cfg = dict(env=plan.env, aggregation="softmax_tderror" if aggregation == BEST_SINGLE else aggregation,
                        mode=mode, steps=spec.steps_for(plan.env), seed=seed, test_interval=spec.test_interval,
+                       test_steps=spec.test_steps, env_modules=tuple(spec.env_modules),
                        metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=spec.td_units,
                        member_epsilon=spec.member_epsilon, env_options=spec.env_options.get(plan.env, {}))
             runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
