@@ -171,7 +171,7 @@ def test_a_task_that_raises_ends_only_its_run():
 def test_a_users_module_runs_in_a_study_end_to_end(tmp_path):
     # The module lives in the study's folder, not on sys.path: the CLI finds it there, as python -m would.
     shutil.copy(Path(wqe_test_tasks.__file__), tmp_path / "my_tasks.py")
-    (tmp_path / "mine.toml").write_text(f"""
+    (tmp_path / "mine.toml").write_text("""
 description = "a user's tasks"
 env_modules = ["my_tasks"]
 envs = ["WqeTest/RandomStop-v0", "WqeTest/Flaky-v0"]
@@ -185,9 +185,9 @@ seed = 0
 
 [members]
 source = "inline"
-defaults = {{ hidden1 = 8, hidden2 = 8, observation_steps = 50 }}
+defaults = { hidden1 = 8, hidden2 = 8, observation_steps = 50 }
 [members.groups]
-pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax" }}]
+pair = [{ learning_rate = 1e-3 }, { activation = "softmax" }]
 """)
     db = f"sqlite:///{tmp_path / 'w.db'}"
 
@@ -208,3 +208,12 @@ pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax" }}]
                           "--steps", "120", "--no-progress"], capture_output=True, text=True, cwd=tmp_path,
                          env=SUBPROCESS_ENV, timeout=300)
     assert bad.returncode == 0 and "performance" in bad.stdout, bad.stderr[-2000:]
+
+
+def test_async_copies_give_the_same_runs_as_sync():
+    # vector_env = "async" steps each copy in its own subprocess (for slow tasks); the numbers must not change.
+    cfgs = [cfg(seed=1, steps=150), cfg(seed=2, steps=150, mode="alternate")]
+    sync = train_runs(cfgs, [MEMBERS] * 2, device="cpu")
+    asynchronous = train_runs([c.model_copy(update={"vector_env": "async"}) for c in cfgs], [MEMBERS] * 2,
+                              device="cpu")
+    assert [curves(r) for r in sync] == [curves(r) for r in asynchronous]

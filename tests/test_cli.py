@@ -60,7 +60,9 @@ def test_train_several_seeds_in_lockstep_matches_single_runs(tmp_path):
     (["--aggregation", "median"], "unknown aggregation 'median'"),
     (["--mode", "sometimes"], "mode"),
     (["--group", "2good"], "unknown group '2good'"),
-    (["--env", "swimmer"], "no preset groups for env 'swimmer'"),
+    (["--env", "swimmer", "--group", "3good"], "no preset groups for env 'swimmer'"),
+    (["--env", "CartPole-v1"], "has a Discrete action space"),
+    (["--env", "Hopper-v5", "--env-module", "no_such_module"], "env module 'no_such_module' could not be imported"),
     (["--steps", "0"], "steps"),
     (["--members", "/nonexistent.toml"], "no such file"),
 ])

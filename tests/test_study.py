@@ -157,6 +157,9 @@ BAD_SPECS = [
     ("bad member", 'envs = ["pendulum"]\n[members]\nsource = "inline"\ngroups = { g = [{ tau = 5 }] }\n', "tau"),
     ("presets on swimmer", 'envs = ["swimmer"]\n[members]\nsource = "presets"\ngroups = ["3good"]\n',
      "has no preset groups"),
+    ("a discrete task", 'envs = ["CartPole-v1"]\n[members]\nsource = "presets"\ngroups = ["paper-good"]\n',
+     "has a Discrete action space"),
+    ("a missing env module", 'env_modules = ["no_such_mod"]\nenvs = ["Mine-v0"]\n', "could not be imported"),
 ]
 BASE = {"envs": None, "aggregations": 'aggregations = ["average"]\n', "modes": 'modes = ["online"]\n',
         "steps": "steps = 100\n", "members": '[members]\nsource = "presets"\ngroups = ["3good"]\n'}
@@ -220,6 +223,7 @@ def test_shipped_specs_parse_and_expand():
     sizes = {n: len(expand(parse_spec(find_spec(n).read_text(), n))[1]) for n in names}
     assert sizes["pendulum-groups"] == 4 * 4 * 2 * 30 + 30
     assert sizes["halfcheetah-groups"] == 4 * 4 * 2 * 10 + 10
+    assert sizes["hopper-random"] == 20 * 2
     assert sizes["paper-regret"] == sizes["pendulum-groups"] + sizes["cartpole-groups"] + sizes["halfcheetah-groups"]
     with pytest.raises(SpecError, match="no study spec 'nope'"):
         find_spec("nope")

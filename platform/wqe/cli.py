@@ -145,7 +145,7 @@ def train(
             group, member_list = members_for(info.key, group, seed, size)
         except ValueError as err:
             fail(str(err))
-        typer.echo(f"members: group {group} ({len(member_list)} members)", err=True)
+        typer.echo(f"members: group {group} ({len(member_list)} members)")
     if threads < 1:
         fail("--threads must be at least 1")
     cfgs = [cfg.model_copy(update={"seed": seed + k}) for k in range(seeds)]
@@ -299,7 +299,7 @@ def study_create(
         path = find_spec(spec)
         text = path.read_text()
         parsed = apply_overrides(parse_spec(text, str(path)), steps=steps, runs=runs)
-        check_envs(parsed)
+        check_envs(parsed, str(path))
     except SpecError as err:
         fail(str(err))
     overrides = {k: v for k, v in (("steps", steps), ("runs", runs), ("name", name)) if v is not None}

@@ -191,7 +191,7 @@ def validate_spec(data: dict[str, Any], where: str = "study spec") -> StudySpec:
     return spec
 
 
-def check_envs(spec: StudySpec) -> None:
+def check_envs(spec: StudySpec, where: str = "study spec") -> None:
     """Construct each of the study's tasks once (with its options), so a task that cannot be made or has spaces
     wqe does not support is a SpecError at creation, not a failed run later."""
     from wqe.envs import EnvError, make_env
@@ -200,7 +200,7 @@ def check_envs(spec: StudySpec) -> None:
         try:
             make_env(env, spec.env_modules, **spec.env_options.get(env, {})).close()
         except EnvError as err:
-            raise SpecError(str(err)) from None
+            raise SpecError(f"{where}: {err}") from None
 
 
 def apply_overrides(spec: StudySpec, steps: int | None = None, runs: int | None = None) -> StudySpec:
