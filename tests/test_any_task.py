@@ -217,3 +217,41 @@ def test_async_copies_give_the_same_runs_as_sync():
     asynchronous = train_runs([c.model_copy(update={"vector_env": "async"}) for c in cfgs], [MEMBERS] * 2,
                               device="cpu")
     assert [curves(r) for r in sync] == [curves(r) for r in asynchronous]
+
+
+@pytest.mark.slow
+def test_platform_train_learns_to_hop(tmp_path):
+    # The issue's check, as a user runs it: `platform train --env Hopper-v5 --steps 20000` with no other option
+    # (the modern group, tests every 10 episodes). Hopper pays 1 per step alive plus forward speed; the untrained
+    # policy falls within a few dozen steps (returns around 20-60). Measured here: the last 20 tests average
+    # about 200-300. We require at least 2x the untrained return and above 120: only a policy that learned to
+    # stay up and move forward gets there.
+    out = subprocess.run([sys.executable, "-m", "wqe.cli", "train", "--env", "Hopper-v5", "--steps", "20000",
+                          "--no-progress", "--out", str(tmp_path / "hop.json")], capture_output=True, text=True,
+                         cwd=tmp_path, env=SUBPROCESS_ENV, timeout=3000)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "group modern" in out.stdout
+    res = json.loads((tmp_path / "hop.json").read_text())
+    untrained, perf = res["tests"][0]["ret"], res["performance"]
+    assert perf > 120 and perf > 2 * untrained, [round(t["ret"]) for t in res["tests"]]
+
+
+def test_a_task_without_presets_gets_a_generic_group():
+    from wqe.study.sampling import members_for
+    from wqe.study.spec import expand, parse_spec
+
+    group, members = members_for("Hopper-v5")
+    assert group == "modern" and len(members) == 3 and {m.ou_sigma for m in members} == {0.2}
+    assert members_for("pendulum")[0] == "1good3bad"
+    drawn = members_for("Hopper-v5", "random", seed=3, size=5)[1]
+    assert len(drawn) == 5 and drawn == members_for("Hopper-v5", "random", seed=3, size=5)[1]
+    assert drawn != members_for("Hopper-v5", "random", seed=4, size=5)[1]
+    with pytest.raises(ValueError, match="no preset groups for env 'Hopper-v5'"):
+        members_for("Hopper-v5", "3good")
+    # in a spec, modern's noise follows the task's action box: half-ranges 1 and 2 here, so sigma 0.2 * 1.5
+    spec = parse_spec(f'envs = ["{TASK}"]\nenv_modules = {MODULE!r}\n'.replace("'", '"') +
+                      'aggregations = ["average"]\nmodes = ["online"]\nsteps = 100\n'
+                      '[members]\nsource = "presets"\ngroups = ["modern", "paper-good"]\n')
+    plans = expand(spec)[0]
+    assert [p.group for p in plans] == ["modern", "paper-good"]
+    assert [m.ou_sigma for m in plans[0].members] == pytest.approx([0.3] * 3)

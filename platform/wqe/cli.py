@@ -89,8 +89,8 @@ def train(
                                          "your own task with gymnasium (repeatable)"),
     group: Optional[str] = typer.Option(None, help="member group: a paper preset (3good, 1good1bad, 1good2bad, "
                                         "1good3bad, 1good7bad, best_single), or for any task random (--size "
-                                        "members drawn from Table 1 with --seed) or paper-good; default "
-                                        "1good3bad where the task has presets, else paper-good "
+                                        "members drawn from Table 1 with --seed), modern or paper-good; "
+                                        "default 1good3bad where the task has presets, else modern "
                                         "(platform presets --env ENV shows them)"),
     size: int = typer.Option(4, min=1, max=64, help="members of --group random"),
     members: Optional[Path] = typer.Option(None, help="TOML file with \\[\\[members]] tables, instead of --group"),
@@ -119,7 +119,7 @@ def train(
     """Train one ensemble (or several seeds of it in lockstep) and print the final performance."""
     import torch
 
-    from wqe.envs import make_env, resolve_env
+    from wqe.envs import action_half_range, make_env, resolve_env
     from wqe.rl.config import ConfigError, train_config
     from wqe.rl.trainer import train_runs
     from wqe.study.sampling import members_for
@@ -142,7 +142,8 @@ def train(
         member_list = members_from_toml(members)
     else:
         try:
-            group, member_list = members_for(info.key, group, seed, size)
+            group, member_list = members_for(info.key, group, seed, size,
+                                             action_half_range(cfg.env, cfg.env_modules, **cfg.env_options))
         except ValueError as err:
             fail(str(err))
         typer.echo(f"members: group {group} ({len(member_list)} members)")
@@ -212,13 +213,14 @@ def list_presets(env: Optional[str] = typer.Option(None, help="show the groups a
                  seed: int = typer.Option(0, help="the seed of the random group's draw"),
                  size: int = typer.Option(4, min=1, max=64, help="members of the random group")) -> None:
     """List the paper's preset member groups per env, or what a given task would use."""
-    from wqe.envs import resolve_env
+    from wqe.envs import action_half_range, resolve_env
     from wqe.rl import presets
     from wqe.study.sampling import members_for
 
     if env is not None:
         try:
             key = resolve_env(env, tuple(env_module)).key
+            half = action_half_range(env, tuple(env_module))
         except ValueError as err:
             fail(str(err))
         default = members_for(key)[0]
@@ -226,8 +228,8 @@ def list_presets(env: Optional[str] = typer.Option(None, help="show the groups a
         for name in names:
             label = f"random, {size} members drawn from Table 1 with seed {seed}" if name == "random" else name
             typer.echo(f"{key} {label}{'  (platform train default)' if name == default else ''}:")
-            for m in members_for(key, name, seed, size)[1]:
-                typer.echo(f"    [{m.role or '-':>4}] {m.short()}")
+            for m in members_for(key, name, seed, size, half)[1]:
+                typer.echo(f"    [{m.role or '-':>4}] {m.short()} tau{m.tau:g} ou_sigma{m.ou_sigma:g}")
         return
     for env_key in presets.preset_envs():
         if env_key in presets.PRESETS_OF:

@@ -151,6 +151,15 @@ def make_env(name: str, modules: Sequence[str] = (), **kwargs: object) -> gym.En
     return env
 
 
+def action_half_range(name: str, modules: Sequence[str] = (), **kwargs: object) -> float:
+    """The task's mean action half-range ``mean((high - low) / 2)``: what scales a generic group's noise."""
+    env = make_env(name, modules, **kwargs)
+    try:
+        return float(np.mean((env.action_space.high.astype(np.float64) - env.action_space.low) / 2))
+    finally:
+        env.close()
+
+
 #: Options that only shape training episodes; test episodes run without them (GRL randomises the pendulum's
 #: start only when not testing: ``PendulumSwingupTask::start``).
 TRAIN_ONLY_OPTIONS = frozenset({"random_start"})

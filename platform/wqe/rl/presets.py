@@ -70,11 +70,15 @@ _GROUPS: dict[str, dict[str, list[str]]] = {
 
 GROUP_NAMES: tuple[str, ...] = ("3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "best_single")
 
-#: Groups for any task, including one without presets. ``random``: members drawn from Table 1 with a seed
-#: (the paper's premise: no tuning at all; drawn by ``wqe.study.sampling``). ``paper-good``: the settings the
-#: authors tuned for the paper's tasks, one per task (member 0 of its 3good group, with that task's update
-#: schedule), a transfer guess for a new task.
-GENERIC_GROUPS: tuple[str, ...] = ("random", "paper-good")
+#: Groups for any task, including one without presets (docs/method.md, "Presets"):
+#: - ``modern``: DDPG as today's libraries set it (a soft target update with tau 0.005 after every gradient
+#:   update, one update per step, 256-256 ReLU layers, exploration noise 0.2 of the action half-range) at the
+#:   three learning rates in common use: SB3's 1e-3, CleanRL's 3e-4, and the DDPG paper's 1e-4 / 1e-3;
+#: - ``random``: members drawn from Table 1 with a seed (the paper's premise: no tuning at all; drawn by
+#:   ``wqe.study.sampling``);
+#: - ``paper-good``: the settings the authors tuned for the paper's tasks, one per task (member 0 of its 3good
+#:   group, with that task's update schedule and the paper's noise), a transfer guess.
+GENERIC_GROUPS: tuple[str, ...] = ("modern", "random", "paper-good")
 #: Members of a ``random`` group unless asked otherwise (the paper's groups have 3 to 8).
 RANDOM_SIZE = 4
 
@@ -111,16 +115,27 @@ def preset_envs() -> tuple[str, ...]:
     return tuple(_GROUPS) + tuple(PRESETS_OF)
 
 
+def modern(action_half_range: float = 1.0) -> list[MemberConfig]:
+    """The ``modern`` group; its OU sigma is 0.2 of the task's (mean) action half-range."""
+    base = dict(hidden1=256, hidden2=256, tau=0.005, interval=1, replay_steps=64, minibatch=64, reward_scale=0.1,
+                ou_sigma=0.2 * float(action_half_range))
+    return [MemberConfig(**base, lr_actor=a, lr_critic=c, label=f"modern {name}")
+            for name, a, c in (("sb3 1e-3", 1e-3, 1e-3), ("cleanrl 3e-4", 3e-4, 3e-4), ("ddpg 1e-4/1e-3", 1e-4, 1e-3))]
+
+
 def paper_good() -> list[MemberConfig]:
     """The ``paper-good`` group: each paper task's good member, with its task's replay_steps / minibatch."""
     return [parse_member(g["3good"][0], *ENV_REPLAY[env_key], extra_label=env_key)
             for env_key, g in _GROUPS.items()]
 
 
-def group(env_key: str, name: str) -> list[MemberConfig]:
-    """The members of preset group ``name`` (see GROUP_NAMES, and ``paper-good``) for env ``env_key``."""
+def group(env_key: str, name: str, action_half_range: float = 1.0) -> list[MemberConfig]:
+    """The members of preset group ``name`` (GROUP_NAMES, or the generic ``modern`` and ``paper-good``) for env
+    ``env_key``; ``action_half_range`` sets the ``modern`` group's noise."""
     if name == "paper-good":
         return paper_good()
+    if name == "modern":
+        return modern(action_half_range)
     env_key = PRESETS_OF.get(env_key, env_key)
     if env_key not in _GROUPS:
         raise ValueError(f"no preset groups for env {env_key!r} (presets exist for {', '.join(preset_envs())}): "

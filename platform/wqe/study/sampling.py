@@ -77,13 +77,14 @@ def sample_ensembles(n_ensembles: int, size: int, sampler: str = "random", seed:
     return [[m.model_copy(update={"label": f"#{j} {m.short()}"}) for j, m in enumerate(e)] for e in ensembles]
 
 
-def members_for(env_key: str, group: str | None = None, seed: int = 0, size: int = RANDOM_SIZE) -> tuple[str, list[MemberConfig]]:
+def members_for(env_key: str, group: str | None = None, seed: int = 0, size: int = RANDOM_SIZE,
+                action_half_range: float = 1.0) -> tuple[str, list[MemberConfig]]:
     """The group a run of ``env_key`` uses and its members: ``group``, or by default the paper's 1good3bad
-    where the task has presets and ``paper-good`` elsewhere. ``random``: ``size`` members drawn from Table 1
+    where the task has presets and ``modern`` elsewhere. ``random``: ``size`` members drawn from Table 1
     with ``seed``. (A random draw can be all bad members: seed 0 draws four softmax members, so it is the
     premise to test in a study, not a default to learn with.)"""
     if group is None:
-        group = "1good3bad" if env_key in preset_envs() else "paper-good"
+        group = "1good3bad" if env_key in preset_envs() else "modern"
     if group == "random":
         return group, sample_ensembles(1, size, "random", seed)[0]
-    return group, preset_group(env_key, group)
+    return group, preset_group(env_key, group, action_half_range)

@@ -21,7 +21,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
-from wqe.envs import resolve_env
+from wqe.envs import action_half_range, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
@@ -49,8 +49,8 @@ class PresetMembers(_Strict):
     """Members from the paper's preset groups (``platform presets``)."""
 
     source: Literal["presets"]
-    #: paper-good is generic (any task); the others need a task with presets.
-    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "paper-good"]] = Field(
+    #: modern and paper-good are generic (any task); the others need a task with presets.
+    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "modern", "paper-good"]] = Field(
         min_length=1)
 
 
@@ -246,7 +246,9 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
     m = spec.members
     for env in spec.envs:
         if isinstance(m, PresetMembers):
-            ensembles += [EnsemblePlan(env, g, presets.group(env, g)) for g in m.groups]
+            half = (action_half_range(env, spec.env_modules, **spec.env_options.get(env, {}))
+                    if "modern" in m.groups else 1.0)
+            ensembles += [EnsemblePlan(env, g, presets.group(env, g, half)) for g in m.groups]
         elif isinstance(m, InlineMembers):
             ensembles += [EnsemblePlan(env, g, [MemberConfig(**{**m.defaults, **row}) for row in rows])
                           for g, rows in m.groups.items()]
