@@ -41,6 +41,16 @@ def test_packed_runs_equal_the_same_runs_trained_alone(env, steps):
     assert curves(packed[0])[0] != curves(packed[2])[0]  # the runs really are different runs
 
 
+def test_a_one_member_program_rounds_the_same_alone_and_packed():
+    # A one-member stack's products with a dimension of 1 (the critic's output, the pendulum's one action)
+    # take BLAS's matrix-vector path, which rounds differently from a stacked batch; networks.bmm_add runs them
+    # as a stack of two. Without it this run (a best_single-like ensemble, batch 32) drifts when packed.
+    one = [small(minibatch=32, replay_steps=32)]
+    cfgs = [train_config(env="pendulum", steps=400, seed=s, test_interval=1) for s in (1, 2)]
+    packed = train_runs(cfgs, [one] * 2, device="cpu")
+    assert [curves(r) for r in packed] == [curves(train(c, one, device="cpu")) for c in cfgs]
+
+
 def test_a_run_follows_its_documented_random_streams():
     # What a seed means, checked against an independent rollout computed here, on this machine (never against
     # floats recorded elsewhere: other CPUs round the network's matrix products differently). The six streams

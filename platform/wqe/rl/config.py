@@ -6,7 +6,7 @@ pydantic's multi-line report into one line that names the field, the value and w
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -37,10 +37,16 @@ def describe_validation_error(err: ValidationError, where: str) -> str:
 
 
 class MemberConfig(BaseModel):
-    """Every Table 1 hyperparameter of one DDPG member of an ensemble."""
+    """One member of an ensemble: its learner (DDPG, the paper's; TD3 or SAC) and every hyperparameter.
+
+    The shared fields are paper Table 1's; their defaults are the paper's for DDPG. A TD3 or SAC member takes
+    its own algorithm's defaults (:data:`ALGO_DEFAULTS`, as in the TD3 and SAC papers and CleanRL/SB3) for
+    every field it does not set.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
+    algo: Literal["ddpg", "td3", "sac"] = Field("ddpg", description="the member's learner")
     discount: float = Field(0.99, gt=0.0, le=1.0, description="discount factor gamma")
     reward_scale: float = Field(0.01, gt=0.0, description="environment reward multiplier at update time")
     tau: float = Field(0.01, gt=0.0, le=1.0, description="soft target update rate")
@@ -56,6 +62,14 @@ class MemberConfig(BaseModel):
     observation_steps: int = Field(1000, ge=0, description="random-policy transitions before training")
     ou_theta: float = Field(0.15, ge=0.0, le=1.0, description="OU mean reversion per step")
     ou_sigma: float = Field(1.0, ge=0.0, description="OU noise scale, in action units")
+    policy_delay: int = Field(2, ge=1, description="td3: critic updates per actor update")
+    target_noise: float = Field(0.2, ge=0.0, description="td3: std of the target policy smoothing noise, in action "
+                                "half-ranges")
+    noise_clip: float = Field(0.5, ge=0.0, description="td3: clip of the smoothing noise, in action half-ranges")
+    alpha: float = Field(1.0, gt=0.0, description="sac: the (initial) entropy coefficient")
+    autotune: bool = Field(True, description="sac: learn the entropy coefficient toward target_entropy")
+    target_entropy: Optional[float] = Field(None, description="sac: the entropy target (default -action dims)")
+    lr_alpha: float = Field(3e-4, gt=0.0, description="sac: Adam learning rate of log(alpha)")
     label: str = Field("", max_length=200, description="free-text name shown in plots")
     role: Literal["", "good", "bad"] = Field("", description="good/bad role where a preset group defines it")
 
@@ -68,7 +82,14 @@ class MemberConfig(BaseModel):
             lr = data.pop("learning_rate")
             data.setdefault("lr_actor", lr)
             data.setdefault("lr_critic", lr)
+        if isinstance(data, dict) and data.get("algo") in ALGO_DEFAULTS:  # the algorithm's own defaults
+            data = {**ALGO_DEFAULTS[data["algo"]], **data}
         return data
+
+    @property
+    def twin(self) -> bool:
+        """Whether the member has two critics (TD3, SAC)."""
+        return self.algo != "ddpg"
 
     @property
     def architecture(self) -> tuple[int, int, str]:
@@ -79,6 +100,22 @@ class MemberConfig(BaseModel):
         """Compact label in the authors' notation, e.g. ``1e-4/1e-3 relu 400-300 i10 g0.99 rs0.1``."""
         return (f"{self.lr_actor:g}/{self.lr_critic:g} {self.activation} {self.hidden1}-{self.hidden2} "
                 f"i{self.interval} g{self.discount:g} rs{self.reward_scale:g} b{self.minibatch}/{self.replay_steps}")
+
+
+#: The defaults a TD3 or SAC member takes for the fields it does not set: the values of the TD3 paper
+#: (Fujimoto et al. 2018) and the SAC paper (Haarnoja et al. 2018, with the automatic entropy coefficient of its
+#: second version) as CleanRL's td3/sac_continuous_action.py and SB3 set them: 256-256 ReLU layers, Adam 3e-4,
+#: tau 0.005, batch 256, one gradient update per environment step, reward scale 1. TD3 updates its targets with
+#: its delayed actor (interval = policy_delay = 2); SAC after every update. Exploration: TD3's Gaussian noise 0.1
+#: is OU with theta 1 (``x <- sigma N(0, 1)``, independent per step), in action units of a +-1 box; SAC acting
+#: alone samples its policy and adds none, and the same Gaussian 0.1 is what it brings to an ensemble's mean
+#: noise in online mode (docs/method.md, "TD3 and SAC members"). ``observation_steps`` stays wqe's 1000.
+ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "td3": dict(hidden1=256, hidden2=256, lr_actor=3e-4, lr_critic=3e-4, tau=0.005, interval=2, policy_delay=2,
+                minibatch=256, replay_steps=256, reward_scale=1.0, ou_theta=1.0, ou_sigma=0.1),
+    "sac": dict(hidden1=256, hidden2=256, lr_actor=3e-4, lr_critic=3e-4, lr_alpha=3e-4, tau=0.005, interval=1,
+                minibatch=256, replay_steps=256, reward_scale=1.0, ou_theta=1.0, ou_sigma=0.1),
+}
 
 
 def member_from_dict(data: dict[str, Any], where: str = "member") -> MemberConfig:

@@ -23,8 +23,9 @@ def _col(values: list[float], device: torch.device) -> torch.Tensor:
 
 
 def shape_key(m: MemberConfig) -> tuple:
-    """What must agree for members to share one stacked program: architecture and update schedule."""
-    return (*m.architecture, m.minibatch, m.replay_steps)
+    """What must agree for members to share one stacked program: architecture, update schedule and learner
+    (a TD3 member's actor delay is part of its schedule)."""
+    return (*m.architecture, m.minibatch, m.replay_steps, m.algo, m.policy_delay if m.algo == "td3" else 0)
 
 
 class DDPGGroup:
@@ -32,7 +33,15 @@ class DDPGGroup:
 
     ``indices`` are the e members' positions within a run. Inputs marked per run (``[R, B, ...]``) are shared
     by each run's e members; see :func:`wqe.rl.networks.dense`.
+
+    The interface every learner group has (``wqe/rl/td3.py``, ``wqe/rl/sac.py``): ``propose`` (the deterministic
+    actions the ensemble votes on), ``q_actions`` (the score a member gives candidate actions), ``td`` and
+    ``update`` (the member's own TD errors, which W learns from, Eq. 10). ``noise_draws`` standard-normal
+    tensors ``[E, B, act]`` come with every ``td``/``update`` call (none for DDPG); the pack draws them from
+    each run's own stream so that a run's numbers do not depend on its pack-mates.
     """
+
+    noise_draws = 0
 
     def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
                  action_scale: torch.Tensor, device: torch.device, action_center: torch.Tensor | None = None) -> None:
@@ -83,11 +92,11 @@ class DDPGGroup:
         return self._pm(b.rew) * self.reward_scale + self.gamma * self._pm(b.not_done) * q2
 
     @torch.no_grad()
-    def td(self, b: Batch) -> torch.Tensor:
+    def td(self, b: Batch, eps: tuple[torch.Tensor, ...] = ()) -> torch.Tensor:
         """TD errors ``y - Q(s, a)`` on the replayed actions, without updating: ``[E, B]``."""
         return self._target(b) - self.q(b.obs, b.act)
 
-    def update(self, b: Batch) -> torch.Tensor:
+    def update(self, b: Batch, eps: tuple[torch.Tensor, ...] = ()) -> torch.Tensor:
         """One DDPG gradient update of every member on its run's ``b``; returns the pre-update TD errors ``[E, B]``."""
         with torch.no_grad():
             y = self._target(b)
@@ -103,15 +112,18 @@ class DDPGGroup:
         self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
 
         self.n_updates += 1
+        self._soft_update(self.actor + self.critic, self.actor_target + self.critic_target)
+        return td
+
+    def _soft_update(self, online: Params, targets: Params) -> None:
+        # Eqs. 4-5: theta' <- theta' + tau (theta - theta') for the members whose interval is due.
         due = self.n_updates % self.intervals == 0
         if due.any():
             rate = (self.tau * torch.from_numpy(due.astype(np.float32)).to(self.tau.device)).reshape(-1, 1, 1)
             with torch.no_grad():
-                targets, online = self.actor_target + self.critic_target, self.actor + self.critic
                 diffs = torch._foreach_sub(online, targets)
                 torch._foreach_mul_(diffs, [rate] * len(diffs))
                 torch._foreach_add_(targets, diffs)
-        return td
 
     def parameters(self) -> dict[str, Params]:
         """The four stacked networks by name."""

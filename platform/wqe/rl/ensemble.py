@@ -34,12 +34,17 @@ import torch
 from wqe import aggregation
 from wqe.rl.config import MemberConfig
 from wqe.rl.ddpg import DDPGGroup, shape_key
+from wqe.rl.sac import SACGroup
+from wqe.rl.td3 import TD3Group
 from wqe.rl.layout import Layout, _pad_actor, _pad_critic
 from wqe.rl.networks import init_actor, init_critic
 from wqe.rl.replay import ReplayBuffer
 from wqe.rl.weights import CriticWeights
 
 __all__ = ["EnsemblePack", "OneRunEnsemble", "Layout", "shape_key"]
+
+#: The learner of each member algorithm (one module each: ddpg.py, td3.py, sac.py).
+LEARNERS: dict[str, type[DDPGGroup]] = {"ddpg": DDPGGroup, "td3": TD3Group, "sac": SACGroup}
 
 
 class EnsemblePack:
@@ -53,7 +58,8 @@ class EnsemblePack:
     def __init__(self, members: Sequence[Sequence[MemberConfig]], obs_dim: int, act_dim: int,
                  action_high: np.ndarray, strategies: Sequence[str], weight_lrs: Sequence[float],
                  td_units: Sequence[str], seeds: Sequence[int], device: torch.device | str = "cpu",
-                 layout: Layout = "group", action_low: np.ndarray | None = None) -> None:
+                 layout: Layout = "group", action_low: np.ndarray | None = None,
+                 noise_seeds: Sequence[tuple[int, int]] | None = None) -> None:
         runs = len(members)
         if runs == 0 or not members[0]:
             raise ValueError("an ensemble needs at least one member")
@@ -83,40 +89,52 @@ class EnsemblePack:
         for i, key in enumerate(shapes):
             exact.setdefault(key, []).append(i)
         subgroups = list(exact.values())  # initialisation order, the same for every layout
-        params = []  # params[r][k] = (actor, critic) of run r, exact-shape subgroup k
+        params = []  # params[r][k] = (actor, critic[, critic2]) of run r, exact-shape subgroup k
         for seed in seeds:
             gen = torch.Generator().manual_seed(int(seed))
             per_run = []
             for idx in subgroups:
-                h1, h2, _ = members[0][idx[0]].architecture
-                per_run.append((init_actor(len(idx), obs_dim, act_dim, h1, h2, gen),
-                                init_critic(len(idx), obs_dim, act_dim, h1, h2, gen)))
+                m0 = members[0][idx[0]]
+                h1, h2, _ = m0.architecture
+                out = 2 * act_dim if m0.algo == "sac" else act_dim  # SAC's actor gives mean and log std
+                nets = (init_actor(len(idx), obs_dim, out, h1, h2, gen), init_critic(len(idx), obs_dim, act_dim, h1, h2, gen))
+                if m0.twin:
+                    nets += (init_critic(len(idx), obs_dim, act_dim, h1, h2, gen),)
+                per_run.append(nets)
             params.append(per_run)
 
         merged: dict[tuple, list[int]] = {}  # program key -> subgroup numbers
         for k, idx in enumerate(subgroups):
-            h1, h2, act, mb, rs = shapes[idx[0]]
-            key = ("relu", mb, rs) if layout == "pad" and act == "relu" else shapes[idx[0]]
-            merged.setdefault(key, []).append(k)
+            h1, h2, act, mb, rs, algo = shapes[idx[0]][:6]
+            pad = layout == "pad" and act == "relu" and algo == "ddpg"  # only DDPG members are padded together
+            merged.setdefault(("relu", mb, rs) if pad else shapes[idx[0]], []).append(k)
         self.groups: list[DDPGGroup] = []
         for ks in merged.values():
             indices = [i for k in ks for i in subgroups[k]]
             w1 = max(shapes[subgroups[k][0]][0] for k in ks)
             w2 = max(shapes[subgroups[k][0]][1] for k in ks)
-            actor, critic = [], []
+            actor, critic, critic2 = [], [], []
             for r in range(runs):
                 for k in ks:
                     h1, h2 = shapes[subgroups[k][0]][:2]
-                    a, c = params[r][k]
+                    a, c, *c2 = params[r][k]
                     if len(ks) > 1:
                         a = _pad_actor(a, h1, h2, obs_dim, act_dim, w1, w2)
                         c = _pad_critic(c, h1, h2, obs_dim, act_dim, w1, w2)
                     actor.append(a)
                     critic.append(c)
+                    critic2 += c2
             stack = lambda ps: [torch.cat(layer) for layer in zip(*ps)]  # noqa: E731
             configs = [members[r][i] for r in range(runs) for i in indices]
-            self.groups.append(DDPGGroup(configs, indices, runs, stack(actor), stack(critic), self.action_scale,
-                                         self.device, self.action_center))
+            learner = LEARNERS[configs[0].algo]
+            twin = (stack(critic2),) if critic2 else ()
+            self.groups.append(learner(configs, indices, runs, stack(actor), stack(critic), *twin, self.action_scale,
+                                       self.device, self.action_center))
+        # Per-run streams of the TD3/SAC noise: the learners' draws, and SAC's samples when it acts alone.
+        streams = noise_seeds if noise_seeds is not None else [(int(s) + 1, int(s) + 2) for s in seeds]
+        self.noise_gens = [torch.Generator().manual_seed(int(a)) for a, _ in streams]
+        self.sample_gens = [torch.Generator().manual_seed(int(b)) for _, b in streams]
+        self.act_dim = act_dim
         order = [i for g in self.groups for i in g.indices]
         self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
         self.batch_max = max(m.minibatch for m in members[0])
@@ -186,10 +204,21 @@ class EnsemblePack:
         return self._safe(actions.cpu().numpy()[np.arange(self.runs), chosen]), chosen
 
     @torch.no_grad()
-    def member_actions(self, obs: np.ndarray, k: Sequence[int]) -> np.ndarray:
-        """Member ``k[r]``'s own greedy action in each run r (alternate training mode): ``[R, act]``."""
+    def member_actions(self, obs: np.ndarray, k: Sequence[int], explore: bool = False) -> np.ndarray:
+        """Member ``k[r]``'s own action in each run r (alternate training mode): ``[R, act]``. Greedy, except
+        that with ``explore`` a SAC member samples its policy (its own exploration), from each run's stream."""
         s = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
-        return self._safe(self.propose(s).cpu().numpy()[np.arange(self.runs), np.asarray(k)])
+        if not explore or not any(isinstance(g, SACGroup) for g in self.groups):
+            return self._safe(self.propose(s).cpu().numpy()[np.arange(self.runs), np.asarray(k)])
+        s1 = s.reshape(self.runs, 1, -1)
+        parts = []
+        for g in self.groups:
+            if isinstance(g, SACGroup):
+                eps = torch.cat([torch.randn(g.e, 1, self.act_dim, generator=gen) for gen in self.sample_gens])
+                parts.append(g.sample(s1, eps.to(self.device))[0][:, 0])
+            else:
+                parts.append(g.propose(s1)[:, 0])
+        return self._safe(self._rows(parts).cpu().numpy()[np.arange(self.runs), np.asarray(k)])
 
     @staticmethod
     def _safe(a: np.ndarray) -> np.ndarray:
@@ -211,8 +240,8 @@ class EnsemblePack:
         for r in range(rounds):
             batch = buffer.sample(self.batch_max, gens)
             common = batch.head(self.batch_min)
-            tds = [g.update(batch.head(g.batch))[:, :self.batch_min] if r < k else g.td(common)
-                   for g, k in zip(self.groups, due)]
+            tds = [g.update(batch.head(g.batch), self._noise(g, g.batch))[:, :self.batch_min] if r < k
+                   else g.td(common, self._noise(g, self.batch_min)) for g, k in zip(self.groups, due)]
             td = self._rows(tds)  # [R, n, batch_min]
             if self.any_env_units:
                 # The authors' later correction: TD errors in env reward units.
@@ -221,6 +250,14 @@ class EnsemblePack:
             if self.critic_weights.any_learn:
                 self.critic_weights.step(td)  # Eq. 10
         return rounds
+
+    def _noise(self, g: DDPGGroup, b: int) -> tuple[torch.Tensor, ...]:
+        # The standard-normal draws a TD3/SAC group needs, [E, b, act] each: run r's e members from run r's
+        # own stream, so a run's draws do not depend on its pack-mates.
+        if not g.noise_draws:
+            return ()
+        return tuple(torch.cat([torch.randn(g.e, b, self.act_dim, generator=gen) for gen in self.noise_gens])
+                     .to(self.device) for _ in range(g.noise_draws))
 
     def pop_mean_abs_td(self, rows: Sequence[int] | None = None) -> list[list[float]]:
         """Each run's (or the listed runs') mean |TD error| per critic since its last pop, then reset."""

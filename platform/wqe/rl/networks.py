@@ -53,9 +53,24 @@ def dense(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, shared: bool = Fals
     ``x`` is ``[E, B, in]``, one input per member, or with ``shared`` ``[R, B, in]``: one input per run, shared
     by that run's ``E / R`` members (members are stored run-major: member k of run r is row ``r * E/R + k``).
     """
-    if not shared:
-        return torch.baddbmm(b, x, w)
-    return torch.baddbmm(b, per_member(x, w.shape[0] // x.shape[0]), w)
+    if shared:
+        x = per_member(x, w.shape[0] // x.shape[0])
+    return bmm_add(b, x, w)
+
+
+def bmm_add(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``b + x @ w`` per member (``torch.baddbmm``), rounding the same however many members are stacked.
+
+    A stack of one member whose product has a dimension of 1 (a critic's output layer, a one-dimensional
+    action or observation) takes BLAS's matrix-vector path, forward or backward, which rounds differently
+    from the batched kernel of every larger stack (measured for most batch sizes). Such a stack runs as two,
+    with a stride-0 copy whose results are discarded, so a run's numbers never depend on how many members
+    share its program (a one-member group alone and the same member in a pack).
+    """
+    if w.shape[0] == 1 and 1 in w.shape[1:]:
+        two = lambda t: t.expand(2, *t.shape[1:])  # noqa: E731
+        return torch.baddbmm(two(b), two(x), two(w))[:1]
+    return torch.baddbmm(b, x, w)
 
 
 def per_member(x: torch.Tensor, e: int) -> torch.Tensor:
@@ -105,7 +120,7 @@ def critic_of_actions(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activati
     """
     h = act(dense(s, p[0], p[1], shared=True))
     w_s, w_a = w2 or split_w2(p, h.shape[-1])
-    z = torch.baddbmm(torch.baddbmm(p[3], h, w_s), a, w_a)
+    z = bmm_add(bmm_add(p[3], h, w_s), a, w_a)
     return dense(act(z), p[4], p[5]).squeeze(-1)
 
 
@@ -120,7 +135,7 @@ def critic_scores(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
     """
     h = act(dense(s, p[0], p[1], shared=True))  # [E, 1, h1]
     w_s, w_a = w2 or split_w2(p, h.shape[-1])
-    z = torch.baddbmm(torch.baddbmm(p[3], h, w_s), per_member(a, p[2].shape[0] // a.shape[0]), w_a)
+    z = bmm_add(bmm_add(p[3], h, w_s), per_member(a, p[2].shape[0] // a.shape[0]), w_a)
     return dense(act(z), p[4], p[5]).squeeze(-1)
 
 

@@ -103,6 +103,158 @@ class ReferenceMember:
                         t.copy_((1 - self.m.tau) * t + self.m.tau * p)
 
 
+class ReferenceTD3Member:
+    """One TD3 member (Fujimoto et al. 2018), CleanRL's td3_continuous_action.py update with the noise passed in.
+
+    ``eps`` is the standard-normal draw of the target policy smoothing noise ``[B, act]``.
+    """
+
+    def __init__(self, m: MemberConfig, actor: Actor, critic1: Critic, critic2: Critic) -> None:
+        self.m, self.actor, self.critic1, self.critic2 = m, actor, critic1, critic2
+        self.actor_target = copy.deepcopy(actor)
+        self.critic1_target, self.critic2_target = copy.deepcopy(critic1), copy.deepcopy(critic2)
+        self.actor_opt = torch.optim.Adam(actor.parameters(), lr=m.lr_actor)
+        # one Adam per critic (CleanRL has one over both; Adam is per parameter, so the two are the same)
+        self.critic1_opt = torch.optim.Adam(critic1.parameters(), lr=m.lr_critic)
+        self.critic2_opt = torch.optim.Adam(critic2.parameters(), lr=m.lr_critic)
+        self.updates = 0
+
+    def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """The member's score of actions: min(Q_1, Q_2)."""
+        return torch.minimum(self.critic1(s, a), self.critic2(s, a))
+
+    @torch.no_grad()
+    def target(self, r: torch.Tensor, s2: torch.Tensor, not_done: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """Clipped double-Q target at the smoothed target action."""
+        scale, center = self.actor.scale, self.actor.center
+        noise = (eps * self.m.target_noise).clamp(-self.m.noise_clip, self.m.noise_clip) * scale
+        a2 = (self.actor_target(s2) + noise).clamp(center - scale, center + scale)
+        q2 = torch.minimum(self.critic1_target(s2, a2), self.critic2_target(s2, a2))
+        return r * self.m.reward_scale + self.m.discount * not_done * q2
+
+    @torch.no_grad()
+    def td(self, s, a, r, s2, not_done, eps) -> torch.Tensor:  # noqa: ANN001
+        """y - min(Q_1, Q_2)(s, a): the TD error W learns from."""
+        return self.target(r, s2, not_done, eps) - self.q(s, a)
+
+    def update(self, s, a, r, s2, not_done, eps) -> None:  # noqa: ANN001
+        """Both critics toward y; every policy_delay-th time the actor; every interval-th time the targets."""
+        y = self.target(r, s2, not_done, eps)
+        loss = (self.critic1(s, a) - y).square().mean() + (self.critic2(s, a) - y).square().mean()
+        self.critic1_opt.zero_grad()
+        self.critic2_opt.zero_grad()
+        loss.backward()
+        self.critic1_opt.step()
+        self.critic2_opt.step()
+        self.updates += 1
+        if self.updates % self.m.policy_delay == 0:
+            actor_loss = -self.critic1(s, self.actor(s)).mean()
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            self.actor_opt.step()
+        if self.updates % self.m.interval == 0:
+            with torch.no_grad():
+                for net, target in ((self.actor, self.actor_target), (self.critic1, self.critic1_target),
+                                    (self.critic2, self.critic2_target)):
+                    for p, t in zip(net.parameters(), target.parameters()):
+                        t.copy_((1 - self.m.tau) * t + self.m.tau * p)
+
+
+class SACActor(nn.Module):
+    """The tanh-Gaussian policy: L3 gives mean and log std of u; a = center + scale * tanh(u) (CleanRL's)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, m: MemberConfig, action_high: np.ndarray,
+                 action_low: np.ndarray | None = None) -> None:
+        super().__init__()
+        self.l1, self.l2, self.l3 = nn.Linear(obs_dim, m.hidden1), nn.Linear(m.hidden1, m.hidden2), \
+            nn.Linear(m.hidden2, 2 * act_dim)
+        self.act, self.act_dim = hidden_activation(m.activation), act_dim
+        high = np.asarray(action_high, dtype=np.float64)
+        low = -high if action_low is None else np.asarray(action_low, dtype=np.float64)
+        self.register_buffer("scale", torch.as_tensor((high - low) / 2, dtype=torch.float32))
+        self.register_buffer("center", torch.as_tensor((high + low) / 2, dtype=torch.float32))
+
+    def forward(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log std (squashed into [-5, 2]) of the Gaussian over u."""
+        out = self.l3(self.act(self.l2(self.act(self.l1(s)))))
+        mean, log_std = out[..., :self.act_dim], torch.tanh(out[..., self.act_dim:])
+        return mean, -5.0 + 0.5 * (2.0 - -5.0) * (log_std + 1)
+
+    def sample(self, s: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised action for noise eps and its log-probability (with the tanh correction)."""
+        mean, log_std = self(s)
+        normal = torch.distributions.Normal(mean, log_std.exp())
+        u = mean + log_std.exp() * eps
+        t = torch.tanh(u)
+        log_prob = (normal.log_prob(u) - torch.log(self.scale * (1 - t.pow(2)) + 1e-6)).sum(-1)
+        return self.center + self.scale * t, log_prob
+
+    def deterministic(self, s: torch.Tensor) -> torch.Tensor:
+        """The squashed mean: what the member proposes to the ensemble."""
+        return self.center + self.scale * torch.tanh(self(s)[0])
+
+
+class ReferenceSACMember:
+    """One SAC member (Haarnoja et al. 2018), CleanRL's sac_continuous_action.py update with the noise passed
+    in: ``eps = (eps_next, eps_actor)``, standard-normal ``[B, act]`` each. Order: critics, actor, alpha."""
+
+    def __init__(self, m: MemberConfig, actor: SACActor, critic1: Critic, critic2: Critic) -> None:
+        self.m, self.actor, self.critic1, self.critic2 = m, actor, critic1, critic2
+        self.critic1_target, self.critic2_target = copy.deepcopy(critic1), copy.deepcopy(critic2)
+        self.actor_opt = torch.optim.Adam(actor.parameters(), lr=m.lr_actor)
+        self.critic1_opt = torch.optim.Adam(critic1.parameters(), lr=m.lr_critic)
+        self.critic2_opt = torch.optim.Adam(critic2.parameters(), lr=m.lr_critic)
+        self.log_alpha = torch.tensor([float(np.log(m.alpha))], requires_grad=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=m.lr_alpha)
+        self.target_entropy = -float(actor.act_dim) if m.target_entropy is None else m.target_entropy
+        self.updates = 0
+
+    def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """The member's score of actions: min(Q_1, Q_2)."""
+        return torch.minimum(self.critic1(s, a), self.critic2(s, a))
+
+    @torch.no_grad()
+    def target(self, r, s2, not_done, eps_next) -> torch.Tensor:  # noqa: ANN001
+        """The soft target r * rs + gamma (min Q'(s', a') - alpha log pi(a'|s')), a' ~ pi(s')."""
+        a2, log_prob2 = self.actor.sample(s2, eps_next)
+        q2 = torch.minimum(self.critic1_target(s2, a2), self.critic2_target(s2, a2))
+        return r * self.m.reward_scale + self.m.discount * not_done * (q2 - self.log_alpha.exp() * log_prob2)
+
+    @torch.no_grad()
+    def td(self, s, a, r, s2, not_done, eps) -> torch.Tensor:  # noqa: ANN001
+        """y - min(Q_1, Q_2)(s, a): the TD error W learns from."""
+        return self.target(r, s2, not_done, eps[0]) - self.q(s, a)
+
+    def update(self, s, a, r, s2, not_done, eps) -> None:  # noqa: ANN001
+        """Critics toward the soft target, the actor through them, alpha toward the target entropy."""
+        y = self.target(r, s2, not_done, eps[0])
+        loss = (self.critic1(s, a) - y).square().mean() + (self.critic2(s, a) - y).square().mean()
+        self.critic1_opt.zero_grad()
+        self.critic2_opt.zero_grad()
+        loss.backward()
+        self.critic1_opt.step()
+        self.critic2_opt.step()
+
+        alpha = self.log_alpha.exp().detach()
+        a_new, log_prob = self.actor.sample(s, eps[1])
+        actor_loss = (alpha * log_prob - torch.minimum(self.critic1(s, a_new), self.critic2(s, a_new))).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        if self.m.autotune:
+            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+            self.alpha_opt.zero_grad()
+            alpha_loss.backward()
+            self.alpha_opt.step()
+        self.updates += 1
+        if self.updates % self.m.interval == 0:
+            with torch.no_grad():
+                for net, target in ((self.critic1, self.critic1_target), (self.critic2, self.critic2_target)):
+                    for p, t in zip(net.parameters(), target.parameters()):
+                        t.copy_((1 - self.m.tau) * t + self.m.tau * p)
+
+
 class ReferenceEnsemble:
     """n members that vote (Eqs. 7-9) and learn W from their TD errors (Eq. 10)."""
 

@@ -162,10 +162,11 @@ def denormals_flushed() -> bool:
 
 
 def _stream_seeds(seed: int) -> list[int]:
-    # Seven independent streams per run: init, replay, noise, random policy, train env, test env, and the
-    # online-mode member epsilon. SeedSequence children depend only on their index, so the seventh (added
-    # later) left the first six as they were.
-    return [int(s.generate_state(1, np.uint64)[0] >> 1) for s in np.random.SeedSequence(seed).spawn(7)]
+    # Nine independent streams per run: init, replay, noise, random policy, train env, test env, the
+    # online-mode member epsilon, the TD3/SAC learners' noise, and SAC's samples when it acts alone.
+    # SeedSequence children depend only on their index, so streams added later left the earlier ones as
+    # they were (a DDPG run never draws from the last two).
+    return [int(s.generate_state(1, np.uint64)[0] >> 1) for s in np.random.SeedSequence(seed).spawn(9)]
 
 
 def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device: str,
@@ -173,7 +174,7 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
     dev = resolve_device(device)
     cfg0, runs = configs[0], len(configs)
     info = resolve_env(cfg0.env, cfg0.env_modules)
-    s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps = zip(*(_stream_seeds(c.seed) for c in configs))
+    streams = tuple(zip(*(_stream_seeds(c.seed) for c in configs)))
 
     env = make_vector(info.env_id, runs, cfg0.env_modules, cfg0.vector_env, **cfg0.env_options)
     try:
@@ -185,8 +186,7 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
         env.close()
         raise
     try:
-        return _loop(configs, members, dev, callbacks, layout, env, test_envs,
-                     (s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps))
+        return _loop(configs, members, dev, callbacks, layout, env, test_envs, streams)
     finally:
         env.close()
         for e in test_envs:
@@ -197,7 +197,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
           callbacks: list[Callback | None], layout: Layout, env: Any, test_envs: list[Any],
           seeds: tuple) -> list[RunResult]:
     cfg0, runs = configs[0], len(configs)
-    s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps = seeds
+    s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps, s_learn, s_sample = seeds
     obs_dim = int(np.prod(env.single_observation_space.shape))
     act_dim = int(np.prod(env.single_action_space.shape))
     low = env.single_action_space.low.astype(np.float64)
@@ -205,7 +205,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
 
     pack = EnsemblePack(members, obs_dim, act_dim, high, [c.aggregation for c in configs],
                         [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout,
-                        action_low=low)
+                        action_low=low, noise_seeds=list(zip(s_learn, s_sample)))
     n = pack.n
     buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
     replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
@@ -278,12 +278,15 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             if online.all():
                 a = pack.act(obs, explore_members())[0]
             elif not online.any():
-                a = pack.member_actions(obs, actor)
+                a = pack.member_actions(obs, actor, explore=True)
             else:
-                a = np.where(online[:, None], pack.act(obs, explore_members())[0], pack.member_actions(obs, actor))
+                a = np.where(online[:, None], pack.act(obs, explore_members())[0],
+                             pack.member_actions(obs, actor, explore=True))
             noise = np.stack([nz.sample() if on else nz.sample(ms[k].ou_theta, ms[k].ou_sigma)
                               for nz, on, ms, k in zip(noises, online, members, actor)])
-            a = np.clip(a + noise, low, high)
+            # A SAC member acting alone explores by sampling its policy: no noise on top (docs/method.md).
+            sampled = np.array([not on and ms[k].algo == "sac" for on, ms, k in zip(online, members, actor)])
+            a = np.clip(a + np.where(sampled[:, None], 0.0, noise), low, high)
         next_obs, r, terminated, truncated, step_info = env.step(a.astype(np.float32))
         # A terminated transition is stored without bootstrap, a truncated one with it (replay.py).
         buffer.add(obs, a, r, final_observations(next_obs, step_info), terminated)
