@@ -1,6 +1,7 @@
 """Training speed of the paper's ensembles on this machine, in the real trainer, alone and packed.
 
 Usage: python benchmarks/train_speed.py [--steps N] [--runs 1,8] [--threads T] [--envs pendulum,Hopper-v5]
+       [--groups best_single,3good,1good7bad,mixed]
 Prints, per env, group and pack size R, the env steps/s of each run in the training phase (the random
 observation phase timed separately and subtracted) and the CPU-hours one run of the paper's length costs on
 one worker process at that rate (a pack of R runs trains R runs at once, so a run costs 1/R of the pack's
@@ -44,10 +45,11 @@ def main() -> None:
     ap.add_argument("--runs", default="1,8", help="pack sizes")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--envs", default=",".join(PAPER_STEPS), help="which envs to measure")
+    ap.add_argument("--groups", default="best_single,3good,1good7bad", help="which preset groups (e.g. mixed)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cases = [(e, g, presets.group(e, g)) for e in ("pendulum", "cartpole", "halfcheetah")
-             for g in ("best_single", "3good", "1good7bad")]
+             for g in args.groups.split(",")]
     cases.append(("swimmer", "random 8", sample_ensembles(1, 8, "random", 30)[0]))
     # hopper-random's first three ensembles (its seed 40 draw), a task that terminates
     cases += [("Hopper-v5", f"random-{k:02d}", e) for k, e in enumerate(sample_ensembles(20, 4, "random", 40)[:3])]

@@ -150,3 +150,39 @@ def test_a_td3_and_a_sac_member_learn_the_pendulum_swing_up(algo):
     res = train(train_config(env="pendulum", steps=7000, seed=0, test_interval=5), [member], device="cpu")
     untrained, late = res.tests[0].ret, float(np.mean([t.ret for t in res.tests[-5:]]))
     assert untrained < -4000 and late > -3000 and late > untrained + 1500, [round(t.ret) for t in res.tests]
+
+
+def test_the_dashboard_and_the_exports_show_each_members_algorithm(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from helpers import new_study
+    from wqe.analysis.tables import export_table
+    from wqe.store.engine import make_engine, sessions
+    from wqe.store.models import Study
+    from wqe.study.worker import work
+    from wqe.web.app import create_app
+
+    spec = """
+envs = ["pendulum"]
+aggregations = ["softmax_tderror"]
+modes = ["online"]
+runs = 1
+steps = 250
+test_interval = 1
+[members]
+source = "inline"
+defaults = { hidden1 = 8, hidden2 = 8, minibatch = 16, replay_steps = 16, observation_steps = 100 }
+[members.groups]
+trio = [{ algo = "ddpg" }, { algo = "td3" }, { algo = "sac" }]
+"""
+    url = f"sqlite:///{tmp_path / 'w.db'}"
+    new_study(url, spec, "algos")
+    work(url)
+    with sessions(make_engine(url))() as s:
+        study = s.query(Study).one()
+        cols, rows = export_table(s, study, "weights")
+    assert "algo" in cols and [r["algo"] for r in rows[:3]] == ["ddpg", "td3", "sac"]
+    client = TestClient(create_app(url))
+    run = client.get("/api/studies/algos/runs").json()[0]
+    members = client.get(f"/api/runs/{run['id']}").json()["members"]
+    assert [m["algo"] for m in members] == ["ddpg", "td3", "sac"] and members[1]["label"].startswith("td3 ")

@@ -47,7 +47,7 @@ const wqe = (() => {
     select.replaceChildren(...values.map((v) => { const o = el("option", pair(v)[1]); o.value = pair(v)[0]; return o; }));
     if (keep && values.some((v) => String(pair(v)[0]) === old)) select.value = old;
   };
-  const memberName = (m) => esc(`${m.position}: ${m.role ? m.role + " " : ""}${m.label}`);
+  const memberName = (m) => esc(`${m.position}: ${m.algo && m.algo !== "ddpg" ? m.algo.toUpperCase() + " " : ""}${m.role ? m.role + " " : ""}${m.label}`);
   const eta = (s) => s === null || s === undefined ? "-" : s > 3600 ? `${(s / 3600).toFixed(1)} h` : `${(s / 60).toFixed(1)} min`;
   const etaOf = (s) => s.runs.pending + s.runs.running === 0 ? "done" : eta(s.eta_seconds);
   const bar = (frac) => { const b = el("span", null, "bar"); const f = el("span"); f.style.width = `${Math.round(100 * frac)}%`; b.appendChild(f); return b; };
@@ -369,10 +369,10 @@ const wqe = (() => {
   async function runPage(runId) {
     const info = await api(`/api/runs/${runId}`);
     document.getElementById("title").textContent = `Run ${info.id} · ${info.study} · ${info.env} ${info.group} ${info.aggregation} ${info.mode} seed ${info.seed}`;
-    const memberCols = ["position", "role", "label", "lr_actor", "lr_critic", "hidden1", "hidden2", "activation",
+    const memberCols = ["position", "algo", "role", "label", "lr_actor", "lr_critic", "hidden1", "hidden2", "activation",
       "discount", "reward_scale", "tau", "interval", "replay_steps", "minibatch"];
     fillTable(document.getElementById("members"), memberCols,
-      info.members.map((m) => ({ position: m.position, role: m.role, label: m.label, ...m.config })));
+      info.members.map((m) => ({ position: m.position, role: m.role, label: m.label, ...m.config, algo: m.algo })));
     const data = { tests: [], episodes: [], nextTest: -1, nextEpisode: 0, status: info.status, progress: info.progress_step };
     const why = () => data.status === "pending" ? "the run is pending (not claimed by a worker yet)"
       : data.status === "failed" ? "the run failed before recording any (its error is above)"

@@ -13,7 +13,7 @@ Column names are stable (they are the CSV exports' headers):
   matched units (:func:`paired_comparison`, which the dashboard's paired chart also shows).
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average.
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
-- ``weights``: run_id, env, group, aggregation, mode, seed, step, member, weight, choices, mean_abs_td.
+- ``weights``: run_id, env, group, aggregation, mode, seed, step, member, algo, weight, choices, mean_abs_td.
 A run's performance is the mean return of its last ``metric_window`` tests after step 0, recomputed here.
 """
 
@@ -31,7 +31,7 @@ from sqlalchemy.orm import Session
 from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_difference, probability_of_improvement,
                                 relative_regret, stratified_bootstrap_ci)
 from wqe.measure import performance
-from wqe.store.models import EpisodeReturn, Run, Study, TestPoint
+from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
 from wqe.study.spec import RANDOM_PREFIX
 from wqe.vocab import BEST_SINGLE
 
@@ -40,7 +40,7 @@ PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mea
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
 RANDOM_POOL = "random"  # the group name of the pooled random-ensemble rows
-WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "weight", "choices",
+WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "algo", "weight", "choices",
                   "mean_abs_td"]
 
 
@@ -251,13 +251,16 @@ def curve_rows(session: Session, study: Study) -> Iterator[dict[str, Any]]:
 def weight_rows(session: Session, study: Study) -> Iterator[dict[str, Any]]:
     """Long-format W traces, action-choice counts and mean |TD| per member at every test point."""
     runs = _runs(session, study)
+    algos: dict[int, dict[int, str]] = defaultdict(dict)  # ensemble -> position -> the member's learner
+    for m in session.scalars(select(Member).where(Member.ensemble_id.in_({r.ensemble_id for r in runs.values()}))):
+        algos[m.ensemble_id][m.position] = m.config.get("algo", "ddpg")
     for tp in session.scalars(select(TestPoint).where(TestPoint.run_id.in_(list(runs))).order_by(
             TestPoint.run_id, TestPoint.idx)):
         r = runs[tp.run_id]
         for i, w in enumerate(tp.weights):
             yield dict(run_id=r.id, env=r.env, group=r.group_name, aggregation=r.aggregation, mode=r.mode,
-                       seed=r.seed, step=tp.step, member=i, weight=w, choices=tp.choices[i],
-                       mean_abs_td=tp.mean_abs_td[i])
+                       seed=r.seed, step=tp.step, member=i, algo=algos[r.ensemble_id].get(i, "ddpg"), weight=w,
+                       choices=tp.choices[i], mean_abs_td=tp.mean_abs_td[i])
 
 
 def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:

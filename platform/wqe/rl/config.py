@@ -98,7 +98,8 @@ class MemberConfig(BaseModel):
 
     def short(self) -> str:
         """Compact label in the authors' notation, e.g. ``1e-4/1e-3 relu 400-300 i10 g0.99 rs0.1``."""
-        return (f"{self.lr_actor:g}/{self.lr_critic:g} {self.activation} {self.hidden1}-{self.hidden2} "
+        prefix = "" if self.algo == "ddpg" else f"{self.algo} "
+        return (f"{prefix}{self.lr_actor:g}/{self.lr_critic:g} {self.activation} {self.hidden1}-{self.hidden2} "
                 f"i{self.interval} g{self.discount:g} rs{self.reward_scale:g} b{self.minibatch}/{self.replay_steps}")
 
 

@@ -68,7 +68,7 @@ _GROUPS: dict[str, dict[str, list[str]]] = {
     },
 }
 
-GROUP_NAMES: tuple[str, ...] = ("3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "best_single")
+GROUP_NAMES: tuple[str, ...] = ("3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "best_single", "mixed")
 
 #: Groups for any task, including one without presets (docs/method.md, "Presets"):
 #: - ``modern``: DDPG as today's libraries set it (a soft target update with tau 0.005 after every gradient
@@ -149,6 +149,10 @@ def group(env_key: str, name: str, action_half_range: float = 1.0) -> list[Membe
         return [parse_member(t, replay, batch, role="good") for t in g["3good"]]
     if name == "best_single":
         return [parse_member(good, replay, batch, role="good")]
+    if name == "mixed":  # the paper's future work: 1good1bad's two DDPG members, plus a TD3 and a SAC member
+        return [parse_member(good, replay, batch, role="good"), parse_member(g["bad1"][0], replay, batch, role="bad"),
+                MemberConfig(algo="td3", label="td3 (its paper's defaults)"),
+                MemberConfig(algo="sac", label="sac (its paper's defaults)")]
     bads = _bad_members(g, name)
     return [parse_member(good, replay, batch, role="good")] + [parse_member(t, replay, batch, role="bad") for t in bads]
 

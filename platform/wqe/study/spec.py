@@ -50,8 +50,8 @@ class PresetMembers(_Strict):
 
     source: Literal["presets"]
     #: modern and paper-good are generic (any task); the others need a task with presets.
-    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "modern", "paper-good"]] = Field(
-        min_length=1)
+    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "mixed", "modern",
+                         "paper-good"]] = Field(min_length=1)
 
 
 class InlineMembers(_Strict):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 
 from wqe.vocab import RunStatus
 
@@ -79,6 +79,7 @@ class MemberInfo(BaseModel):
     position: int
     label: str
     role: str
+    algo: str = Field(description="the member's learner: ddpg, td3 or sac")
     config: dict[str, Any]
 
 

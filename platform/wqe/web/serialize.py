@@ -59,7 +59,8 @@ def member_infos(ens: Ensemble) -> list[S.MemberInfo]:
     out = []
     for m in ens.members:
         cfg = MemberConfig(**m.config)
-        out.append(S.MemberInfo(position=m.position, label=cfg.label or cfg.short(), role=cfg.role, config=m.config))
+        out.append(S.MemberInfo(position=m.position, label=cfg.label or cfg.short(), role=cfg.role,
+                                algo=cfg.algo, config=m.config))
     return out
 
 
