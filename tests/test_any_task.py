@@ -85,9 +85,9 @@ def test_alternate_mode_switches_the_acting_member_per_episode_of_each_run(monke
     seen = []
     original = EnsemblePack.member_actions
 
-    def spy(self, obs, k):
+    def spy(self, obs, k, explore=False):
         seen.append(np.array(k))
-        return original(self, obs, k)
+        return original(self, obs, k, explore)
 
     monkeypatch.setattr(EnsemblePack, "member_actions", spy)
     members = [small(observation_steps=0)] * 3

@@ -224,6 +224,7 @@ def test_shipped_specs_parse_and_expand():
     assert sizes["pendulum-groups"] == 4 * 4 * 2 * 30 + 30
     assert sizes["halfcheetah-groups"] == 4 * 4 * 2 * 10 + 10
     assert sizes["hopper-random"] == 20 * 2
+    assert sizes["mixed-algos"] == 2 * 2 * 2 * 10
     assert sizes["paper-regret"] == sizes["pendulum-groups"] + sizes["cartpole-groups"] + sizes["halfcheetah-groups"]
     with pytest.raises(SpecError, match="no study spec 'nope'"):
         find_spec("nope")
