@@ -191,8 +191,8 @@ print(int(steps) / (time.perf_counter() - t0))
 """
 
 
-def sb3_rate(env_id: str, m: MemberConfig, steps: int) -> float | None:
-    """Training-phase env steps/s of SB3's DDPG with member m's hyperparameters, in its own venv."""
+def sb3_python() -> Path:
+    """The python of the benchmarks' own SB3 venv (``benchmarks/.venv-sb3``), made on first use."""
     venv = HERE / ".venv-sb3"
     py = venv / "bin" / "python"
     if not py.exists():
@@ -200,6 +200,12 @@ def sb3_rate(env_id: str, m: MemberConfig, steps: int) -> float | None:
               flush=True)
         subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
         subprocess.run([str(py), "-m", "pip", "install", "-q", "stable-baselines3"], check=True)
+    return py
+
+
+def sb3_rate(env_id: str, m: MemberConfig, steps: int) -> float | None:
+    """Training-phase env steps/s of SB3's DDPG with member m's hyperparameters, in its own venv."""
+    py = sb3_python()
     # SB3's DDPG has one learning rate for actor and critic (it resets both every update): the critic's.
     args = [env_id, m.hidden1, m.hidden2, m.lr_actor, m.lr_critic, m.discount, m.minibatch,
             int(m.replay_steps // m.minibatch), m.tau, steps]

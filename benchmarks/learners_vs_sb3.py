@@ -20,17 +20,15 @@ from __future__ import annotations
 import argparse
 import os
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import torch
 
+from bench import sb3_python
 from wqe.envs import make_env
 from wqe.rl.config import MemberConfig, train_config
 from wqe.rl.trainer import train
 
-HERE = Path(__file__).resolve().parent
 EPISODES = 10
 
 SB3_SCRIPT = r"""
@@ -67,13 +65,7 @@ print(float(np.mean(rets)))
 
 def sb3_return(algo: str, env_id: str, steps: int, seed: int) -> float | None:
     """SB3's greedy mean return after ``steps`` steps, trained in the benchmark's own venv."""
-    venv = HERE / ".venv-sb3"
-    py = venv / "bin" / "python"
-    if not py.exists():
-        print("installing stable-baselines3 into benchmarks/.venv-sb3 (the benchmark's own environment) ...",
-              flush=True)
-        subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
-        subprocess.run([str(py), "-m", "pip", "install", "-q", "stable-baselines3"], check=True)
+    py = sb3_python()
     out = subprocess.run([str(py), "-c", SB3_SCRIPT, algo, env_id, str(steps), str(seed)], capture_output=True,
                          text=True, env={**os.environ})
     if out.returncode != 0:

@@ -27,6 +27,14 @@ def hidden_activation(name: str) -> Callable[[torch.Tensor], torch.Tensor]:
     return torch.relu if name == "relu" else (lambda x: torch.softmax(x, dim=-1))
 
 
+@torch.no_grad()
+def soft_update(tau: float, *pairs: tuple[nn.Module, nn.Module]) -> None:
+    """Eqs. 4-5: theta' <- (1 - tau) theta' + tau theta for each (network, target) pair."""
+    for net, target in pairs:
+        for p, t in zip(net.parameters(), target.parameters()):
+            t.copy_((1 - tau) * t + tau * p)
+
+
 class Actor(nn.Module):
     """mu(s) = center + scale * tanh(L3(act(L2(act(L1(s)))))), onto the action box [low, high]."""
 
@@ -97,10 +105,7 @@ class ReferenceMember:
 
         self.updates += 1
         if self.updates % self.m.interval == 0:  # the interval counts this member's gradient updates
-            with torch.no_grad():
-                for net, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-                    for p, t in zip(net.parameters(), target.parameters()):
-                        t.copy_((1 - self.m.tau) * t + self.m.tau * p)
+            soft_update(self.m.tau, (self.actor, self.actor_target), (self.critic, self.critic_target))
 
 
 class ReferenceTD3Member:
@@ -153,11 +158,8 @@ class ReferenceTD3Member:
             actor_loss.backward()
             self.actor_opt.step()
         if self.updates % self.m.interval == 0:
-            with torch.no_grad():
-                for net, target in ((self.actor, self.actor_target), (self.critic1, self.critic1_target),
-                                    (self.critic2, self.critic2_target)):
-                    for p, t in zip(net.parameters(), target.parameters()):
-                        t.copy_((1 - self.m.tau) * t + self.m.tau * p)
+            soft_update(self.m.tau, (self.actor, self.actor_target), (self.critic1, self.critic1_target),
+                        (self.critic2, self.critic2_target))
 
 
 class SACActor(nn.Module):
@@ -249,10 +251,7 @@ class ReferenceSACMember:
             self.alpha_opt.step()
         self.updates += 1
         if self.updates % self.m.interval == 0:
-            with torch.no_grad():
-                for net, target in ((self.critic1, self.critic1_target), (self.critic2, self.critic2_target)):
-                    for p, t in zip(net.parameters(), target.parameters()):
-                        t.copy_((1 - self.m.tau) * t + self.m.tau * p)
+            soft_update(self.m.tau, (self.critic1, self.critic1_target), (self.critic2, self.critic2_target))
 
 
 class ReferenceEnsemble:

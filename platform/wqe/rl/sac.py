@@ -1,7 +1,8 @@
 """The SAC member update (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications", Algorithm 1,
 with the automatic entropy coefficient of its Section 5), for many members at once.
 
-A :class:`SACGroup` stacks E members like a :class:`~wqe.rl.ddpg.DDPGGroup`:
+A :class:`SACGroup` stacks E members like a DDPG group, with TD3's twin critics
+(:class:`~wqe.rl.twin.TwinCriticGroup`):
 - a tanh-Gaussian actor: the network gives the mean and ``log std`` of ``u``, ``log std`` squashed into
   [-5, 2] as CleanRL does; ``a = center + scale * tanh(u)``, ``u = mean + std * eps``, and
   ``log pi(a|s) = log N(u; mean, std) - sum log(scale (1 - tanh(u)^2) + 1e-6)`` (SAC Eq. 26, with the box);
@@ -28,15 +29,15 @@ import math
 import torch
 
 from wqe.rl.config import MemberConfig
-from wqe.rl.ddpg import DDPGGroup
-from wqe.rl.networks import BatchedAdam, Params, critic_forward, critic_scores, dense, split_w2
+from wqe.rl.networks import BatchedAdam, Params, critic_forward, dense
 from wqe.rl.replay import Batch
+from wqe.rl.twin import TwinCriticGroup
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
-class SACGroup(DDPGGroup):
+class SACGroup(TwinCriticGroup):
     """E stacked SAC members. The actor's last layer has ``2 * act`` outputs (mean, log std); no actor target."""
 
     noise_draws = 2  # the next-state action sample of the target, and the actor step's sample
@@ -44,13 +45,8 @@ class SACGroup(DDPGGroup):
     def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
                  critic2: Params, action_scale: torch.Tensor, device: torch.device,
                  action_center: torch.Tensor | None = None) -> None:
-        super().__init__(members, indices, runs, actor, critic, action_scale, device, action_center)
+        super().__init__(members, indices, runs, actor, critic, critic2, action_scale, device, action_center)
         self.actor_target = []  # SAC keeps no actor target
-        self.critic2 = [p.to(device).requires_grad_() for p in critic2]
-        self.critic2_target = [p.detach().clone() for p in self.critic2]
-        self.critic2_frozen = [p.detach() for p in self.critic2]
-        self.w2_frozen2 = split_w2(self.critic2_frozen, self.critic2[0].shape[-1])
-        self.opt_critic2 = BatchedAdam(self.critic2, torch.tensor([m.lr_critic for m in members], device=device))
         self.act_dim = action_scale.shape[-1]
         self.center = torch.zeros_like(action_scale) if action_center is None else action_center
         col = lambda xs: torch.tensor(xs, dtype=torch.float32, device=device).reshape(-1, 1)  # noqa: E731
@@ -82,40 +78,17 @@ class SACGroup(DDPGGroup):
                     - torch.log(self.action_scale * (1 - t.square()) + 1e-6)).sum(dim=-1)
         return self.center + self.action_scale * t, log_prob
 
-    def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """``min(Q_1, Q_2)(s, a)`` of every member on its run's ``s [R, N, obs]``, ``a [R, N, act]``: ``[E, N]``."""
-        return torch.minimum(super().q(s, a), critic_forward(self.critic2, s, a, self.act, shared_s=True,
-                                                             shared_a=True))
-
-    def q_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
-        """Every member's score ``min(Q_1, Q_2)`` at its run's one state for N actions: ``[E, N]``."""
-        return torch.minimum(critic_scores(self.critic_frozen, s, a, self.act, self.w2_frozen),
-                             critic_scores(self.critic2_frozen, s, a, self.act, self.w2_frozen2))
-
     def _target(self, b: Batch, eps: tuple[torch.Tensor, ...] = ()) -> torch.Tensor:
         # SAC Eqs. 3 and 5: the soft target, with a' sampled from the current policy at s'.
         a2, log_prob2 = self.sample(b.next_obs, eps[0])
-        q2 = torch.minimum(critic_forward(self.critic_target, b.next_obs, a2, self.act, shared_s=True),
-                           critic_forward(self.critic2_target, b.next_obs, a2, self.act, shared_s=True))
-        soft = q2 - self.log_alpha.detach().exp() * log_prob2
+        soft = self.target_q(b.next_obs, a2) - self.log_alpha.detach().exp() * log_prob2
         return self._pm(b.rew) * self.reward_scale + self.gamma * self._pm(b.not_done) * soft
-
-    @torch.no_grad()
-    def td(self, b: Batch, eps: tuple[torch.Tensor, ...] = ()) -> torch.Tensor:
-        """TD errors ``y - min(Q_1, Q_2)(s, a)`` on the replayed actions, without updating: ``[E, B]``."""
-        return self._target(b, eps) - self.q(b.obs, b.act)
 
     def update(self, b: Batch, eps: tuple[torch.Tensor, ...] = ()) -> torch.Tensor:
         """One SAC gradient update of every member; returns the pre-update TD errors ``[E, B]``."""
         with torch.no_grad():
             y = self._target(b, eps)
-        q1 = critic_forward(self.critic, b.obs, b.act, self.act, shared_s=True, shared_a=True)
-        q2 = critic_forward(self.critic2, b.obs, b.act, self.act, shared_s=True, shared_a=True)
-        loss = (q1 - y).square().mean(dim=1).sum() + (q2 - y).square().mean(dim=1).sum()
-        grads = torch.autograd.grad(loss, self.critic + self.critic2)
-        self.opt_critic.step(list(grads[:len(self.critic)]))
-        self.opt_critic2.step(list(grads[len(self.critic):]))
-        td = (y - torch.minimum(q1, q2)).detach()
+        td = self.critic_step(b, y)
 
         # Actor step through the updated, frozen critics (their parameters get no gradient here).
         alpha = self.log_alpha.detach().exp()
@@ -139,5 +112,4 @@ class SACGroup(DDPGGroup):
 
     def parameters(self) -> dict[str, Params]:
         """The stacked networks by name (no actor target)."""
-        return {"actor": self.actor, "critic": self.critic, "critic_target": self.critic_target,
-                "critic2": self.critic2, "critic2_target": self.critic2_target}
+        return {k: v for k, v in super().parameters().items() if k != "actor_target"}
