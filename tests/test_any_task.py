@@ -128,6 +128,8 @@ def test_the_actor_covers_an_asymmetric_action_box():
     ("WqeTest/DictObs-v0", "has a Dict observation space: wqe supports Box observations"),
     ("WqeTest/Unbounded-v0", "has an unbounded action space"),
     ("CartPole-v1", "has a Discrete action space"),
+    ("WqeTest/Matrix-v0", "shaped action space: wqe needs a flat Box action space"),
+    ("WqeTest/NoLimit-v0", "has no time limit"),
 ])
 def test_unsupported_spaces_get_one_line_errors(task, message):
     with pytest.raises(EnvError, match=message):

@@ -4,7 +4,8 @@
   the observation carries the time and the walk, so a stored transition shows whether it ended or was cut.
   Asymmetric action bounds.
 - ``WqeTest/Flaky-v0``: raises on its 40th step if its first reset had a seed = 1 mod 4.
-- ``WqeTest/DictObs-v0``, ``WqeTest/Unbounded-v0``: spaces wqe does not support.
+- ``WqeTest/DictObs-v0``, ``WqeTest/Unbounded-v0``, ``WqeTest/Matrix-v0``: spaces wqe does not support;
+  ``WqeTest/NoLimit-v0``: no time limit.
 """
 
 import gymnasium as gym
@@ -71,6 +72,15 @@ class Unbounded(RandomStop):
         self.action_space = spaces.Box(-np.inf, np.inf, (2,), np.float32)
 
 
-for _name, _cls in (("RandomStop", RandomStop), ("Flaky", Flaky), ("DictObs", DictObs), ("Unbounded", Unbounded)):
+class Matrix(RandomStop):
+    def __init__(self) -> None:
+        super().__init__()
+        self.action_space = spaces.Box(-1.0, 1.0, (2, 2), np.float32)
+
+
+for _name, _cls in (("RandomStop", RandomStop), ("Flaky", Flaky), ("DictObs", DictObs), ("Unbounded", Unbounded),
+                    ("Matrix", Matrix)):
     if f"WqeTest/{_name}-v0" not in gym.registry:
         gym.register(f"WqeTest/{_name}-v0", entry_point=f"{__name__}:{_cls.__name__}", max_episode_steps=LIMIT)
+if "WqeTest/NoLimit-v0" not in gym.registry:  # may never end a test episode
+    gym.register("WqeTest/NoLimit-v0", entry_point=f"{__name__}:RandomStop")

@@ -125,6 +125,9 @@ def check_spaces(env: gym.Env, name: str) -> None:
     if not isinstance(act, spaces.Box):
         raise EnvError(f"env {name!r} has a {type(act).__name__} action space: wqe's members are continuous-control "
                        "agents and need a Box action space")
+    if len(act.shape) != 1:
+        raise EnvError(f"env {name!r} has a {act.shape}-shaped action space: wqe needs a flat Box action space "
+                       "(wrap the task to flatten it)")
     if not (np.isfinite(act.low).all() and np.isfinite(act.high).all()):
         raise EnvError(f"env {name!r} has an unbounded action space (low {act.low}, high {act.high}): wqe needs "
                        "finite action bounds (wrap the task with gymnasium.wrappers.RescaleAction)")
@@ -145,6 +148,10 @@ def make_env(name: str, modules: Sequence[str] = (), **kwargs: object) -> gym.En
         raise EnvError(f"env {name!r} failed to construct: {type(err).__name__}: {first_line(err)}") from None
     try:
         check_spaces(env, name)
+        if env.spec is not None and env.spec.max_episode_steps is None:
+            # A greedy test episode must end: a task that may never terminate needs a time limit.
+            raise EnvError(f"env {name!r} has no time limit: register it with max_episode_steps, or give the env "
+                           "option max_episode_steps (a spec: env_options = { TASK = { max_episode_steps = 1000 } })")
     except EnvError:
         env.close()
         raise
