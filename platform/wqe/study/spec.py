@@ -247,7 +247,7 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
     for env in spec.envs:
         if isinstance(m, PresetMembers):
             half = (action_half_range(env, spec.env_modules, **spec.env_options.get(env, {}))
-                    if "modern" in m.groups else 1.0)
+                    if {"modern", "mixed"} & set(m.groups) else 1.0)
             ensembles += [EnsemblePlan(env, g, presets.group(env, g, half)) for g in m.groups]
         elif isinstance(m, InlineMembers):
             ensembles += [EnsemblePlan(env, g, [MemberConfig(**{**m.defaults, **row}) for row in rows])
