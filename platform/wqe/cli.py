@@ -119,7 +119,7 @@ def train(
     """Train one ensemble (or several seeds of it in lockstep) and print the final performance."""
     import torch
 
-    from wqe.envs import action_half_range, make_env, resolve_env
+    from wqe.envs import half_range, make_env, resolve_env
     from wqe.rl.config import ConfigError, train_config
     from wqe.rl.trainer import train_runs
     from wqe.study.sampling import members_for
@@ -135,15 +135,16 @@ def train(
     if random_start and info.key != "pendulum":
         fail("--random-start is an option of the pendulum swing-up only")
     try:  # a task that cannot be made, or has spaces wqe does not support, fails here in one line
-        make_env(cfg.env, cfg.env_modules, **cfg.env_options).close()
+        probe = make_env(cfg.env, cfg.env_modules, **cfg.env_options)
     except ValueError as err:
         fail(str(err))
+    half = half_range(probe.action_space)  # scales a generic group's noise; the probe is made once
+    probe.close()
     if members is not None:
         member_list = members_from_toml(members)
     else:
         try:
-            group, member_list = members_for(info.key, group, seed, size,
-                                             action_half_range(cfg.env, cfg.env_modules, **cfg.env_options))
+            group, member_list = members_for(info.key, group, seed, size, half)
         except ValueError as err:
             fail(str(err))
         typer.echo(f"members: group {group} ({len(member_list)} members)")

@@ -158,11 +158,16 @@ def make_env(name: str, modules: Sequence[str] = (), **kwargs: object) -> gym.En
     return env
 
 
+def half_range(space: spaces.Box) -> float:
+    """A Box's mean half-range ``mean((high - low) / 2)``: what scales a generic group's noise."""
+    return float(np.mean((space.high.astype(np.float64) - space.low) / 2))
+
+
 def action_half_range(name: str, modules: Sequence[str] = (), **kwargs: object) -> float:
-    """The task's mean action half-range ``mean((high - low) / 2)``: what scales a generic group's noise."""
+    """The task's mean action half-range (:func:`half_range` of its action space)."""
     env = make_env(name, modules, **kwargs)
     try:
-        return float(np.mean((env.action_space.high.astype(np.float64) - env.action_space.low) / 2))
+        return half_range(env.action_space)
     finally:
         env.close()
 

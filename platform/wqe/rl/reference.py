@@ -108,6 +108,17 @@ class ReferenceMember:
             soft_update(self.m.tau, (self.actor, self.actor_target), (self.critic, self.critic_target))
 
 
+def fit_twin_critics(member: "ReferenceTD3Member | ReferenceSACMember", s: torch.Tensor, a: torch.Tensor,
+                     y: torch.Tensor) -> None:
+    """One Adam step of both critics of a TD3 or SAC member toward the one target y (sum of their MSEs)."""
+    loss = (member.critic1(s, a) - y).square().mean() + (member.critic2(s, a) - y).square().mean()
+    member.critic1_opt.zero_grad()
+    member.critic2_opt.zero_grad()
+    loss.backward()
+    member.critic1_opt.step()
+    member.critic2_opt.step()
+
+
 class ReferenceTD3Member:
     """One TD3 member (Fujimoto et al. 2018), CleanRL's td3_continuous_action.py update with the noise passed in.
 
@@ -144,13 +155,7 @@ class ReferenceTD3Member:
 
     def update(self, s, a, r, s2, not_done, eps) -> None:  # noqa: ANN001
         """Both critics toward y; every policy_delay-th time the actor; every interval-th time the targets."""
-        y = self.target(r, s2, not_done, eps)
-        loss = (self.critic1(s, a) - y).square().mean() + (self.critic2(s, a) - y).square().mean()
-        self.critic1_opt.zero_grad()
-        self.critic2_opt.zero_grad()
-        loss.backward()
-        self.critic1_opt.step()
-        self.critic2_opt.step()
+        fit_twin_critics(self, s, a, self.target(r, s2, not_done, eps))
         self.updates += 1
         if self.updates % self.m.policy_delay == 0:
             actor_loss = -self.critic1(s, self.actor(s)).mean()
@@ -229,13 +234,7 @@ class ReferenceSACMember:
 
     def update(self, s, a, r, s2, not_done, eps) -> None:  # noqa: ANN001
         """Critics toward the soft target, the actor through them, alpha toward the target entropy."""
-        y = self.target(r, s2, not_done, eps[0])
-        loss = (self.critic1(s, a) - y).square().mean() + (self.critic2(s, a) - y).square().mean()
-        self.critic1_opt.zero_grad()
-        self.critic2_opt.zero_grad()
-        loss.backward()
-        self.critic1_opt.step()
-        self.critic2_opt.step()
+        fit_twin_critics(self, s, a, self.target(r, s2, not_done, eps[0]))
 
         alpha = self.log_alpha.exp().detach()
         a_new, log_prob = self.actor.sample(s, eps[1])
