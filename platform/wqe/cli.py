@@ -105,6 +105,7 @@ def train(
     test_interval: int = _field("test_interval", min=1),
     test_steps: Optional[int] = _field("test_steps", min=1),
     vector_env: Literal["sync", "async"] = _field("vector_env"),
+    precision: Literal["fp32", "bf16"] = _field("precision"),
     metric_window: int = _field("metric_window", min=1),
     td_units: Literal["scaled", "env"] = _field("td_units"),
     weight_lr: float = _field("weight_lr"),
@@ -128,7 +129,8 @@ def train(
         cfg = train_config(env=env, env_modules=tuple(env_module), aggregation=aggregation, mode=mode, steps=steps,
                            seed=seed, test_interval=test_interval, test_steps=test_steps, metric_window=metric_window,
                            td_units=td_units, weight_lr=weight_lr, member_epsilon=member_epsilon,
-                           vector_env=vector_env, env_options={"random_start": True} if random_start else {})
+                           vector_env=vector_env, precision=precision,
+                           env_options={"random_start": True} if random_start else {})
     except (ConfigError, ValueError) as err:
         fail(str(err))
     info = resolve_env(cfg.env, cfg.env_modules)

@@ -156,6 +156,9 @@ class TrainConfig(BaseModel):
     vector_env: Literal["sync", "async"] = Field("sync", description="how a pack's copies of a gymnasium task "
                                                  "step: in this process, or one subprocess each (slow tasks); "
                                                  "results are the same")
+    precision: Literal["fp32", "bf16"] = Field("fp32", description="the matrix products of the hidden layers: "
+                                               "fp32, or bf16 (the CPU's AMX units, a GPU's tensor cores) with "
+                                               "fp32 master weights, Adam state, Q values and TD errors")
 
     @model_validator(mode="after")
     def _check(self) -> "TrainConfig":

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from wqe.rl.config import MemberConfig
-from wqe.rl.networks import (BatchedAdam, Params, activation, actor_forward, critic_forward, critic_of_actions,
-                             critic_scores, per_member, split_w2)
+from wqe.rl.networks import (BatchedAdam, Params, Precision, activation, actor_forward, critic_forward,
+                             critic_of_actions, critic_scores, per_member, split_w2)
 from wqe.rl.replay import Batch
 
 
@@ -39,12 +39,16 @@ class DDPGGroup:
     ``update`` (the member's own TD errors, which W learns from, Eq. 10). ``noise_draws`` standard-normal
     tensors ``[E, B, act]`` come with every ``td``/``update`` call (none for DDPG); the pack draws them from
     each run's own stream so that a run's numbers do not depend on its pack-mates.
+
+    Forward passes read the networks through ``self.mp`` (:class:`~wqe.rl.networks.Precision`): the fp32
+    parameters themselves, or with ``precision = "bf16"`` their bf16 copies, refreshed after every update.
     """
 
     noise_draws = 0
 
     def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
-                 action_scale: torch.Tensor, device: torch.device, action_center: torch.Tensor | None = None) -> None:
+                 action_scale: torch.Tensor, device: torch.device, action_center: torch.Tensor | None = None,
+                 precision: str = "fp32") -> None:
         self.members, self.indices, self.runs = members, indices, runs
         self.e = len(indices)
         self.batch, self.replay_steps = members[0].minibatch, members[0].replay_steps
@@ -55,8 +59,11 @@ class DDPGGroup:
         # Target networks start as exact copies (the authors' code initialised them independently: docs/upstream-code.md B5).
         self.actor_target = [p.detach().clone() for p in self.actor]
         self.critic_target = [p.detach().clone() for p in self.critic]
-        # Views of the critic without autograd (Adam updates the parameters in place, so they stay current).
-        self.critic_frozen = [p.detach() for p in self.critic]
+        self.mp = Precision(precision)
+        self.mp.track({"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
+                       "critic_target": self.critic_target})
+        # The critic without autograd (Adam updates the parameters in place, so the views stay current).
+        self.critic_frozen = self.mp.const("critic")
         self.w2_frozen = split_w2(self.critic_frozen, self.critic[0].shape[-1])
         self.gamma = _col([m.discount for m in members], device)
         self.reward_scale = _col([m.reward_scale for m in members], device)
@@ -73,12 +80,12 @@ class DDPGGroup:
 
     def propose(self, s: torch.Tensor) -> torch.Tensor:
         """Every member's action for its run's states ``s [R, B, obs]``: ``[E, B, act]``."""
-        return actor_forward(self.actor, s, self.act, self.action_scale, shared=True,
+        return actor_forward(self.mp.grad("actor"), s, self.act, self.action_scale, shared=True,
                              action_center=self.action_center)
 
     def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Every member's critic on its run's ``s [R, N, obs]`` and ``a [R, N, act]``: ``[E, N]``."""
-        return critic_forward(self.critic, s, a, self.act, shared_s=True, shared_a=True)
+        return critic_forward(self.mp.grad("critic"), s, a, self.act, shared_s=True, shared_a=True)
 
     def q_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Every member's critic at its run's one state ``s [R, 1, obs]`` for N actions ``a [R, N, act]``: ``[E, N]``."""
@@ -86,9 +93,9 @@ class DDPGGroup:
 
     def _target(self, b: Batch) -> torch.Tensor:
         # Eq. 3: y = r * rs_i + gamma_i * Q'_i(s', mu'_i(s')), no bootstrap past a true termination.
-        a2 = actor_forward(self.actor_target, b.next_obs, self.act, self.action_scale, shared=True,
+        a2 = actor_forward(self.mp.const("actor_target"), b.next_obs, self.act, self.action_scale, shared=True,
                            action_center=self.action_center)
-        q2 = critic_forward(self.critic_target, b.next_obs, a2, self.act, shared_s=True)
+        q2 = critic_forward(self.mp.const("critic_target"), b.next_obs, a2, self.act, shared_s=True)
         return self._pm(b.rew) * self.reward_scale + self.gamma * self._pm(b.not_done) * q2
 
     @torch.no_grad()
@@ -104,26 +111,32 @@ class DDPGGroup:
         # Sum over members of each member's batch-mean squared error: gradients stay per member.
         critic_loss = (q - y).square().mean(dim=1).sum()
         self.opt_critic.step(list(torch.autograd.grad(critic_loss, self.critic)))
+        self.mp.refresh("critic")
         td = (y - q).detach()
 
         # Actor step (Eq. 6): ascend Q_i(s, mu_i(s)) through the freshly updated, frozen critic.
         actor_loss = -critic_of_actions(self.critic_frozen, b.obs, self.propose(b.obs), self.act,
                                         self.w2_frozen).mean(dim=1).sum()
         self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
+        self.mp.refresh("actor")
 
         self.n_updates += 1
-        self._soft_update(self.actor + self.critic, self.actor_target + self.critic_target)
+        self._soft_update("actor", "critic")
         return td
 
-    def _soft_update(self, online: Params, targets: Params) -> None:
+    def _soft_update(self, *names: str) -> None:
         # Eqs. 4-5: theta' <- theta' + tau (theta - theta') for the members whose interval is due.
         due = self.n_updates % self.intervals == 0
         if due.any():
+            nets = self.parameters()
+            online = [p for n in names for p in nets[n]]
+            targets = [p for n in names for p in nets[n + "_target"]]
             rate = (self.tau * torch.from_numpy(due.astype(np.float32)).to(self.tau.device)).reshape(-1, 1, 1)
             with torch.no_grad():
                 diffs = torch._foreach_sub(online, targets)
                 torch._foreach_mul_(diffs, [rate] * len(diffs))
                 torch._foreach_add_(targets, diffs)
+            self.mp.refresh(*(n + "_target" for n in names))
 
     def parameters(self) -> dict[str, Params]:
         """The four stacked networks by name."""

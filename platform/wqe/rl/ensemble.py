@@ -37,7 +37,7 @@ from wqe.rl.ddpg import DDPGGroup, shape_key
 from wqe.rl.sac import SACGroup
 from wqe.rl.td3 import TD3Group
 from wqe.rl.layout import Layout, _pad_actor, _pad_critic
-from wqe.rl.networks import init_actor, init_critic
+from wqe.rl.networks import PRECISIONS, init_actor, init_critic
 from wqe.rl.replay import ReplayBuffer
 from wqe.rl.weights import CriticWeights
 
@@ -59,7 +59,7 @@ class EnsemblePack:
                  action_high: np.ndarray, strategies: Sequence[str], weight_lrs: Sequence[float],
                  td_units: Sequence[str], seeds: Sequence[int], device: torch.device | str = "cpu",
                  layout: Layout = "group", action_low: np.ndarray | None = None,
-                 noise_seeds: Sequence[tuple[int, int]] | None = None) -> None:
+                 noise_seeds: Sequence[tuple[int, int]] | None = None, precision: str = "fp32") -> None:
         runs = len(members)
         if runs == 0 or not members[0]:
             raise ValueError("an ensemble needs at least one member")
@@ -70,6 +70,8 @@ class EnsemblePack:
                                  "need the same architectures and schedules, position by position")
         if not len(strategies) == len(weight_lrs) == len(td_units) == len(seeds) == runs:
             raise ValueError("one strategy, weight_lr, td_units and seed per run")
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}: choose {' or '.join(PRECISIONS)}")
         if layout not in ("group", "pad"):
             raise ValueError(f"unknown layout {layout!r}: choose group or pad")
         if not all(u in ("scaled", "env") for u in td_units):
@@ -129,7 +131,7 @@ class EnsemblePack:
             learner = LEARNERS[configs[0].algo]
             twin = (stack(critic2),) if critic2 else ()
             self.groups.append(learner(configs, indices, runs, stack(actor), stack(critic), *twin, self.action_scale,
-                                       self.device, self.action_center))
+                                       self.device, self.action_center, precision=precision))
         # Per-run streams of the TD3/SAC noise: the learners' draws, and SAC's samples when it acts alone.
         streams = noise_seeds if noise_seeds is not None else [(int(s) + 1, int(s) + 2) for s in seeds]
         self.noise_gens = [torch.Generator().manual_seed(int(a)) for a, _ in streams]
@@ -271,11 +273,11 @@ class OneRunEnsemble:
                  strategy: str = "softmax_tderror", weight_lr: float = 1e-4,
                  td_units: Literal["scaled", "env"] = "scaled", seed: int = 0,
                  device: torch.device | str = "cpu", layout: Layout = "group",
-                 action_low: np.ndarray | None = None) -> None:
+                 action_low: np.ndarray | None = None, precision: str = "fp32") -> None:
         if not members:
             raise ValueError("an ensemble needs at least one member")
         self.pack = EnsemblePack([members], obs_dim, act_dim, action_high, [strategy], [weight_lr], [td_units],
-                                 [seed], device, layout, action_low)
+                                 [seed], device, layout, action_low, precision=precision)
         self.members, self.n, self.strategy = list(members), self.pack.n, strategy
         self.groups = self.pack.groups
 

@@ -67,6 +67,10 @@ def bmm_add(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     with a stride-0 copy whose results are discarded, so a run's numbers never depend on how many members
     share its program (a one-member group alone and the same member in a pack).
     """
+    if x.dtype != w.dtype:  # mixed precision: the product runs in the kernel's dtype (see Precision)
+        x = x.to(w.dtype)
+    if b.dtype != w.dtype:
+        b = b.to(w.dtype)
     if w.shape[0] == 1 and 1 in w.shape[1:]:
         two = lambda t: t.expand(2, *t.shape[1:])  # noqa: E731
         return torch.baddbmm(two(b), two(x), two(w))[:1]
@@ -100,7 +104,7 @@ def critic_forward(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
     h = act(dense(s, p[0], p[1], shared_s))
     if shared_a:
         a = per_member(a, h.shape[0] // a.shape[0])
-    h = act(dense(torch.cat([h, a], dim=-1), p[2], p[3]))
+    h = act(dense(torch.cat([h, a.to(h.dtype)], dim=-1), p[2], p[3]))
     return dense(h, p[4], p[5]).squeeze(-1)
 
 
@@ -137,6 +141,74 @@ def critic_scores(p: Params, s: torch.Tensor, a: torch.Tensor, act: Activation,
     w_s, w_a = w2 or split_w2(p, h.shape[-1])
     z = bmm_add(bmm_add(p[3], h, w_s), per_member(a, p[2].shape[0] // a.shape[0]), w_a)
     return dense(act(z), p[4], p[5]).squeeze(-1)
+
+
+#: The matrix-product precisions a run can choose (``TrainConfig.precision``).
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+#: Which entries of a network's parameter list [W1, b1, W2, b2, W3, b3] are multiplied in low precision: the
+#: hidden layers' kernels. The output layer (a critic's Q, an actor's pre-tanh action) stays fp32.
+LOW_PRECISION_KERNELS = (0, 2)
+
+
+class _Stored(torch.autograd.Function):
+    """Forward: the stored low-precision copy of a master weight. Backward: the gradient, in fp32, to the master."""
+
+    @staticmethod
+    def forward(ctx, master: torch.Tensor, copy: torch.Tensor) -> torch.Tensor:  # noqa: ANN001
+        return copy.view_as(copy)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:  # noqa: ANN001
+        return grad.to(torch.float32), None
+
+
+class Precision:
+    """Mixed precision for a group's networks: fp32 master weights, matrix products in ``fp32`` or ``bf16``.
+
+    With ``bf16`` every tracked network keeps bfloat16 copies of its hidden kernels (W1, W2), which the matrix
+    products read; they are refreshed in place (one cast) after each change of the master weights: an Adam
+    step, a soft target update. Casting inside every forward pass instead would cost a cast per use, and a
+    cast moves as many bytes as the bf16 product saves at the paper's batch sizes (``benchmarks/README.md``).
+    Adam's moments, the soft update, biases, the output layers, Q values, TD targets and errors, and W stay
+    fp32 (or float64). With ``fp32`` this class hands out the parameters themselves: nothing changes.
+    """
+
+    def __init__(self, name: str = "fp32") -> None:
+        if name not in PRECISIONS:
+            raise ValueError(f"unknown precision {name!r}: choose {' or '.join(PRECISIONS)}")
+        self.name, self.dtype = name, PRECISIONS[name]
+        self.low = self.dtype != torch.float32
+        self._masters: dict[str, Params] = {}
+        self._copies: dict[str, list[torch.Tensor | None]] = {}
+        self._const: dict[str, Params] = {}
+
+    def track(self, nets: dict[str, Params]) -> None:
+        """Register networks by name (their parameter lists; the tensors are updated in place later)."""
+        for name, ps in nets.items():
+            self._masters[name] = ps
+            copies = [p.detach().to(self.dtype) if self.low and i in LOW_PRECISION_KERNELS else None
+                      for i, p in enumerate(ps)]
+            self._copies[name] = copies
+            self._const[name] = [p.detach() if c is None else c for p, c in zip(ps, copies)]
+
+    def grad(self, name: str) -> Params:
+        """The network's weights for a forward pass whose gradient reaches the fp32 masters."""
+        if not self.low:
+            return self._masters[name]
+        return [p if c is None else _Stored.apply(p, c) for p, c in zip(self._masters[name], self._copies[name])]
+
+    def const(self, name: str) -> Params:
+        """The network's weights for a forward pass without gradient to them (targets, a frozen critic)."""
+        return self._const[name]
+
+    @torch.no_grad()
+    def refresh(self, *names: str) -> None:
+        """Copy the named masters into their low-precision copies (after the masters changed)."""
+        if self.low:
+            for name in names:
+                for p, c in zip(self._masters[name], self._copies[name]):
+                    if c is not None:
+                        c.copy_(p)
 
 
 class BatchedAdam:

@@ -44,9 +44,11 @@ class SACGroup(TwinCriticGroup):
 
     def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
                  critic2: Params, action_scale: torch.Tensor, device: torch.device,
-                 action_center: torch.Tensor | None = None) -> None:
-        super().__init__(members, indices, runs, actor, critic, critic2, action_scale, device, action_center)
+                 action_center: torch.Tensor | None = None, precision: str = "fp32") -> None:
+        super().__init__(members, indices, runs, actor, critic, critic2, action_scale, device, action_center,
+                         precision)
         self.actor_target = []  # SAC keeps no actor target
+        self.mp.track({"actor_target": []})
         self.act_dim = action_scale.shape[-1]
         self.center = torch.zeros_like(action_scale) if action_center is None else action_center
         col = lambda xs: torch.tensor(xs, dtype=torch.float32, device=device).reshape(-1, 1)  # noqa: E731
@@ -57,7 +59,7 @@ class SACGroup(TwinCriticGroup):
         self.opt_alpha = BatchedAdam([self.log_alpha], torch.tensor([m.lr_alpha for m in members], device=device))
 
     def _mean_log_std(self, s: torch.Tensor, shared: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        p = self.actor
+        p = self.mp.grad("actor")
         h = self.act(dense(s, p[0], p[1], shared))
         h = self.act(dense(h, p[2], p[3]))
         out = dense(h, p[4], p[5])
@@ -97,13 +99,14 @@ class SACGroup(TwinCriticGroup):
                               critic_forward(self.critic2_frozen, b.obs, a_new, self.act, shared_s=True))
         actor_loss = (alpha * log_prob - q_new).mean(dim=1).sum()
         self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
+        self.mp.refresh("actor")
 
         if bool(self.autotune.any()):
             alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean(dim=1).sum()
             (g,) = torch.autograd.grad(alpha_loss, [self.log_alpha])
             self.opt_alpha.step([g * self.autotune])  # a member without autotune keeps its alpha
         self.n_updates += 1
-        self._soft_update(self.critic + self.critic2, self.critic_target + self.critic2_target)
+        self._soft_update("critic", "critic2")
         return td
 
     def alpha(self) -> torch.Tensor:

@@ -34,8 +34,9 @@ class TD3Group(TwinCriticGroup):
 
     def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
                  critic2: Params, action_scale: torch.Tensor, device: torch.device,
-                 action_center: torch.Tensor | None = None) -> None:
-        super().__init__(members, indices, runs, actor, critic, critic2, action_scale, device, action_center)
+                 action_center: torch.Tensor | None = None, precision: str = "fp32") -> None:
+        super().__init__(members, indices, runs, actor, critic, critic2, action_scale, device, action_center,
+                         precision)
         self.policy_delay = members[0].policy_delay  # part of the shape key: one value per group
         col = lambda xs: torch.tensor(xs, dtype=torch.float32, device=device).reshape(-1, 1, 1)  # noqa: E731
         self.sigma = col([m.target_noise for m in members]) * action_scale  # [E, 1, act], action units
@@ -45,7 +46,7 @@ class TD3Group(TwinCriticGroup):
 
     def _target(self, b: Batch, eps: tuple[torch.Tensor, ...] = ()) -> torch.Tensor:
         # TD3 Eqs. 10 and 14: the clipped double-Q target at a smoothed target action.
-        a2 = actor_forward(self.actor_target, b.next_obs, self.act, self.action_scale, shared=True,
+        a2 = actor_forward(self.mp.const("actor_target"), b.next_obs, self.act, self.action_scale, shared=True,
                            action_center=self.action_center)
         noise = torch.maximum(torch.minimum(eps[0] * self.sigma, self.clip), -self.clip)
         a2 = torch.maximum(torch.minimum(a2 + noise, self.high), self.low)
@@ -62,6 +63,6 @@ class TD3Group(TwinCriticGroup):
             actor_loss = -critic_of_actions(self.critic_frozen, b.obs, self.propose(b.obs), self.act,
                                             self.w2_frozen).mean(dim=1).sum()
             self.opt_actor.step(list(torch.autograd.grad(actor_loss, self.actor)))
-        self._soft_update(self.actor + self.critic + self.critic2,
-                          self.actor_target + self.critic_target + self.critic2_target)
+            self.mp.refresh("actor")
+        self._soft_update("actor", "critic", "critic2")
         return td

@@ -205,7 +205,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
 
     pack = EnsemblePack(members, obs_dim, act_dim, high, [c.aggregation for c in configs],
                         [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout,
-                        action_low=low, noise_seeds=list(zip(s_learn, s_sample)))
+                        action_low=low, noise_seeds=list(zip(s_learn, s_sample)), precision=cfg0.precision)
     n = pack.n
     buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
     replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]

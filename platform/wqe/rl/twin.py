@@ -20,18 +20,19 @@ class TwinCriticGroup(DDPGGroup):
 
     def __init__(self, members: list[MemberConfig], indices: list[int], runs: int, actor: Params, critic: Params,
                  critic2: Params, action_scale: torch.Tensor, device: torch.device,
-                 action_center: torch.Tensor | None = None) -> None:
-        super().__init__(members, indices, runs, actor, critic, action_scale, device, action_center)
+                 action_center: torch.Tensor | None = None, precision: str = "fp32") -> None:
+        super().__init__(members, indices, runs, actor, critic, action_scale, device, action_center, precision)
         self.critic2 = [p.to(device).requires_grad_() for p in critic2]
         self.critic2_target = [p.detach().clone() for p in self.critic2]
-        self.critic2_frozen = [p.detach() for p in self.critic2]
+        self.mp.track({"critic2": self.critic2, "critic2_target": self.critic2_target})
+        self.critic2_frozen = self.mp.const("critic2")
         self.w2_frozen2 = split_w2(self.critic2_frozen, self.critic2[0].shape[-1])
         self.opt_critic2 = BatchedAdam(self.critic2, torch.tensor([m.lr_critic for m in members], device=device))
 
     def q(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """``min(Q_1, Q_2)(s, a)`` of every member on its run's ``s [R, N, obs]``, ``a [R, N, act]``: ``[E, N]``."""
-        return torch.minimum(super().q(s, a), critic_forward(self.critic2, s, a, self.act, shared_s=True,
-                                                             shared_a=True))
+        return torch.minimum(super().q(s, a), critic_forward(self.mp.grad("critic2"), s, a, self.act,
+                                                             shared_s=True, shared_a=True))
 
     def q_actions(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Every member's score ``min(Q_1, Q_2)`` at its run's one state for N actions: ``[E, N]``."""
@@ -40,8 +41,8 @@ class TwinCriticGroup(DDPGGroup):
 
     def target_q(self, s2: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
         """``min(Q'_1, Q'_2)(s', a')`` of the target critics, ``s2`` per run and ``a2`` per member: ``[E, B]``."""
-        return torch.minimum(critic_forward(self.critic_target, s2, a2, self.act, shared_s=True),
-                             critic_forward(self.critic2_target, s2, a2, self.act, shared_s=True))
+        return torch.minimum(critic_forward(self.mp.const("critic_target"), s2, a2, self.act, shared_s=True),
+                             critic_forward(self.mp.const("critic2_target"), s2, a2, self.act, shared_s=True))
 
     @torch.no_grad()
     def td(self, b: Batch, eps: tuple[torch.Tensor, ...] = ()) -> torch.Tensor:
@@ -50,13 +51,14 @@ class TwinCriticGroup(DDPGGroup):
 
     def critic_step(self, b: Batch, y: torch.Tensor) -> torch.Tensor:
         """One Adam step of both critics toward ``y``; returns the pre-step TD errors ``y - min(Q_1, Q_2)``."""
-        q1 = critic_forward(self.critic, b.obs, b.act, self.act, shared_s=True, shared_a=True)
-        q2 = critic_forward(self.critic2, b.obs, b.act, self.act, shared_s=True, shared_a=True)
+        q1 = critic_forward(self.mp.grad("critic"), b.obs, b.act, self.act, shared_s=True, shared_a=True)
+        q2 = critic_forward(self.mp.grad("critic2"), b.obs, b.act, self.act, shared_s=True, shared_a=True)
         # Each member's loss is its batch mean, summed over members (gradients stay per member).
         loss = (q1 - y).square().mean(dim=1).sum() + (q2 - y).square().mean(dim=1).sum()
         grads = torch.autograd.grad(loss, self.critic + self.critic2)
         self.opt_critic.step(list(grads[:len(self.critic)]))
         self.opt_critic2.step(list(grads[len(self.critic):]))
+        self.mp.refresh("critic", "critic2")
         return (y - torch.minimum(q1, q2)).detach()
 
     def parameters(self) -> dict[str, Params]:

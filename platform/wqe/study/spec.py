@@ -92,6 +92,7 @@ class StudySpec(_Strict):
     steps: Union[int, dict[str, int]]
     test_interval: int = Field(10, ge=1)
     test_steps: Optional[int] = Field(None, ge=1)
+    precision: Literal["fp32", "bf16"] = "fp32"
     metric_window: int = Field(20, ge=1)
     best_single: bool = False
     seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)
@@ -272,6 +273,7 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
             cfg = dict(env=plan.env, aggregation="softmax_tderror" if aggregation == BEST_SINGLE else aggregation,
                        mode=mode, steps=spec.steps_for(plan.env), seed=seed, test_interval=spec.test_interval,
                        test_steps=spec.test_steps, env_modules=tuple(spec.env_modules),
+                       precision=spec.precision,
                        metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=spec.td_units,
                        member_epsilon=spec.member_epsilon, env_options=spec.env_options.get(plan.env, {}))
             runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
