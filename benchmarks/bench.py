@@ -1,13 +1,14 @@
 """The performance benchmark table, measured side by side in one run on one torch thread (a worker process's setup).
 
-Usage: python benchmarks/bench.py [--seconds S] [--no-sb3] [--no-compile] [--runs 1,8,30]
+Usage: python benchmarks/bench.py [--seconds S] [--no-sb3] [--no-compile] [--runs 1,8,30] [--precision fp32,bf16]
 
 Prints, in one run (absolute numbers vary by +-25% on shared machines; read the ratios):
 - peak: float32 matmul GFLOP/s of one thread (2048 x 2048), the limit;
 - training: env steps per second per run, the speed-up in run-steps per second over the looped reference,
   and useful FLOP/s as a fraction of the peak, for (a) the looped reference (one nn.Module and one
   torch.optim.Adam per member, a Python loop, as the authors did), (b) wqe with R = 1, (c) R = 8 and
-  (d) R = 30 runs in lockstep in one process; each measured in the training phase of the real loop (action
+  (d) R = 30 runs in lockstep in one process, in each ``--precision`` (bf16 rows also give their ratio to
+  fp32 at the same R); each measured in the training phase of the real loop (action
   selection, OU noise, env step, replay insert, every gradient update the schedule asks for, W step);
 - layouts: members of different widths as separate stacked groups vs zero-padded into one (R = 8);
 - action selection latency for 8 members: looped vs batched, and per run inside a pack of 8;
@@ -138,10 +139,12 @@ class LoopTrainer(Harness):
 class PackTrainer(Harness):
     """R runs of wqe's trainer loop in lockstep (online mode, softmax_tderror): the steps ``train_runs`` takes."""
 
-    def __init__(self, env: str, members: list[MemberConfig], runs: int, layout: str = "group") -> None:
+    def __init__(self, env: str, members: list[MemberConfig], runs: int, layout: str = "group",
+                 precision: str = "fp32") -> None:
         super().__init__(env, runs)
         self.pack = EnsemblePack([members] * runs, self.obs_dim, self.act_dim, self.high, ["softmax_tderror"] * runs,
-                                 [1e-4] * runs, ["scaled"] * runs, list(range(runs)), "cpu", layout)
+                                 [1e-4] * runs, ["scaled"] * runs, list(range(runs)), "cpu", layout,
+                                 precision=precision)
         self.gens = [torch.Generator().manual_seed(r) for r in range(runs)]
         self.noises = [OUNoise(self.act_dim, 0.15, 1.0, np.random.default_rng(r)) for r in range(runs)]
 
@@ -191,16 +194,23 @@ print(int(steps) / (time.perf_counter() - t0))
 """
 
 
-def sb3_python() -> Path:
-    """The python of the benchmarks' own SB3 venv (``benchmarks/.venv-sb3``), made on first use."""
+def bench_python(package: str = "stable-baselines3", module: str | None = None) -> Path:
+    """The python of the benchmarks' own venv (``benchmarks/.venv-sb3``, over the project's site-packages) with
+    ``package`` installed into it on first use; never the project's environment."""
     venv = HERE / ".venv-sb3"
     py = venv / "bin" / "python"
     if not py.exists():
-        print("installing stable-baselines3 into benchmarks/.venv-sb3 (the benchmark's own environment) ...",
-              flush=True)
         subprocess.run([sys.executable, "-m", "venv", "--system-site-packages", str(venv)], check=True)
-        subprocess.run([str(py), "-m", "pip", "install", "-q", "stable-baselines3"], check=True)
+    module = module or package.replace("-", "_")
+    if subprocess.run([str(py), "-c", f"import {module}"], capture_output=True).returncode != 0:
+        print(f"installing {package} into benchmarks/.venv-sb3 (the benchmarks' own environment) ...", flush=True)
+        subprocess.run([str(py), "-m", "pip", "install", "-q", package], check=True)
     return py
+
+
+def sb3_python() -> Path:
+    """The python of the benchmarks' venv with Stable-Baselines3."""
+    return bench_python("stable-baselines3")
 
 
 def sb3_rate(env_id: str, m: MemberConfig, steps: int) -> float | None:
@@ -223,30 +233,36 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0, help="seconds per measurement")
     ap.add_argument("--runs", default="1,8,30", help="pack sizes R to measure")
     ap.add_argument("--cases", default="pendulum:3good,pendulum:1good7bad,halfcheetah:3good,swimmer:random8")
+    ap.add_argument("--precision", default="fp32,bf16", help="precisions of the wqe rows")
     ap.add_argument("--no-sb3", action="store_true")
     ap.add_argument("--no-compile", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as in every training process
     sizes = [int(x) for x in args.runs.split(",")]
+    precisions = args.precision.split(",")
     cases = [tuple(c.split(":")) for c in args.cases.split(",")]
     peak = peak_gflops(args.seconds)
     print(f"one-thread float32 matmul peak: {peak:.1f} GFLOP/s   (torch {torch.__version__}, {args.seconds:g} s "
           f"per measurement)\n", flush=True)
 
     print("training phase: env steps/s per run, run-steps/s vs the looped reference, useful FLOP/s % of peak")
-    print(f"{'case':<22} {'variant':<10} {'steps/s/run':>11} {'x loop':>7} {'% peak':>7}")
+    print(f"{'case':<22} {'variant':<14} {'steps/s/run':>11} {'x loop':>7} {'% peak':>7} {'x fp32':>7}")
     for env, group in cases:
         members = case_members(env, group)
         loop = LoopTrainer(env, members)
         flop = flop_per_step(members, loop.obs_dim, loop.act_dim)
         r_loop = rate(loop.step, args.seconds)
-        rows = [("(a) loop", 1, r_loop)]
+        rows = [("(a) loop", 1, r_loop, "")]
         for r in sizes:
-            rows.append((f"R={r}", r, rate(PackTrainer(env, members, r).step, args.seconds)))
-        for name, r, v in rows:
-            print(f"{env + ' ' + group:<22} {name:<10} {v:11.2f} {r * v / r_loop:7.2f} {100 * r * v * flop / 1e9 / peak:6.1f}%",
-                  flush=True)
+            fp32 = None
+            for prec in precisions:
+                v = rate(PackTrainer(env, members, r, precision=prec).step, args.seconds)
+                fp32 = v if prec == "fp32" else fp32
+                rows.append((f"R={r} {prec}", r, v, f"{v / fp32:7.2f}" if fp32 and prec != "fp32" else ""))
+        for name, r, v, vs in rows:
+            print(f"{env + ' ' + group:<22} {name:<14} {v:11.2f} {r * v / r_loop:7.2f} "
+                  f"{100 * r * v * flop / 1e9 / peak:6.1f}% {vs}", flush=True)
 
     print("\nlayouts at R=8: separate groups per architecture vs ReLU members zero-padded into one program")
     print(f"{'case':<22} {'programs':>9} {'group steps/s':>13} {'pad steps/s':>11} {'pad/group':>9}")
@@ -292,12 +308,13 @@ def main() -> None:
             m = case_members(env, group)[0]
             env_id = resolve_env(env).env_id
             v = sb3_rate(env_id, m, 300 if env == "pendulum" else 150)
-            single = rate(PackTrainer(env, [m], 1).step, args.seconds)
-            eight = rate(PackTrainer(env, [m], 8).step, args.seconds)
-            if v is not None:
-                print(f"{env:<12} {m.short():<44} SB3 {v:6.1f} steps/s; wqe best_single R=1 {single:6.1f} "
-                      f"({single / v:.2f}x), R=8 {eight:6.1f} per run ({8 * eight / v:.2f}x in run-steps/s)",
-                      flush=True)
+            for prec in precisions:
+                single = rate(PackTrainer(env, [m], 1, precision=prec).step, args.seconds)
+                eight = rate(PackTrainer(env, [m], 8, precision=prec).step, args.seconds)
+                if v is not None:
+                    print(f"{env:<12} {m.short():<44} SB3 {v:6.1f} steps/s; wqe {prec} best_single R=1 {single:6.1f} "
+                          f"({single / v:.2f}x), R=8 {eight:6.1f} per run ({8 * eight / v:.2f}x in run-steps/s)",
+                          flush=True)
 
 
 if __name__ == "__main__":

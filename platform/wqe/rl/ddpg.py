@@ -133,9 +133,10 @@ class DDPGGroup:
             targets = [p for n in names for p in nets[n + "_target"]]
             rate = (self.tau * torch.from_numpy(due.astype(np.float32)).to(self.tau.device)).reshape(-1, 1, 1)
             with torch.no_grad():
-                diffs = torch._foreach_sub(online, targets)
-                torch._foreach_mul_(diffs, [rate] * len(diffs))
-                torch._foreach_add_(targets, diffs)
+                # One pass per tensor (lerp: t + rate (o - t)); a member not due has rate 0 and keeps its target.
+                # Three foreach passes with a temporary took 3.4x as long (benchmarks/README.md).
+                for o, t in zip(online, targets):
+                    t.lerp_(o, rate)
             self.mp.refresh(*(n + "_target" for n in names))
 
     def parameters(self) -> dict[str, Params]:
