@@ -8,7 +8,8 @@ replayed transitions per step: 4 updates per member per step), on the pendulum, 
 real loop (``bench.PackTrainer``: acting, OU noise, env step, replay insert, updates, W step), one torch thread.
 Printed per point: steps/s per run, run-steps/s (R x steps/s, what a worker process delivers), the speed-up
 over R = 1 at that width and precision, and the pack's working set: every stacked tensor an update touches
-(master weights, targets, Adam moments, bf16 copies), against the core's L2 cache (``lscpu``). The PNG is
+(master weights, targets, Adam moments, bf16 copies), against the core's L2 cache (``lscpu``) and one
+thread's read bandwidth by tensor size (where the L2 and the last-level cache end). The PNG is
 drawn with matplotlib from the benchmarks' own venv (``benchmarks/.venv-sb3``, made on first use), never a
 dependency of wqe.
 """
@@ -19,6 +20,7 @@ import argparse
 import csv
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -58,6 +60,21 @@ def l2_cache() -> str:
     return next((line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("L2")), "unknown")
 
 
+def read_bandwidth(sizes_mb: tuple[float, ...] = (1, 2, 4, 8, 16, 32, 64, 128, 256)) -> list[tuple[float, float]]:
+    """One thread's read rate (GB/s) of a float32 tensor of each size: where the caches end on this machine."""
+    out = []
+    for mb in sizes_mb:
+        x = torch.ones(int(mb * 2**20 / 4))
+        for _ in range(2):
+            x.sum()
+        reps = max(3, int(256 / mb))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            x.sum()
+        out.append((mb, mb / 1024 / ((time.perf_counter() - t0) / reps)))
+    return out
+
+
 PLOT = r"""
 import csv, sys
 import matplotlib
@@ -91,6 +108,8 @@ def main() -> None:
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     print(f"L2 cache: {l2_cache()}; torch {torch.__version__}, one thread, {args.seconds:g} s per point")
+    print("read bandwidth by working-set size (where the caches end): " +
+          ", ".join(f"{mb:g} MB {gbs:.0f} GB/s" for mb, gbs in read_bandwidth()), flush=True)
     print(f"{'width':>5} {'prec':>5} {'R':>3} {'steps/s/run':>11} {'run-steps/s':>11} {'x R=1':>6} {'set MB':>7}")
     rows = []
     for width in (int(w) for w in args.widths.split(",")):
