@@ -89,14 +89,57 @@ def test_a_run_follows_its_documented_random_streams():
     assert [e.ret for e in other.episodes[:2]] != random_returns  # another seed is another rollout
 
 
-def test_runs_with_other_shapes_or_lengths_cannot_share_a_pack():
+def test_runs_that_cannot_share_a_pack_are_refused():
     cfg = train_config(env="pendulum", steps=300, seed=0)
     assert pack_key(cfg, MEMBERS) == pack_key(cfg.model_copy(update={"seed": 9, "aggregation": "average"}),
                                               [small(lr_actor=1e-2), *MEMBERS[1:]])
+    # DDPG runs of different ensembles may share a pack (same member count and smallest minibatch) ...
+    assert pack_key(cfg, MEMBERS) == pack_key(cfg, [small(hidden1=32), *MEMBERS[1:]])
+    refused = [[*MEMBERS, small()],                                      # another number of members
+               [small(minibatch=32), small(minibatch=32), small(minibatch=64)],  # another smallest minibatch
+               [small(observation_steps=300), *MEMBERS[1:]]]             # another observation phase
+    for other in refused:
+        with pytest.raises(ValueError, match="same env, steps"):
+            train_runs([cfg, cfg], [MEMBERS, other], device="cpu")
+            raise AssertionError(f"packed {other}")
+    # ... TD3 and SAC runs only with their own ensemble's shapes.
+    twins = [small(algo="td3"), small(algo="sac")]
     with pytest.raises(ValueError, match="same env, steps"):
-        train_runs([cfg, cfg], [MEMBERS, [small(hidden1=32), *MEMBERS[1:]]], device="cpu")
+        train_runs([cfg, cfg], [twins, [small(algo="td3", hidden1=32), twins[1]]], device="cpu")
     with pytest.raises(ValueError, match="same env, steps"):
         train_runs([cfg, cfg.model_copy(update={"steps": 400})], [MEMBERS, MEMBERS], device="cpu")
+
+
+#: Three ensembles that share no position's shape: other widths, activations and schedules (1, 4 and 0.25
+#: updates per step for the same smallest minibatch 8), and two shapes that two of them share.
+ENSEMBLES = [
+    [small(minibatch=8, replay_steps=8), small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32),
+     small(hidden1=24, minibatch=16, replay_steps=64)],
+    [small(hidden1=24, minibatch=16, replay_steps=64, lr_actor=1e-4), small(minibatch=8, replay_steps=2),
+     small(hidden2=12, minibatch=8, replay_steps=8)],
+    [small(hidden1=12, minibatch=8, replay_steps=16), small(hidden1=12, minibatch=8, replay_steps=16, tau=0.1),
+     small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32, discount=0.9)],
+]
+
+
+@pytest.mark.parametrize("env, steps", [("cartpole", 400), ("swimmer", 1000)])
+def test_runs_of_different_ensembles_pack_exactly(env, steps):
+    # A pack across ensembles stacks each shape over whichever runs have it; every run makes its own number of
+    # update rounds per step. Each run must still come out exactly as alone, and the pack must hold fewer
+    # programs than its runs would alone (the shared shapes).
+    cfgs = [train_config(env=env, steps=steps, seed=s, aggregation=a, test_interval=1)
+            for s, a in ((1, "softmax_tderror"), (2, "average"), (3, "tderror"), (4, "softmax_tderror"))]
+    members = [ENSEMBLES[0], ENSEMBLES[1], ENSEMBLES[2], ENSEMBLES[0]]
+    packed = train_runs(cfgs, members, device="cpu")
+    alone = [train(c, m, device="cpu") for c, m in zip(cfgs, members)]
+    for p, a in zip(packed, alone):
+        assert curves(p) == curves(a)
+    assert len({curves(r)[1][-1] for r in packed}) == 4  # four different runs
+    from wqe.rl.ensemble import EnsemblePack
+
+    pack = EnsemblePack(members, 3, 1, np.ones(1), ["average"] * 4, [1e-4] * 4, ["scaled"] * 4, [1, 2, 3, 4])
+    # Alone, the ensembles have 3, 3 and 2 shapes (run 4 repeats run 1's); packed, two are shared: 6 programs.
+    assert pack.mixed and len(pack.groups) == 6
 
 
 def _real(params, h1, h2, obs, act):

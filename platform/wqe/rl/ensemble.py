@@ -38,13 +38,25 @@ from wqe.rl.sac import SACGroup
 from wqe.rl.td3 import TD3Group
 from wqe.rl.layout import Layout, _pad_actor, _pad_critic
 from wqe.rl.networks import PRECISIONS, init_actor, init_critic
-from wqe.rl.replay import ReplayBuffer
+from wqe.rl.replay import Batch, ReplayBuffer
 from wqe.rl.weights import CriticWeights
 
 __all__ = ["EnsemblePack", "OneRunEnsemble", "Layout", "shape_key"]
 
 #: The learner of each member algorithm (one module each: ddpg.py, td3.py, sac.py).
 LEARNERS: dict[str, type[DDPGGroup]] = {"ddpg": DDPGGroup, "td3": TD3Group, "sac": SACGroup}
+
+
+def check_mixable(members: Sequence[Sequence[MemberConfig]]) -> None:
+    """Raise unless runs of different ensembles can share one pack: DDPG members only, the same number of
+    members per run, and the same smallest minibatch (the rows every critic's TD error for W comes from)."""
+    if len({len(ms) for ms in members}) > 1:
+        raise ValueError("runs packed together need the same number of members")
+    if any(m.algo != "ddpg" for ms in members for m in ms):
+        raise ValueError("runs of different ensembles pack together only with DDPG members; TD3 and SAC members "
+                         "pack with runs of their own ensemble")
+    if len({min(m.minibatch for m in ms) for ms in members}) > 1:
+        raise ValueError("runs of different ensembles packed together need the same smallest minibatch")
 
 
 class EnsemblePack:
@@ -64,10 +76,13 @@ class EnsemblePack:
         if runs == 0 or not members[0]:
             raise ValueError("an ensemble needs at least one member")
         shapes = [shape_key(m) for m in members[0]]
-        for r, ms in enumerate(members):
-            if [shape_key(m) for m in ms] != shapes:
-                raise ValueError(f"run {r} of the pack has other member shapes than run 0: runs packed together "
-                                 "need the same architectures and schedules, position by position")
+        #: Runs of one ensemble have the same shapes position by position (the common case). A pack across
+        #: ensembles ("mixed") stacks, per shape, whichever members of whichever runs have it.
+        self.mixed = any([shape_key(m) for m in ms] != shapes for ms in members)
+        if self.mixed:
+            check_mixable(members)
+            if layout != "group":
+                raise ValueError("runs of different ensembles pack with layout 'group' only")
         if not len(strategies) == len(weight_lrs) == len(td_units) == len(seeds) == runs:
             raise ValueError("one strategy, weight_lr, td_units and seed per run")
         if precision not in PRECISIONS:
@@ -87,23 +102,53 @@ class EnsemblePack:
         self.action_scale = tensor((high - low) / 2)  # == high for a symmetric box
         self.action_center = tensor((high + low) / 2) if np.any(high + low != 0) else None
 
+        def init(ms: Sequence[MemberConfig], seed: int) -> dict[tuple, tuple]:
+            # One run's networks, per exact shape in order of first appearance (the same for every layout and
+            # whatever pack the run is in): its initialisation stream is consumed in this order.
+            exact: dict[tuple, list[int]] = {}
+            for i, m in enumerate(ms):
+                exact.setdefault(shape_key(m), []).append(i)
+            gen = torch.Generator().manual_seed(int(seed))
+            nets = {}
+            for key, idx in exact.items():
+                m0 = ms[idx[0]]
+                h1, h2, _ = m0.architecture
+                out = 2 * act_dim if m0.algo == "sac" else act_dim  # SAC's actor gives mean and log std
+                nets[key] = (init_actor(len(idx), obs_dim, out, h1, h2, gen), init_critic(len(idx), obs_dim, act_dim, h1, h2, gen))
+                if m0.twin:
+                    nets[key] += (init_critic(len(idx), obs_dim, act_dim, h1, h2, gen),)
+            return nets
+
+        inits = [init(ms, seed) for ms, seed in zip(members, seeds)]
+        if self.mixed:
+            self._build_mixed(members, inits, precision)
+        else:
+            self._build(members, shapes, inits, layout, obs_dim, act_dim, precision)
+        # Per-run streams of the TD3/SAC noise: the learners' draws, and SAC's samples when it acts alone.
+        streams = noise_seeds if noise_seeds is not None else [(int(s) + 1, int(s) + 2) for s in seeds]
+        self.noise_gens = [torch.Generator().manual_seed(int(a)) for a, _ in streams]
+        self.sample_gens = [torch.Generator().manual_seed(int(b)) for _, b in streams]
+        self.act_dim = act_dim
+        self.batch_max = max(m.minibatch for m in members[0])
+        self.batch_min = min(m.minibatch for m in members[0])
+        self.batch_max_runs = [max(m.minibatch for m in ms) for ms in members]
+        self.reward_scale = torch.tensor([[m.reward_scale for m in ms] for ms in members], dtype=torch.float32,
+                                         device=self.device).unsqueeze(-1)  # [R, n, 1]
+        self.env_units = torch.tensor([u == "env" for u in td_units], device=self.device)
+        self.any_env_units = "env" in td_units
+        self.critic_weights = CriticWeights(self.strategies, self.n, weight_lrs)
+        self._by_strategy = {s: np.array([r for r in range(runs) if self.strategies[r] == s])
+                             for s in dict.fromkeys(self.strategies)}
+
+    def _build(self, members: Sequence[Sequence[MemberConfig]], shapes: list[tuple], inits: list[dict],
+               layout: Layout, obs_dim: int, act_dim: int, precision: str) -> None:
+        """Programs of a pack whose runs share one ensemble's shapes: ``R x e`` members each, run-major."""
+        runs = self.runs
         exact: dict[tuple, list[int]] = {}
         for i, key in enumerate(shapes):
             exact.setdefault(key, []).append(i)
-        subgroups = list(exact.values())  # initialisation order, the same for every layout
-        params = []  # params[r][k] = (actor, critic[, critic2]) of run r, exact-shape subgroup k
-        for seed in seeds:
-            gen = torch.Generator().manual_seed(int(seed))
-            per_run = []
-            for idx in subgroups:
-                m0 = members[0][idx[0]]
-                h1, h2, _ = m0.architecture
-                out = 2 * act_dim if m0.algo == "sac" else act_dim  # SAC's actor gives mean and log std
-                nets = (init_actor(len(idx), obs_dim, out, h1, h2, gen), init_critic(len(idx), obs_dim, act_dim, h1, h2, gen))
-                if m0.twin:
-                    nets += (init_critic(len(idx), obs_dim, act_dim, h1, h2, gen),)
-                per_run.append(nets)
-            params.append(per_run)
+        subgroups = list(exact.values())
+        params = [[nets[shapes[idx[0]]] for idx in subgroups] for nets in inits]  # [run][subgroup]
 
         merged: dict[tuple, list[int]] = {}  # program key -> subgroup numbers
         for k, idx in enumerate(subgroups):
@@ -132,22 +177,38 @@ class EnsemblePack:
             twin = (stack(critic2),) if critic2 else ()
             self.groups.append(learner(configs, indices, runs, stack(actor), stack(critic), *twin, self.action_scale,
                                        self.device, self.action_center, precision=precision))
-        # Per-run streams of the TD3/SAC noise: the learners' draws, and SAC's samples when it acts alone.
-        streams = noise_seeds if noise_seeds is not None else [(int(s) + 1, int(s) + 2) for s in seeds]
-        self.noise_gens = [torch.Generator().manual_seed(int(a)) for a, _ in streams]
-        self.sample_gens = [torch.Generator().manual_seed(int(b)) for _, b in streams]
-        self.act_dim = act_dim
         order = [i for g in self.groups for i in g.indices]
         self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
-        self.batch_max = max(m.minibatch for m in members[0])
-        self.batch_min = min(m.minibatch for m in members[0])
-        self.reward_scale = torch.tensor([[m.reward_scale for m in ms] for ms in members], dtype=torch.float32,
-                                         device=self.device).unsqueeze(-1)  # [R, n, 1]
-        self.env_units = torch.tensor([u == "env" for u in td_units], device=self.device)
-        self.any_env_units = "env" in td_units
-        self.critic_weights = CriticWeights(self.strategies, self.n, weight_lrs)
-        self._by_strategy = {s: np.array([r for r in range(runs) if self.strategies[r] == s])
-                             for s in dict.fromkeys(self.strategies)}
+
+    def _build_mixed(self, members: Sequence[Sequence[MemberConfig]], inits: list[dict], precision: str) -> None:
+        """Programs of a pack across ensembles: one per shape, holding every (run, member) of that shape.
+
+        A program's rows belong to different runs in different numbers, so it runs as a stack of single-member
+        "runs" (``runs = rows, e = 1``) whose inputs the pack gathers per row (:meth:`_in`); every member is
+        still its own matrix, so a run's numbers do not depend on its pack-mates."""
+        rows: dict[tuple, list[tuple[int, int]]] = {}
+        for r, ms in enumerate(members):
+            for i, m in enumerate(ms):
+                rows.setdefault(shape_key(m), []).append((r, i))
+        self.groups, self._row_runs, position = [], [], {}
+        for key, rs in rows.items():
+            runs_in = list(dict.fromkeys(r for r, _ in rs))
+            # Each run's members of this shape, in its own order: its initialised stack for this shape.
+            parts = [inits[r][key] for r in runs_in]
+            nets = [torch.cat(layer) for layer in zip(*[p[0] for p in parts])], \
+                [torch.cat(layer) for layer in zip(*[p[1] for p in parts])]
+            configs = [members[r][i] for r, i in rs]
+            for row, ri in enumerate(rs):
+                position[ri] = sum(g.e * g.runs for g in self.groups) + row
+            self.groups.append(DDPGGroup(configs, [0], len(rs), *nets, self.action_scale, self.device,
+                                         self.action_center, precision=precision))
+            self._row_runs.append(torch.as_tensor([r for r, _ in rs], device=self.device))
+        self._row_runs_np = [rr.cpu().numpy() for rr in self._row_runs]
+        self._perm = torch.as_tensor([position[(r, i)] for r in range(self.runs) for i in range(self.n)],
+                                     device=self.device)
+        # The programs holding each run's members: a run's update rounds per step are the most any of them asks.
+        self._programs_of = [sorted({k for k, rr in enumerate(self._row_runs_np) if r in rr})
+                             for r in range(self.runs)]
 
     # ----------------------------------------------------------------------------------------------- acting
     @property
@@ -166,19 +227,28 @@ class EnsemblePack:
     def _rows(self, parts: list[torch.Tensor]) -> torch.Tensor:
         # Group outputs [E_g, ...] -> [R, n, ...] in member order.
         runs = self.runs
+        if self.mixed:
+            return torch.cat(parts)[self._perm].reshape(runs, self.n, *parts[0].shape[1:])
         return torch.cat([p.reshape(runs, g.e, *p.shape[1:]) for p, g in zip(parts, self.groups)], dim=1)[:, self.inverse]
+
+    def _in(self, x: torch.Tensor, k: int) -> torch.Tensor:
+        # A per-run input [R, ...] as program k sees it: as it is, or (a pack across ensembles) one row per member.
+        return x.index_select(0, self._row_runs[k]) if self.mixed else x
+
+    def _batch_in(self, b: Batch, k: int) -> Batch:
+        return Batch(*(self._in(t, k) for t in (b.obs, b.act, b.rew, b.next_obs, b.not_done))) if self.mixed else b
 
     @torch.no_grad()
     def propose(self, obs: torch.Tensor) -> torch.Tensor:
         """Every actor's action at each run's state ``obs [R, obs_dim]``: ``[R, n, act]`` in member order."""
         s = obs.reshape(self.runs, 1, -1)
-        return self._rows([g.propose(s)[:, 0] for g in self.groups])
+        return self._rows([g.propose(self._in(s, k))[:, 0] for k, g in enumerate(self.groups)])
 
     @torch.no_grad()
     def q_matrix(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``q[r, i, j] = Q_i(s_r, a_j)``: every critic of run r scores every action it proposed, ``[R, n, n]``."""
         s = obs.reshape(self.runs, 1, -1)
-        return self._rows([g.q_actions(s, actions) for g in self.groups])
+        return self._rows([g.q_actions(self._in(s, k), self._in(actions, k)) for k, g in enumerate(self.groups)])
 
     def choose(self, q: torch.Tensor) -> np.ndarray:
         """Each run's acting actor for its Q matrix ``[R, n, n]`` under its own strategy (Eq. 9)."""
@@ -232,6 +302,8 @@ class EnsemblePack:
     # --------------------------------------------------------------------------------------------- learning
     def train_step(self, buffer: ReplayBuffer, gens: torch.Generator | Sequence[torch.Generator]) -> int:
         """All gradient updates due after one environment step; returns the number of update rounds."""
+        if self.mixed:
+            return self._train_step_mixed(buffer, gens)
         due = []
         for g in self.groups:
             g.credit += g.replay_steps
@@ -251,6 +323,43 @@ class EnsemblePack:
             self.critic_weights.record(td)
             if self.critic_weights.any_learn:
                 self.critic_weights.step(td)  # Eq. 10
+        return rounds
+
+    def _train_step_mixed(self, buffer: ReplayBuffer, gens: torch.Generator | Sequence[torch.Generator]) -> int:
+        """:meth:`train_step` for a pack across ensembles: each run makes its own number of update rounds.
+
+        Round j of run r is what run r alone does in its round j: it draws its minibatch of its own largest
+        batch from its own stream, its programs due update, the rest give TD errors, and its W steps. A run
+        whose rounds are done for this step draws nothing and its W does not move; a program whose runs are
+        all done is skipped."""
+        due = []
+        for g in self.groups:
+            g.credit += g.replay_steps
+            k = g.credit // g.batch
+            g.credit -= k * g.batch
+            due.append(k)
+        rounds_of = np.array([max(due[k] for k in ks) for ks in self._programs_of])
+        rounds = int(rounds_of.max())
+        gens = [gens] if isinstance(gens, torch.Generator) else list(gens)
+        for j in range(rounds):
+            active = rounds_of > j
+            batch = buffer.sample_sizes([b if a else 0 for b, a in zip(self.batch_max_runs, active)], gens)
+            common = batch.head(self.batch_min)
+            tds = []
+            for k, (g, n_due) in enumerate(zip(self.groups, due)):
+                if j < n_due:  # every run of a program that is due is active
+                    tds.append(g.update(self._batch_in(batch.head(g.batch), k))[:, :self.batch_min])
+                elif active[self._row_runs_np[k]].any():
+                    tds.append(g.td(self._batch_in(common, k)))
+                else:
+                    tds.append(torch.zeros(g.e * g.runs, self.batch_min, device=self.device))
+            td = self._rows(tds)  # [R, n, batch_min]; the rows of runs that are done are never read
+            if self.any_env_units:
+                td = torch.where(self.env_units.reshape(-1, 1, 1), td / self.reward_scale, td)
+            rows = np.flatnonzero(active)
+            self.critic_weights.record(td, rows)
+            if self.critic_weights.any_learn:
+                self.critic_weights.step(td, rows)  # Eq. 10
         return rounds
 
     def _noise(self, g: DDPGGroup, b: int) -> tuple[torch.Tensor, ...]:

@@ -81,6 +81,22 @@ class ReplayBuffer:
                      self.not_done[rows, idx])
 
 
+    def sample_sizes(self, sizes: Sequence[int], gens: Sequence[torch.Generator]) -> Batch:
+        """``sizes[r]`` transitions of run r, drawn as :meth:`sample` draws them (``sizes[r] = 0``: none, its
+        generator untouched), in ``[R, max(sizes), ...]``; a run's rows past its size repeat its first slot and
+        are not to be read."""
+        if len(gens) != self.runs or len(sizes) != self.runs:
+            raise ValueError(f"{len(gens)} generators and {len(sizes)} sizes for {self.runs} runs")
+        width = max(sizes)
+        idx = torch.zeros(self.runs, width, dtype=torch.int64)
+        for r, (n, g) in enumerate(zip(sizes, gens)):
+            if n:
+                idx[r, :n] = torch.randint(0, self.size, (n,), generator=g)
+        idx, rows = idx.to(self.device), self._rows
+        return Batch(self.obs[rows, idx], self.act[rows, idx], self.rew[rows, idx], self.next_obs[rows, idx],
+                     self.not_done[rows, idx])
+
+
 class OUNoise:
     """Ornstein-Uhlenbeck exploration noise, independent per action dimension, in action units.
 

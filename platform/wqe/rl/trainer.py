@@ -117,14 +117,20 @@ def resolve_device(device: str) -> torch.device:
 
 def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> tuple:
     """What runs must share to train in one lockstep pack: the run config outside
-    :data:`~wqe.rl.config.PER_RUN_FIELDS` (task, length, test schedule), and the member shapes.
+    :data:`~wqe.rl.config.PER_RUN_FIELDS` (task, length, test schedule, precision), the observation phase and
+    the replay capacity; and either the member shapes position by position (runs of one ensemble), or, for
+    DDPG members, only the number of members and the smallest minibatch: DDPG runs of different ensembles
+    pack together (``EnsemblePack`` stacks each shape across them).
 
     Seeds, aggregation, mode, W settings and every member hyperparameter that is not a shape may differ.
     """
     shared = {k: v for k, v in config.model_dump().items() if k not in PER_RUN_FIELDS}
     shared["env"] = resolve_env(config.env, config.env_modules).env_id  # an alias and its id are one task
-    return (repr(sorted(shared.items())), tuple(shape_key(m) for m in members),
-            max(m.observation_steps for m in members), max(m.memory_size for m in members))
+    base = (repr(sorted(shared.items())), max(m.observation_steps for m in members),
+            max(m.memory_size for m in members))
+    if all(m.algo == "ddpg" for m in members):
+        return (*base, "ddpg", len(members), min(m.minibatch for m in members))
+    return (*base, tuple(shape_key(m) for m in members))
 
 
 def train(config: TrainConfig, members: list[MemberConfig], device: str = "auto",
@@ -144,8 +150,9 @@ def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[Member
         raise ValueError("one member list per run config, and at least one run")
     keys = {pack_key(c, m) for c, m in zip(configs, members)}
     if len(keys) > 1:
-        raise ValueError("runs packed together need the same env, steps, test interval, member shapes, "
-                         "observation steps and memory size")
+        raise ValueError("runs packed together need the same env, steps, test schedule and precision, the same "
+                         "observation steps and memory size, and the same member shapes (DDPG members: the same "
+                         "number of members and smallest minibatch)")
     flushed = denormals_flushed()
     torch.set_flush_denormal(True)  # Adam moments of dead ReLUs go subnormal; flushing gave 1.35-1.7x here
     try:
