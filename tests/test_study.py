@@ -15,7 +15,7 @@ from sqlalchemy import func, select
 
 from wqe.analysis.stats import mean_ci
 from wqe.store.engine import make_engine, sessions
-from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
+from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, TestPoint
 from wqe.study.sampling import sample_ensembles
 from wqe.study.spec import SpecError, expand, find_spec, parse_spec, shipped_spec_dirs
 
@@ -311,6 +311,58 @@ def test_a_packed_study_stores_exactly_what_one_run_at_a_time_stores(tmp_path):
         assert len({r.started_at for r in s.scalars(select(Run))}) == 1  # all 8 runs were claimed as one pack
     a, b = series(one), series(packed)
     assert len(a[0]) == 8 * 3 and len(a[1]) == 8 * 4
+    assert a == b
+
+
+#: Three ensembles of two DDPG members that share no position's shape, all with smallest minibatch 8, and a
+#: TD3 pair: the DDPG runs may pack across ensembles, the TD3 runs only with their own ensemble.
+MIXED = """
+envs = ["pendulum"]
+aggregations = ["average", "softmax_tderror"]
+modes = ["online"]
+runs = 1
+steps = 300
+test_interval = 1
+metric_window = 2
+[members]
+source = "inline"
+defaults = { hidden1 = 8, hidden2 = 8, observation_steps = 100, minibatch = 8, replay_steps = 8 }
+[members.groups]
+a = [{ learning_rate = 1e-3 }, { activation = "softmax", replay_steps = 32 }]
+b = [{ hidden1 = 12 }, { learning_rate = 1e-3, hidden2 = 4, minibatch = 16 }]
+c = [{ activation = "softmax", replay_steps = 32 }, { hidden1 = 12, replay_steps = 2 }]
+td3 = [{ algo = "td3", hidden1 = 8, hidden2 = 8 }, { algo = "td3", hidden1 = 8, hidden2 = 8, minibatch = 8 }]
+"""
+
+
+def test_runs_of_different_ensembles_pack_together_and_store_what_they_store_alone(tmp_path):
+    from wqe.study.queue import claim_pack
+    from wqe.study.worker import work
+
+    def series(url):
+        with sessions(make_engine(url))() as s:
+            ens = {e.id: e.group_name for e in s.scalars(select(Ensemble))}
+            key = {r.id: (ens[r.ensemble_id], r.aggregation, r.seed) for r in s.scalars(select(Run))}
+            tps = sorted((key[t.run_id], t.idx, t.ret, tuple(t.weights), tuple(t.choices))
+                         for t in s.scalars(select(TestPoint)))
+            perf = sorted((key[r.id], r.performance, r.status) for r in s.scalars(select(Run)))
+        return tps, perf
+
+    urls = {k: f"sqlite:///{tmp_path / k}.db" for k in ("claims", "one", "packed")}
+    for k, url in urls.items():
+        new_study(url, MIXED, k)
+    with sessions(make_engine(urls["claims"]))() as s:
+        ens = {e.id: e.group_name for e in s.scalars(select(Ensemble))}
+        groups = {r.id: ens[r.ensemble_id] for r in s.scalars(select(Run))}
+        s.rollback()  # a claim begins its own (immediate) transaction
+        first = [groups[c.run_id] for c in claim_pack(s, "w0", None, 8)]
+        second = [groups[c.run_id] for c in claim_pack(s, "w1", None, 8)]
+    assert sorted(first) == ["a", "a", "b", "b", "c", "c"]  # one ensemble's runs first, then the others
+    assert second == ["td3", "td3"]  # TD3 members pack with their own ensemble only
+    assert work(urls["one"], None, pack=1) == 8
+    assert work(urls["packed"], None, pack=8) == 8
+    a, b = series(urls["one"]), series(urls["packed"])
+    assert len(a[0]) == 8 * 4 and all(status == "done" for *_, status in a[1])
     assert a == b
 
 

@@ -90,6 +90,22 @@ def packable(a: dict[str, Any], b: dict[str, Any]) -> bool:
         {k: v for k, v in b.items() if k not in PER_RUN_FIELDS}
 
 
+def _mixable_key(session: Session, config: dict[str, Any], ensemble_id: int,
+                 cache: dict[int, list[Any]]) -> tuple | None:
+    """``trainer.pack_key`` of a stored run (its members loaded once per ensemble), or None if its config no
+    longer validates here (it will fail on its own when claimed alone)."""
+    from wqe.rl.config import MemberConfig, TrainConfig
+    from wqe.rl.trainer import pack_key
+
+    if ensemble_id not in cache:
+        cache[ensemble_id] = [MemberConfig(**m.config) for m in session.scalars(
+            select(Member).where(Member.ensemble_id == ensemble_id).order_by(Member.position))]
+    try:
+        return pack_key(TrainConfig(**config), cache[ensemble_id])
+    except Exception:  # noqa: BLE001 - an unloadable config never packs with others
+        return None
+
+
 def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> Claim | None:
     """Atomically take the oldest pending run (of ``study_ids``, or of any study); None if there is none."""
     claims = claim_pack(session, worker, study_ids, 1)
@@ -99,8 +115,11 @@ def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> 
 def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None, size: int = 1) -> list[Claim]:
     """Atomically take the oldest pending run and up to ``size - 1`` pending runs that can train with it.
 
-    Pack-mates are runs of the same ensemble (same members, so same shapes) whose configs differ only in
-    :data:`PER_RUN_FIELDS`: a cell's seeds, and the ensemble's other aggregations and modes.
+    Pack-mates are first runs of the same ensemble (same members, so same shapes) whose configs differ only
+    in :data:`PER_RUN_FIELDS`: a cell's seeds, and the ensemble's other aggregations and modes. If those do
+    not fill the pack, pending runs of other ensembles (of ``study_ids``) with the same ``trainer.pack_key``
+    fill it: DDPG ensembles with as many members and the same smallest minibatch, such as a random-ensemble
+    study's draws, which then train in one process (``EnsemblePack`` stacks their shared shapes).
     PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent workers pick different rows without
     waiting. SQLite: the transaction starts with ``BEGIN IMMEDIATE`` (one writer at a time, briefly). Both
     then update each row conditionally, which stays correct on any other database too. Returns [] when
@@ -126,6 +145,18 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
             if dialect == "postgresql":
                 q = q.with_for_update(skip_locked=True)
             ids += [r.id for r in session.execute(q) if packable(r.config, first.config)][:size - 1]
+        if len(ids) < size:
+            cache: dict[int, list[Any]] = {}
+            key = _mixable_key(session, first.config, first.ensemble_id, cache)
+            q = select(Run.id, Run.ensemble_id, Run.config).where(
+                Run.status == RunStatus.pending, Run.ensemble_id != first.ensemble_id).order_by(Run.id).limit(4 * size)
+            if study_ids is not None:
+                q = q.where(Run.study_id.in_(study_ids))
+            if dialect == "postgresql":
+                q = q.with_for_update(skip_locked=True)
+            if key is not None and key[-3] == "ddpg":
+                ids += [r.id for r in session.execute(q)
+                        if _mixable_key(session, r.config, r.ensemble_id, cache) == key][:size - len(ids)]
         now = utcnow()
         won = []
         for run_id in ids:

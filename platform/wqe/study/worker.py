@@ -200,7 +200,7 @@ def _train_claimed(session_factory, claims: list[queue.Claim], worker: str, devi
 
 
 def _load_pack(session_factory, claims: list[queue.Claim]) -> tuple[list[TrainConfig], list[list[MemberConfig]]]:  # noqa: ANN001
-    """The claimed runs' configs and members (a pack's runs share one ensemble: its members load once)."""
+    """The claimed runs' configs and members (each ensemble's members load once; a pack may hold several)."""
     cfgs, members, by_ensemble = [], [], {}
     with session_factory() as s:
         for c in claims:
