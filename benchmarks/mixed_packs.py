@@ -32,10 +32,11 @@ def queue_packs(spec_name: str, size: int) -> tuple[list[list[tuple[dict, list[M
     keys = [pack_key(train_config(**c), m) for c, m, _ in pending]
     packs = []
     while pending:
-        (c0, m0, e0), k0 = pending[0], keys[0]
-        take = [0] + [i for i, (_, _, e) in enumerate(pending) if i and e == e0]
-        take += [i for i, (_, _, e) in enumerate(pending) if e != e0 and keys[i] == k0]
-        take = take[:size]
+        e0, k0 = pending[0][2], keys[0]
+        take = ([0] + [i for i, (_, _, e) in enumerate(pending) if i and e == e0])[:size]
+        if len(take) < size:  # the queue looks at the 4 x size oldest pending runs of other ensembles
+            others = [i for i, (_, _, e) in enumerate(pending) if e != e0][:4 * size]
+            take += [i for i in others if keys[i] == k0][:size - len(take)]
         packs.append([pending[i] for i in take])
         pending = [p for i, p in enumerate(pending) if i not in take]
         keys = [k for i, k in enumerate(keys) if i not in take]

@@ -304,26 +304,35 @@ class EnsemblePack:
         """All gradient updates due after one environment step; returns the number of update rounds."""
         if self.mixed:
             return self._train_step_mixed(buffer, gens)
-        due = []
-        for g in self.groups:
-            g.credit += g.replay_steps
-            k = g.credit // g.batch
-            g.credit -= k * g.batch
-            due.append(k)
+        due = self._due()
         rounds = max(due)
         for r in range(rounds):
             batch = buffer.sample(self.batch_max, gens)
             common = batch.head(self.batch_min)
             tds = [g.update(batch.head(g.batch), self._noise(g, g.batch))[:, :self.batch_min] if r < k
                    else g.td(common, self._noise(g, self.batch_min)) for g, k in zip(self.groups, due)]
-            td = self._rows(tds)  # [R, n, batch_min]
-            if self.any_env_units:
-                # The authors' later correction: TD errors in env reward units.
-                td = torch.where(self.env_units.reshape(-1, 1, 1), td / self.reward_scale, td)
-            self.critic_weights.record(td)
-            if self.critic_weights.any_learn:
-                self.critic_weights.step(td)  # Eq. 10
+            self._weight_round(self._rows(tds))
         return rounds
+
+    def _due(self) -> list[int]:
+        # Each program's gradient updates due after this env step; a fractional rate keeps its credit.
+        due = []
+        for g in self.groups:
+            g.credit += g.replay_steps
+            k = g.credit // g.batch
+            g.credit -= k * g.batch
+            due.append(k)
+        return due
+
+    def _weight_round(self, td: torch.Tensor, rows: np.ndarray | None = None) -> None:
+        # One round's TD errors [R, n, batch_min] into the |TD| record and W's Adam step (Eq. 10), of every
+        # run or of the listed ``rows`` only.
+        if self.any_env_units:
+            # The authors' later correction: TD errors in env reward units.
+            td = torch.where(self.env_units.reshape(-1, 1, 1), td / self.reward_scale, td)
+        self.critic_weights.record(td, rows)
+        if self.critic_weights.any_learn:
+            self.critic_weights.step(td, rows)  # Eq. 10
 
     def _train_step_mixed(self, buffer: ReplayBuffer, gens: torch.Generator | Sequence[torch.Generator]) -> int:
         """:meth:`train_step` for a pack across ensembles: each run makes its own number of update rounds.
@@ -332,12 +341,7 @@ class EnsemblePack:
         batch from its own stream, its programs due update, the rest give TD errors, and its W steps. A run
         whose rounds are done for this step draws nothing and its W does not move; a program whose runs are
         all done is skipped."""
-        due = []
-        for g in self.groups:
-            g.credit += g.replay_steps
-            k = g.credit // g.batch
-            g.credit -= k * g.batch
-            due.append(k)
+        due = self._due()
         rounds_of = np.array([max(due[k] for k in ks) for ks in self._programs_of])
         rounds = int(rounds_of.max())
         gens = [gens] if isinstance(gens, torch.Generator) else list(gens)
@@ -353,13 +357,8 @@ class EnsemblePack:
                     tds.append(g.td(self._batch_in(common, k)))
                 else:
                     tds.append(torch.zeros(g.e * g.runs, self.batch_min, device=self.device))
-            td = self._rows(tds)  # [R, n, batch_min]; the rows of runs that are done are never read
-            if self.any_env_units:
-                td = torch.where(self.env_units.reshape(-1, 1, 1), td / self.reward_scale, td)
-            rows = np.flatnonzero(active)
-            self.critic_weights.record(td, rows)
-            if self.critic_weights.any_learn:
-                self.critic_weights.step(td, rows)  # Eq. 10
+            # [R, n, batch_min]; the rows of runs that are done are never read
+            self._weight_round(self._rows(tds), np.flatnonzero(active))
         return rounds
 
     def _noise(self, g: DDPGGroup, b: int) -> tuple[torch.Tensor, ...]:
