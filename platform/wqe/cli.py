@@ -149,7 +149,7 @@ def train(
             group, member_list = members_for(info.key, group, seed, size, half)
         except ValueError as err:
             fail(str(err))
-        typer.echo(f"members: group {group} ({len(member_list)} members)")
+        typer.echo(f"members: group {group} ({len(member_list)} member{'' if len(member_list) == 1 else 's'})")
     if threads < 1:
         fail("--threads must be at least 1")
     cfgs = [cfg.model_copy(update={"seed": seed + k}) for k in range(seeds)]
