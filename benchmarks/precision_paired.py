@@ -10,11 +10,12 @@ test returns, the paper's metric), the paired difference bf16 - fp32 with its St
 the CI lies inside the bound.
 
 The bound, fixed before any run: +-5% of what fp32 learns, ``0.05 * (mean fp32 final - mean fp32 first test)``
-(the first test is the untrained ensemble). Why 5%: it is well under the seed-to-seed spread of these runs
-(a pair of seeds differs by more), and under the differences the paper draws conclusions from (its aggregations
-differ by 10-40% of the learned return); a precision that moves performance by less than 5% of the learning
-cannot change which method wins a table. A CI inside the bound says "no difference that matters, measured";
-a CI that crosses it says the sample cannot tell, and bf16 stays opt-in.
+(the first test is the untrained ensemble). Why 5%: a precision that moves performance by less than 5% of
+the learning cannot change which method wins a table of the paper's (its aggregations differ by 10-40% of the
+learned return). On a task whose seeds agree closely this bound can exceed the seed-to-seed spread (pendulum
+best_single: bound 197, seed sd 76), so read the CI's own width too: it says how large a difference the
+sample rules out. A CI inside the bound says "no difference that matters, measured"; a CI that crosses it says
+the sample cannot tell, and bf16 stays opt-in.
 """
 
 from __future__ import annotations
