@@ -198,8 +198,8 @@ class EnsemblePack:
             nets = [torch.cat(layer) for layer in zip(*[p[0] for p in parts])], \
                 [torch.cat(layer) for layer in zip(*[p[1] for p in parts])]
             configs = [members[r][i] for r, i in rs]
-            for row, ri in enumerate(rs):
-                position[ri] = sum(g.e * g.runs for g in self.groups) + row
+            start = len(position)  # the rows so far, in program order
+            position.update({ri: start + row for row, ri in enumerate(rs)})
             self.groups.append(DDPGGroup(configs, [0], len(rs), *nets, self.action_scale, self.device,
                                          self.action_center, precision=precision))
             self._row_runs.append(torch.as_tensor([r for r, _ in rs], device=self.device))

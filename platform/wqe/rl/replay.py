@@ -73,12 +73,7 @@ class ReplayBuffer:
     def sample(self, n: int, gens: torch.Generator | Sequence[torch.Generator]) -> Batch:
         """n transitions per run, drawn uniformly with replacement with that run's generator: ``[R, n, ...]``."""
         gens = [gens] if isinstance(gens, torch.Generator) else list(gens)
-        if len(gens) != self.runs:
-            raise ValueError(f"{len(gens)} generators for {self.runs} runs")
-        idx = torch.stack([torch.randint(0, self.size, (n,), generator=g) for g in gens]).to(self.device)
-        rows = self._rows
-        return Batch(self.obs[rows, idx], self.act[rows, idx], self.rew[rows, idx], self.next_obs[rows, idx],
-                     self.not_done[rows, idx])
+        return self.sample_sizes([n] * self.runs, gens)
 
 
     def sample_sizes(self, sizes: Sequence[int], gens: Sequence[torch.Generator]) -> Batch:

@@ -24,12 +24,12 @@ class _VectorAdam:
     def __init__(self, shape: tuple[int, ...], lr: np.ndarray | float, b1: float = 0.9, b2: float = 0.999,
                  eps: float = 1e-8) -> None:
         self.lr, self.b1, self.b2, self.eps = lr, b1, b2, eps
-        self.m, self.v, self.t = np.zeros(shape), np.zeros(shape), 0
+        self.m, self.v = np.zeros(shape), np.zeros(shape)
         self.t_rows = np.zeros(shape[0], dtype=np.int64)  # each row's own step count (rows may step apart)
 
     def step_rows(self, x: np.ndarray, g: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """Return ``x`` (the listed rows of the parameter) after one Adam step of those rows only, each with its
-        own step count: the same arithmetic, row by row, as :meth:`step` of a parameter of those rows alone."""
+        own step count (runs of a pack across ensembles make different numbers of W steps)."""
         self.t_rows[rows] += 1
         m = self.b1 * self.m[rows] + (1 - self.b1) * g
         v = self.b2 * self.v[rows] + (1 - self.b2) * g * g
@@ -38,16 +38,6 @@ class _VectorAdam:
         c2 = np.array([1 - self.b2**int(t) for t in self.t_rows[rows]]).reshape(-1, 1)
         lr = self.lr[rows] if np.ndim(self.lr) else self.lr
         return x - lr * (m / c1) / (np.sqrt(v / c2) + self.eps)
-
-    def step(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
-        """Return x after one Adam step along gradient g (every row)."""
-        self.t += 1
-        self.t_rows += 1
-        self.m = self.b1 * self.m + (1 - self.b1) * g
-        self.v = self.b2 * self.v + (1 - self.b2) * g * g
-        m_hat = self.m / (1 - self.b1**self.t)
-        v_hat = self.v / (1 - self.b2**self.t)
-        return x - self.lr * m_hat / (np.sqrt(v_hat) + self.eps)
 
 
 class CriticWeights:
@@ -74,28 +64,21 @@ class CriticWeights:
     def step(self, td: torch.Tensor, rows: np.ndarray | None = None) -> None:
         """One Adam step of Eq. 10 on the TD errors ``[R, n, B]`` (no gradient reaches the critics); with
         ``rows``, of those runs only (a pack across ensembles, whose runs make different numbers of rounds)."""
-        d = td.detach().double().cpu().square().sum(dim=-1).numpy()
+        rows = np.arange(self.runs) if rows is None else rows
+        d = td.detach().double().cpu().square().sum(dim=-1).numpy()[rows]
         d = np.minimum(np.nan_to_num(d, nan=TD_SQ_CAP, posinf=TD_SQ_CAP), TD_SQ_CAP)
-        if rows is not None:
-            w_raw = self.w_raw[rows]
-            w = aggregation.critic_weights(w_raw).numpy()
-            stepped = self.adam.step_rows(w_raw, w * (d[rows] - (w * d[rows]).sum(axis=-1, keepdims=True)), rows)
-            self.w_raw[rows] = np.where(self.learn[rows, None], stepped, w_raw)
-            return
-        w = aggregation.critic_weights(self.w_raw).numpy()
+        w_raw = self.w_raw[rows]
+        w = aggregation.critic_weights(w_raw).numpy()
         # dL/dW_raw_j = w_j (D_j - sum_i w_i D_i), the softmax Jacobian applied to D.
-        stepped = self.adam.step(self.w_raw, w * (d - (w * d).sum(axis=-1, keepdims=True)))
-        self.w_raw = np.where(self.learn[:, None], stepped, self.w_raw)
+        stepped = self.adam.step_rows(w_raw, w * (d - (w * d).sum(axis=-1, keepdims=True)), rows)
+        self.w_raw[rows] = np.where(self.learn[rows, None], stepped, w_raw)
 
     def record(self, td: torch.Tensor, rows: np.ndarray | None = None) -> None:
         """Add one round's mean |TD error| per critic ``[R, n, B]`` to the record shown at test points (with
         ``rows``: of those runs only)."""
-        if rows is not None:
-            self.td_abs_sum[rows] += td[torch.as_tensor(rows, device=td.device)].abs().mean(dim=-1).double().cpu().numpy()
-            self.td_count[rows] += 1
-            return
-        self.td_abs_sum += td.abs().mean(dim=-1).double().cpu().numpy()
-        self.td_count += 1
+        rows = np.arange(self.runs) if rows is None else rows
+        self.td_abs_sum[rows] += td.abs().mean(dim=-1).double().cpu().numpy()[rows]
+        self.td_count[rows] += 1
 
     def pop_mean_abs_td(self, rows: Sequence[int] | None = None) -> list[list[float]]:
         """Each run's mean |TD error| per critic since its last pop (NaN before any update), then reset.
