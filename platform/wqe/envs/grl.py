@@ -159,6 +159,13 @@ class BatchPendulum:
         self.f = pendulum_derivative(self.p)
         self.state = np.zeros((n, 2))
 
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in vars(self).items() if k != "f"}  # the derivative is rebuilt from the params
+
+    def __setstate__(self, state: dict) -> None:
+        vars(self).update(state)
+        self.f = pendulum_derivative(self.p)
+
     def reset(self, rng: np.random.Generator | Sequence[np.random.Generator]) -> np.ndarray:
         """Start hanging down at rest (paper); ``random_start`` draws theta uniformly (GRL training).
 
@@ -194,6 +201,13 @@ class BatchCartPole:
         self.action_high = np.array([self.p.max_force])
         self.f = cartpole_derivative(self.p, dynamics)
         self.state = np.zeros((n, 4))
+
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in vars(self).items() if k != "f"}  # the derivative is rebuilt from the params
+
+    def __setstate__(self, state: dict) -> None:
+        vars(self).update(state)
+        self.f = cartpole_derivative(self.p, self.dynamics)
 
     def reset(self, rng: np.random.Generator | Sequence[np.random.Generator]) -> np.ndarray:
         """x = 0, theta = pi + U[-0.05, 0.05), velocities 0 (GRL, train and test alike); one rng or one per row."""

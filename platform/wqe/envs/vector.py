@@ -17,6 +17,7 @@ or a non-finite number from the task ends that run (``info["wqe_error"]``), not 
 
 from __future__ import annotations
 
+import pickle
 from functools import partial
 from typing import Any, Literal, Sequence
 
@@ -31,6 +32,55 @@ from wqe.envs import first_line, make_env
 from wqe.envs.grl import GRLSwingupEnv
 
 VectorKind = Literal["sync", "async"]
+
+
+class CheckpointUnsupported(RuntimeError):
+    """This task's state cannot be saved (something in it does not pickle); the message is one line."""
+
+
+def _is(value: Any, module: str, *names: str) -> bool:
+    # By name, so that a task that is not MuJoCo never imports mujoco.
+    return type(value).__module__.startswith(module) and type(value).__name__ in names
+
+
+def env_state(env: gym.Env) -> bytes:
+    """Everything a task and its wrappers hold, as bytes: each layer's attributes (MuJoCo's ``MjData``
+    whole, so that even the kinematics a task reads from the last substep come back; the constant model and
+    renderer left out). Restored by :func:`load_env_state` into a copy built the same way, the copy goes on
+    exactly as the original would (gymnasium's MuJoCo tasks pickle by constructor arguments only, so
+    pickling the env itself would lose the episode)."""
+    layers = []
+    layer: Any = env
+    while True:
+        layers.append({k: v for k, v in vars(layer).items()
+                       if k != "env" and not _is(v, "mujoco", "MjModel")
+                       and not _is(v, "gymnasium.envs.mujoco", "MujocoRenderer", "BaseRender")})
+        if not isinstance(layer, gym.Wrapper):
+            break
+        layer = layer.env
+    try:
+        return pickle.dumps(layers, protocol=pickle.HIGHEST_PROTOCOL)
+    except Exception as err:  # noqa: BLE001 - any object a task holds may refuse
+        raise CheckpointUnsupported(f"the task's state does not pickle ({type(err).__name__}: "
+                                    f"{first_line(err)})") from None
+
+
+def load_env_state(env: gym.Env, blob: bytes) -> None:
+    """Put a state saved by :func:`env_state` back into ``env`` (built as the saved one was)."""
+    layers = pickle.loads(blob)
+    layer: Any = env
+    for saved in layers:
+        for k, v in saved.items():
+            current = vars(layer).get(k)
+            if _is(v, "mujoco", "MjData") and current is not None:
+                import mujoco
+
+                mujoco.mj_copyData(current, layer.model, v)  # in place: the task's views of data stay valid
+            else:
+                vars(layer)[k] = v
+        if not isinstance(layer, gym.Wrapper):
+            break
+        layer = layer.env
 
 
 class Contained(gym.Wrapper):
@@ -67,6 +117,16 @@ class Contained(gym.Wrapper):
             except Exception as err:  # noqa: BLE001 - a task's error ends its run, never the pack
                 self._fail("reset", err)
         return self._zero.copy(), {"wqe_error": self.error}
+
+    @property
+    def wqe_state(self) -> bytes:
+        """This copy's whole state (:func:`env_state`); set it to restore (gymnasium's vector envs reach
+        sub-envs by attribute, also across processes)."""
+        return env_state(self)
+
+    @wqe_state.setter
+    def wqe_state(self, blob: bytes) -> None:
+        load_env_state(self, blob)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Step the task; a failed copy answers with a terminal zero transition and its error."""
@@ -118,6 +178,21 @@ class GRLVectorEnv(VectorEnv):
         self._t = 0
         return self.batch.reset(self._rngs).astype(np.float32), {}
 
+    def row_states(self) -> list[bytes]:
+        """Each copy's state: its physical state, its random stream and the episode's step."""
+        return [pickle.dumps({"state": self.batch.state[r].copy(), "rng": self._rngs[r].bit_generator.state,
+                              "t": self._t}) for r in range(self.num_envs)]
+
+    def load_row_states(self, states: Sequence[bytes]) -> None:
+        """Put saved copies' states back (all rows: copies share the episode's step)."""
+        loaded = [pickle.loads(b) for b in states]
+        if len({d["t"] for d in loaded}) > 1:
+            raise ValueError("runs resumed into one pack must be at the same step of their episodes")
+        for r, d in enumerate(loaded):
+            self.batch.state[r] = d["state"]
+            self._rngs[r].bit_generator.state = d["rng"]
+        self._t = loaded[0]["t"]
+
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """Apply ``[R, act]`` actions; at the time limit every copy resets and ``final_obs`` holds the last."""
         obs, reward = self.batch.step(np.asarray(actions, dtype=np.float64))
@@ -148,6 +223,22 @@ def make_vector(name: str, runs: int, modules: Sequence[str] = (), kind: VectorK
     if kind == "async":
         return AsyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
     return SyncVectorEnv(fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def vector_states(env: VectorEnv) -> list[bytes]:
+    """Every copy's whole state, one per run (raises :class:`CheckpointUnsupported` for a task that cannot be
+    saved)."""
+    if isinstance(env, GRLVectorEnv):
+        return env.row_states()
+    return list(env.get_attr("wqe_state"))
+
+
+def load_vector_states(env: VectorEnv, states: Sequence[bytes]) -> None:
+    """Put every copy's saved state back (one per run, in the pack's order)."""
+    if isinstance(env, GRLVectorEnv):
+        env.load_row_states(states)
+    else:
+        env.set_attr("wqe_state", list(states))
 
 
 def final_observations(next_obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:

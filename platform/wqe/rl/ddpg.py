@@ -9,6 +9,8 @@ written for one member with plain modules, and the tests hold the two equal.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -143,3 +145,36 @@ class DDPGGroup:
         """The four stacked networks by name."""
         return {"actor": self.actor, "critic": self.critic,
                 "actor_target": self.actor_target, "critic_target": self.critic_target}
+
+    def optimizers(self) -> dict[str, BatchedAdam]:
+        """The group's Adams by name."""
+        return {"actor": self.opt_actor, "critic": self.opt_critic}
+
+    def state_tensors(self) -> dict[str, Params]:
+        """Every stacked tensor that learning changes (networks, and e.g. SAC's log alpha), by name."""
+        return self.parameters()
+
+    def row_state(self, row: int) -> dict[str, Any]:
+        """One member's whole learning state (its networks, targets and Adam moments; the group's update
+        counters, which every member of the group shares): what a checkpoint keeps of it."""
+        return {"tensors": {k: [p.detach()[row].clone() for p in ps] for k, ps in self.state_tensors().items()},
+                "adam": {k: opt.row_state(row) for k, opt in self.optimizers().items()},
+                "n_updates": self.n_updates, "credit": self.credit}
+
+    @torch.no_grad()
+    def load_row_state(self, row: int, state: dict[str, Any]) -> None:
+        """Put one member's saved state back into its row, in place. The caller refreshes the precision
+        copies once every row is loaded (:meth:`loaded`)."""
+        for k, ps in self.state_tensors().items():
+            saved = state["tensors"][k]
+            if len(saved) != len(ps) or any(s.shape != p.shape[1:] for s, p in zip(saved, ps)):
+                raise ValueError(f"checkpoint does not fit this member: its {k} has other shapes")
+            for p, s in zip(ps, saved):
+                p.detach()[row].copy_(s)
+        for k, opt in self.optimizers().items():
+            opt.load_row_state(row, state["adam"][k])
+        self.n_updates, self.credit = int(state["n_updates"]), int(state["credit"])
+
+    def loaded(self) -> None:
+        """After loading rows: refresh the low-precision copies from the loaded masters."""
+        self.mp.refresh_all()

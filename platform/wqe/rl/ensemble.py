@@ -178,6 +178,9 @@ class EnsemblePack:
             self.groups.append(learner(configs, indices, runs, stack(actor), stack(critic), *twin, self.action_scale,
                                        self.device, self.action_center, precision=precision))
         order = [i for g in self.groups for i in g.indices]
+        #: (run, member) -> (program, row in it): where each member's state lives (checkpoints).
+        self._member_rows = {(r, i): (k, r * g.e + j) for k, g in enumerate(self.groups)
+                             for r in range(runs) for j, i in enumerate(g.indices)}
         self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
 
     def _build_mixed(self, members: Sequence[Sequence[MemberConfig]], inits: list[dict], precision: str) -> None:
@@ -191,6 +194,7 @@ class EnsemblePack:
             for i, m in enumerate(ms):
                 rows.setdefault(shape_key(m), []).append((r, i))
         self.groups, self._row_runs, position = [], [], {}
+        self._member_rows = {}
         for key, rs in rows.items():
             runs_in = list(dict.fromkeys(r for r, _ in rs))
             # Each run's members of this shape, in its own order: its initialised stack for this shape.
@@ -200,6 +204,7 @@ class EnsemblePack:
             configs = [members[r][i] for r, i in rs]
             start = len(position)  # the rows so far, in program order
             position.update({ri: start + row for row, ri in enumerate(rs)})
+            self._member_rows.update({ri: (len(self.groups), row) for row, ri in enumerate(rs)})
             self.groups.append(DDPGGroup(configs, [0], len(rs), *nets, self.action_scale, self.device,
                                          self.action_center, precision=precision))
             self._row_runs.append(torch.as_tensor([r for r, _ in rs], device=self.device))
@@ -372,6 +377,38 @@ class EnsemblePack:
     def pop_mean_abs_td(self, rows: Sequence[int] | None = None) -> list[list[float]]:
         """Each run's (or the listed runs') mean |TD error| per critic since its last pop, then reset."""
         return self.critic_weights.pop_mean_abs_td(rows)
+
+    # ------------------------------------------------------------------------------------------ checkpoints
+    def run_state(self, r: int) -> dict[str, Any]:
+        """Run r's whole learning state, member by member in its own order, and its W and noise streams: a
+        checkpoint of one run that loads into any pack the run can join (:meth:`load_run_state`)."""
+        members = []
+        for i in range(self.n):
+            k, row = self._member_rows[(r, i)]
+            members.append(self.groups[k].row_state(row))
+        return {"members": members, "weights": self.critic_weights.row_state(r),
+                "noise_gen": self.noise_gens[r].get_state(), "sample_gen": self.sample_gens[r].get_state()}
+
+    def load_run_states(self, states: dict[int, dict[str, Any]]) -> None:
+        """Load saved runs' states into their rows (``{run: run_state}``). Every program's update counters are
+        shared by its rows, so every run of the pack is loaded, each saved at the same point of training."""
+        if sorted(states) != list(range(self.runs)):
+            raise ValueError("a pack resumes all its runs from checkpoints, or none")
+        shared: dict[int, tuple] = {}
+        for r, st in states.items():
+            if len(st["members"]) != self.n:
+                raise ValueError(f"checkpoint has {len(st['members'])} members, this run has {self.n}")
+            for i, ms in enumerate(st["members"]):
+                k, row = self._member_rows[(r, i)]
+                counters = (ms["n_updates"], ms["credit"], tuple(a["t"] for a in ms["adam"].values()))
+                if shared.setdefault(k, counters) != counters:
+                    raise ValueError("runs resumed into one pack must come from the same point of training")
+                self.groups[k].load_row_state(row, ms)
+            self.critic_weights.load_row_state(r, st["weights"])
+            self.noise_gens[r].set_state(st["noise_gen"])
+            self.sample_gens[r].set_state(st["sample_gen"])
+        for g in self.groups:
+            g.loaded()
 
 
 class OneRunEnsemble:

@@ -13,7 +13,7 @@ Initialisation is Keras' default, which the authors used: Glorot-uniform kernels
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import torch
 
@@ -201,6 +201,10 @@ class Precision:
         """The network's weights for a forward pass without gradient to them (targets, a frozen critic)."""
         return self._const[name]
 
+    def refresh_all(self) -> None:
+        """Refresh every tracked network's copies (after its masters were loaded from a checkpoint)."""
+        self.refresh(*self._masters)
+
     @torch.no_grad()
     def refresh(self, *names: str) -> None:
         """Copy the named masters into their low-precision copies (after the masters changed)."""
@@ -248,3 +252,14 @@ class BatchedAdam:
             gs = [per[i] for per in split for i in idx]
             torch._fused_adam_(ps, gs, ms, vs, [], [self.step_t] * len(ps), lr=x, beta1=self.b1, beta2=self.b2,
                                weight_decay=0.0, eps=self.eps, amsgrad=False, maximize=False)
+
+    def row_state(self, row: int) -> dict[str, Any]:
+        """One member's Adam state (its moments, the shared step count), for a checkpoint."""
+        return {"t": self.t, "m": [m[row].clone() for m in self.m], "v": [v[row].clone() for v in self.v]}
+
+    @torch.no_grad()
+    def load_row_state(self, row: int, state: dict[str, Any]) -> None:
+        """Put one member's saved Adam state back (in place: the fused kernel's views stay valid)."""
+        for dst, src in zip(self.m + self.v, state["m"] + state["v"]):
+            dst[row].copy_(src)
+        self.t = int(state["t"])

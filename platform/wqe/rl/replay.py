@@ -8,7 +8,7 @@ time limit (none of the paper's four tasks terminates, so in practice every tran
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -35,6 +35,8 @@ class ReplayBuffer:
     No Python object per transition. Runs in a lockstep pack add one transition each per step, so all rows
     have the same size and position; each run samples with its own generator.
     """
+
+    FIELDS = ("obs", "act", "rew", "next_obs", "not_done")
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu",
                  runs: int = 1) -> None:
@@ -75,6 +77,20 @@ class ReplayBuffer:
         gens = [gens] if isinstance(gens, torch.Generator) else list(gens)
         return self.sample_sizes([n] * self.runs, gens)
 
+    def run_state(self, r: int) -> dict[str, Any]:
+        """Run r's stored transitions (only the filled slots) and the ring's position, for a checkpoint."""
+        n = self.size
+        return {"size": n, "pos": self.pos, "capacity": self.capacity,
+                **{k: getattr(self, k)[r, :n].cpu().clone() for k in self.FIELDS}}
+
+    def load_run_state(self, r: int, state: dict[str, Any]) -> None:
+        """Put run r's saved transitions back. The runs of a pack share size and position, so they must agree."""
+        if state["capacity"] != self.capacity:
+            raise ValueError(f"checkpoint's replay capacity {state['capacity']} differs from {self.capacity}")
+        n = int(state["size"])
+        for k in self.FIELDS:
+            getattr(self, k)[r, :n] = state[k].to(self.device)
+        self.size, self.pos = n, int(state["pos"])
 
     def sample_sizes(self, sizes: Sequence[int], gens: Sequence[torch.Generator]) -> Batch:
         """``sizes[r]`` transitions of run r, drawn as :meth:`sample` draws them (``sizes[r] = 0``: none, its
@@ -113,3 +129,12 @@ class OUNoise:
         sg = self.sigma if sigma is None else sigma
         self.x = self.x - th * self.x + sg * self.rng.standard_normal(self.x.shape)
         return self.x.copy()
+
+    def state(self) -> dict[str, Any]:
+        """The process's value and its random stream, for a checkpoint."""
+        return {"x": self.x.copy(), "rng": self.rng.bit_generator.state}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Put a saved value and stream back."""
+        self.x = np.array(state["x"], dtype=np.float64)
+        self.rng.bit_generator.state = state["rng"]

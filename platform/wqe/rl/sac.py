@@ -116,3 +116,11 @@ class SACGroup(TwinCriticGroup):
     def parameters(self) -> dict[str, Params]:
         """The stacked networks by name (no actor target)."""
         return {k: v for k, v in super().parameters().items() if k != "actor_target"}
+
+    def optimizers(self) -> dict[str, BatchedAdam]:
+        """The group's Adams by name (with the entropy coefficient's)."""
+        return {**super().optimizers(), "alpha": self.opt_alpha}
+
+    def state_tensors(self) -> dict[str, Params]:
+        """The networks and log alpha."""
+        return {**super().state_tensors(), "log_alpha": [self.log_alpha]}

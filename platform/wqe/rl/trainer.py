@@ -29,20 +29,30 @@ Choices where the paper is silent (docs/method.md lists them with what the autho
 
 from __future__ import annotations
 
+import hashlib
+import json
+import logging
 import math
 import time
 from dataclasses import asdict, dataclass, field
-from typing import Any, Protocol, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 import torch
 
 from wqe.envs import eval_options, resolve_env
-from wqe.envs.vector import errors, final_observations, make_contained, make_vector
+from wqe.envs.vector import (CheckpointUnsupported, env_state, errors, final_observations, load_env_state,
+                             load_vector_states, make_contained, make_vector, vector_states)
 from wqe.measure import performance
 from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
 from wqe.rl.ensemble import EnsemblePack, Layout, shape_key
 from wqe.rl.replay import OUNoise, ReplayBuffer
+
+#: Seconds between checkpoints by default (``WQE_CHECKPOINT_SECONDS`` and the workers' option set it).
+CHECKPOINT_SECONDS = 600.0
+#: The layout of a checkpoint's run state; a file of another format restarts its run clean.
+STATE_FORMAT = 1
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -97,11 +107,37 @@ def _json_safe(x: Any) -> Any:
 
 
 class Callback(Protocol):
-    """Receives progress as the run goes (the CLI's progress bar, a study's store writer)."""
+    """Receives progress as the run goes (the CLI's progress bar, a study's store writer).
+
+    A callback may also have ``on_checkpoint() -> bool``: called just before the run's checkpoint is written,
+    it makes everything reported so far durable (a study writes it to the store) and answers whether the
+    checkpoint may be written (False: this run is no longer ours to save)."""
 
     def on_episode(self, rec: EpisodeRecord) -> None: ...
 
     def on_test(self, point: TestRecord) -> None: ...
+
+
+@dataclass
+class Checkpointing:
+    """Where a pack's runs save their state, how often, and the states they resume from.
+
+    ``save(i, state)`` stores run i's state (``wqe.rl.checkpoint.RunCheckpoint.save`` in a study);
+    ``resume[i]`` is run i's saved state or None. A pack resumes all its runs or none, all from one step.
+    ``clock`` is the time source the interval is measured on (tests pass their own)."""
+
+    save: Callable[[int, dict[str, Any]], Any] | None = None
+    every_s: float = CHECKPOINT_SECONDS
+    resume: Sequence[dict[str, Any] | None] | None = None
+    clock: Callable[[], float] = time.monotonic
+
+
+def run_identity(config: TrainConfig, members: Sequence[MemberConfig]) -> str:
+    """A digest of everything that defines a run (its config with the seed, every member): a checkpoint
+    resumes only the run it was written by."""
+    text = json.dumps([config.model_dump(mode="json"), [m.model_dump(mode="json") for m in members]],
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def resolve_device(device: str) -> torch.device:
@@ -134,17 +170,21 @@ def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> tuple:
 
 
 def train(config: TrainConfig, members: list[MemberConfig], device: str = "auto",
-          callback: Callback | None = None, layout: Layout = "group") -> RunResult:
+          callback: Callback | None = None, layout: Layout = "group",
+          checkpointing: Checkpointing | None = None) -> RunResult:
     """Train one ensemble as ``config`` says and return its curves and performance."""
-    return train_runs([config], [members], device, [callback], layout)[0]
+    return train_runs([config], [members], device, [callback], layout, checkpointing)[0]
 
 
 def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[MemberConfig]], device: str = "auto",
-               callbacks: Sequence[Callback | None] | None = None, layout: Layout = "group") -> list[RunResult]:
+               callbacks: Sequence[Callback | None] | None = None, layout: Layout = "group",
+               checkpointing: Checkpointing | None = None) -> list[RunResult]:
     """Train R runs in lockstep in this process (one pack); returns each run's result, in order.
 
     Every run keeps its own random streams, replay buffer, noise, W and aggregation, so its numbers do not
     depend on which runs share the pack beyond float rounding. The runs must agree on :func:`pack_key`.
+    With ``checkpointing``, runs save their state every ``every_s`` seconds and a pack given saved states
+    goes on from them: the result (curves, W trace, performance) is the uninterrupted run's, bit for bit.
     """
     if not configs or len(configs) != len(members):
         raise ValueError("one member list per run config, and at least one run")
@@ -157,7 +197,8 @@ def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[Member
     torch.set_flush_denormal(True)  # Adam moments of dead ReLUs go subnormal; flushing gave 1.35-1.7x here
     try:
         return _train(list(configs), [list(m) for m in members], device,
-                      list(callbacks) if callbacks is not None else [None] * len(configs), layout)
+                      list(callbacks) if callbacks is not None else [None] * len(configs), layout,
+                      checkpointing or Checkpointing())
     finally:
         torch.set_flush_denormal(flushed)  # the processor flag is global: leave the caller's setting as it was
 
@@ -177,7 +218,7 @@ def _stream_seeds(seed: int) -> list[int]:
 
 
 def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device: str,
-           callbacks: list[Callback | None], layout: Layout) -> list[RunResult]:
+           callbacks: list[Callback | None], layout: Layout, checkpointing: Checkpointing) -> list[RunResult]:
     dev = resolve_device(device)
     cfg0, runs = configs[0], len(configs)
     info = resolve_env(cfg0.env, cfg0.env_modules)
@@ -193,7 +234,7 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
         env.close()
         raise
     try:
-        return _loop(configs, members, dev, callbacks, layout, env, test_envs, streams)
+        return _loop(configs, members, dev, callbacks, layout, env, test_envs, streams, checkpointing)
     finally:
         env.close()
         for e in test_envs:
@@ -202,7 +243,7 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
 
 def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: torch.device,
           callbacks: list[Callback | None], layout: Layout, env: Any, test_envs: list[Any],
-          seeds: tuple) -> list[RunResult]:
+          seeds: tuple, ckpt: Checkpointing) -> list[RunResult]:
     cfg0, runs = configs[0], len(configs)
     s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps, s_learn, s_sample = seeds
     obs_dim = int(np.prod(env.single_observation_space.shape))
@@ -272,11 +313,78 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             if callbacks[i]:
                 callbacks[i].on_test(point)
 
+    identities = [run_identity(c, ms) for c, ms in zip(configs, members)]
+
+    def capture(i: int, env_blob: bytes) -> dict[str, Any]:
+        # Run i's whole state at a step boundary: resuming from it is the next loop iteration of this run.
+        return {"format": STATE_FORMAT, "identity": identities[i], "step": step, "episodes": int(episodes[i]),
+                "ret": float(ret[i]), "obs": np.array(obs[i], copy=True),
+                "wall_seconds": prior_wall[i] + time.perf_counter() - started,
+                "curves": {"episodes": [asdict(e) for e in results[i].episodes],
+                           "tests": [asdict(t) for t in results[i].tests]},
+                "ensemble": pack.run_state(i), "replay": buffer.run_state(i),
+                "streams": {"replay": replay_gens[i].get_state(), "policy": policy_rngs[i].bit_generator.state,
+                            "noise": noises[i].state(), "epsilon": eps_rngs[i].bit_generator.state},
+                "env": env_blob, "test_env": env_state(test_envs[i])}
+
+    def restore(states: list[dict[str, Any]]) -> int:
+        for i, st in enumerate(states):
+            if st.get("format") != STATE_FORMAT or st.get("identity") != identities[i]:
+                raise ValueError(f"run {i}: the checkpoint is of another format or another run configuration")
+        if len({st["step"] for st in states}) > 1:
+            raise ValueError("runs resumed into one pack must come from the same step")
+        pack.load_run_states(dict(enumerate(st["ensemble"] for st in states)))
+        for i, st in enumerate(states):
+            buffer.load_run_state(i, st["replay"])
+            replay_gens[i].set_state(st["streams"]["replay"])
+            policy_rngs[i].bit_generator.state = st["streams"]["policy"]
+            noises[i].load_state(st["streams"]["noise"])
+            eps_rngs[i].bit_generator.state = st["streams"]["epsilon"]
+            load_env_state(test_envs[i], st["test_env"])
+            episodes[i], ret[i], obs[i], prior_wall[i] = st["episodes"], st["ret"], st["obs"], st["wall_seconds"]
+            results[i].episodes = [EpisodeRecord(**e) for e in st["curves"]["episodes"]]
+            results[i].tests = [TestRecord(**t) for t in st["curves"]["tests"]]
+        load_vector_states(env, [st["env"] for st in states])
+        return int(states[0]["step"])
+
+    def checkpoint() -> None:
+        # Everything reported so far is made durable first (on_checkpoint), then each run's state is
+        # written: a kill between the two leaves points past the old checkpoint, which a resume replaces.
+        try:
+            blobs = vector_states(env)
+        except CheckpointUnsupported as err:
+            log.warning("checkpoints are off for this pack: %s", err)
+            ckpt.save = None
+            return
+        for i in np.flatnonzero(alive):
+            hook = getattr(callbacks[i], "on_checkpoint", None)
+            if hook is not None and not hook():
+                continue
+            try:
+                ckpt.save(int(i), capture(int(i), blobs[i]))
+            except CheckpointUnsupported as err:
+                log.warning("checkpoints are off for this pack: %s", err)
+                ckpt.save = None
+                return
+            except OSError as err:  # a full disk costs the run its protection, not its training
+                log.warning("run %d of the pack: checkpoint at step %d not written: %s", i, step, err)
+
     episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per run
-    step = 0
-    test(0, episodes, list(range(runs)), first=True)
-    obs, _ = env.reset(seed=list(s_env))
     ret = np.zeros(runs)
+    prior_wall = np.zeros(runs)  # training seconds before the checkpoint this call resumed from
+    resume = list(ckpt.resume) if ckpt.resume is not None else [None] * runs
+    if len(resume) != runs:
+        raise ValueError("one resume state (or None) per run")
+    if any(st is not None for st in resume):
+        if any(st is None for st in resume):
+            raise ValueError("a pack resumes all its runs from checkpoints, or none")
+        obs = np.zeros((runs, obs_dim), dtype=np.float32)
+        step = restore(resume)
+    else:
+        step = 0
+        test(0, episodes, list(range(runs)), first=True)
+        obs, _ = env.reset(seed=list(s_env))
+    last_checkpoint = ckpt.clock()
     while step < cfg0.steps and alive.any():
         actor = episodes % n  # alternate mode: member e mod n acts for the run's whole episode e
         if len(buffer) < observation_steps:
@@ -320,12 +428,15 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             due = [i for i in range(runs) if alive[i]]
         if due:
             test(step, episodes, due)
+        if ckpt.save is not None and step < cfg0.steps and ckpt.clock() - last_checkpoint >= ckpt.every_s:
+            checkpoint()
+            last_checkpoint = ckpt.clock()
 
     wall = time.perf_counter() - started
-    for res, c in zip(results, configs):
+    for i, (res, c) in enumerate(zip(results, configs)):
         res.steps = step if res.error is None else res.steps
         res.performance = performance(res.tests, c.metric_window) if res.error is None else float("nan")
-        res.wall_seconds = wall
+        res.wall_seconds = prior_wall[i] + wall
     return results
 
 

@@ -64,3 +64,7 @@ class TwinCriticGroup(DDPGGroup):
     def parameters(self) -> dict[str, Params]:
         """The stacked networks by name."""
         return {**super().parameters(), "critic2": self.critic2, "critic2_target": self.critic2_target}
+
+    def optimizers(self) -> dict[str, BatchedAdam]:
+        """The group's Adams by name."""
+        return {**super().optimizers(), "critic2": self.opt_critic2}

@@ -7,7 +7,7 @@ tiny, and a diverged critic's huge or NaN error must still move its weight down 
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -92,3 +92,17 @@ class CriticWeights:
             self.td_abs_sum[r] = 0.0
             self.td_count[r] = 0
         return out
+
+    def row_state(self, r: int) -> dict[str, Any]:
+        """Run r's W_raw, its Adam state and its |TD| record since the last test, for a checkpoint."""
+        return {"w_raw": self.w_raw[r].copy(), "m": self.adam.m[r].copy(), "v": self.adam.v[r].copy(),
+                "t": int(self.adam.t_rows[r]), "td_abs_sum": self.td_abs_sum[r].copy(),
+                "td_count": int(self.td_count[r])}
+
+    def load_row_state(self, r: int, state: dict[str, Any]) -> None:
+        """Put run r's saved W state back."""
+        if np.shape(state["w_raw"]) != (self.n,):
+            raise ValueError(f"checkpoint has W for {np.shape(state['w_raw'])} critics, this run has {self.n}")
+        self.w_raw[r], self.adam.m[r], self.adam.v[r] = state["w_raw"], state["m"], state["v"]
+        self.adam.t_rows[r] = state["t"]
+        self.td_abs_sum[r], self.td_count[r] = state["td_abs_sum"], state["td_count"]
