@@ -93,10 +93,13 @@ def test_expired_lease_is_requeued_then_failed_after_max_attempts(sqlite_url):
         run = s.get(Run, c.run_id)
         s.refresh(run)
         assert run.status == "failed" and "gave up after 3 attempts: its lease expired" in run.error
-        # a restarted attempt starts clean: the stale point of the last attempt is still there only until a claim
+        # a restarted attempt without a checkpoint starts clean: the new owner drops the last attempt's point
         run.status, run.attempts = "pending", 0
         s.commit()
         c = queue.claim(s, "me:1")
+        assert not queue.resume_at(s, c, "not-me:2")  # only the run's owner may
+        assert s.scalar(select(func.count()).select_from(EpisodeReturn).where(EpisodeReturn.run_id == c.run_id)) == 1
+        assert queue.resume_at(s, c, "me:1")
         assert s.scalar(select(func.count()).select_from(EpisodeReturn).where(EpisodeReturn.run_id == c.run_id)) == 0
 
 

@@ -250,6 +250,10 @@ db_app = typer.Typer(no_args_is_help=True, help="Database schema management.")
 app.add_typer(db_app, name="db")
 
 DB_HELP = "database URL (default: $WQE_DB, else sqlite:///wqe.db)"
+CKPT_EVERY_HELP = ("seconds between a run's checkpoints (default: $WQE_CHECKPOINT_SECONDS, else 600; 0: off); an "
+                   "interrupted run resumes from its last one, bit for bit")
+CKPT_DIR_HELP = ("folder of the runs' checkpoints (default: $WQE_CHECKPOINT_DIR, else beside the SQLite file; on a "
+                 "cluster, a path every worker host shares)")
 PACK_HELP = ("runs of one ensemble a worker trains together in lockstep in one process (1: one at a time); "
              "each run needs its own replay buffer, e.g. 168 MB for 1M HalfCheetah steps")
 
@@ -328,6 +332,8 @@ def study_run(
                                        "that wait on the device)"),
     device: str = typer.Option("cpu", help="cpu or cuda for the workers"),
     pack: int = typer.Option(8, min=1, help=PACK_HELP + "; at most pending runs / workers"),
+    checkpoint_every: Optional[float] = typer.Option(None, min=0, help=CKPT_EVERY_HELP),
+    checkpoint_dir: Optional[str] = typer.Option(None, help=CKPT_DIR_HELP),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """Train a study's unfinished runs with a local pool of worker processes, showing live progress."""
@@ -341,6 +347,7 @@ def study_run(
 
     _, session_factory = _store(db, migrate=True)
     study = _get_study(session_factory, name)
+    checkpoints = _checkpoints(db, checkpoint_dir, checkpoint_every)
     with session_factory() as s:
         queue.reap(s)
         pending = counts(s, study.id)["pending"]
@@ -364,12 +371,23 @@ def study_run(
     try:
         with Live(render(), refresh_per_second=2, transient=False) as live:
             run_pool(database_url(db), [study.id], n_workers, device=device,
-                     on_tick=lambda: live.update(render()), pack=pack)
+                     on_tick=lambda: live.update(render()), pack=pack, checkpoints=checkpoints)
     except KeyboardInterrupt:
         typer.echo("\nstopped: unfinished runs went back to the queue; run this command again to resume")
         raise typer.Exit(130)
     typer.echo("")
     _print_status(session_factory, study)
+
+
+def _checkpoints(db: Optional[str], folder: Optional[str], every: Optional[float]):  # noqa: ANN202
+    """The workers' checkpoint settings, or a one-line error."""
+    from wqe.rl.config import ConfigError
+    from wqe.study.worker import checkpoint_settings
+
+    try:
+        return checkpoint_settings(db, folder, every)
+    except ConfigError as err:
+        fail(str(err))
 
 
 def _worker_count(asked: int, oversubscribe: bool) -> int:
@@ -488,22 +506,25 @@ def worker(
     forever: bool = typer.Option(False, help="keep polling for new runs instead of exiting when the queue is empty"),
     device: str = typer.Option("cpu", help="cpu or cuda"),
     pack: int = typer.Option(8, min=1, help=PACK_HELP),
+    checkpoint_every: Optional[float] = typer.Option(None, min=0, help=CKPT_EVERY_HELP),
+    checkpoint_dir: Optional[str] = typer.Option(None, help=CKPT_DIR_HELP),
 ) -> None:
     """Join the queue of a database from any host and train runs until it is empty."""
     from wqe.store.engine import database_url
     from wqe.study.worker import run_pool, work
 
     _, session_factory = _store(db)
+    checkpoints = _checkpoints(db, checkpoint_dir, checkpoint_every)
     ids = [_get_study(session_factory, study).id] if study else None
     processes = _worker_count(processes, oversubscribe)
     try:
         if processes == 1 and not forever:
-            n = work(database_url(db), ids, device=device, pack=pack)
+            n = work(database_url(db), ids, device=device, pack=pack, checkpoints=checkpoints)
             typer.echo(f"queue empty: this worker finished {n} runs")
         elif forever:
-            work(database_url(db), ids, forever=True, device=device, pack=pack)
+            work(database_url(db), ids, forever=True, device=device, pack=pack, checkpoints=checkpoints)
         else:
-            run_pool(database_url(db), ids, processes, device=device, pack=pack)
+            run_pool(database_url(db), ids, processes, device=device, pack=pack, checkpoints=checkpoints)
             typer.echo("queue empty")
     except KeyboardInterrupt:
         typer.echo("stopped: the unfinished runs went back to the queue")

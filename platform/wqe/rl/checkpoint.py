@@ -114,5 +114,7 @@ class RunCheckpoint:
         return write(self.path, state)
 
     def remove(self) -> None:
-        """Delete the file (the run is over); a missing file is fine."""
+        """Delete the file (the run is over), and any temporary file a killed write left; missing is fine."""
         self.path.unlink(missing_ok=True)
+        for tmp in self.path.parent.glob(f".{self.path.name}.*.tmp"):
+            tmp.unlink(missing_ok=True)

@@ -171,11 +171,24 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
     else:
         return []
     attempts = dict(session.execute(select(Run.id, Run.attempts).where(Run.id.in_(won))).all())
-    # A new attempt starts clean: drop whatever an earlier attempt stored, in the same transaction.
-    session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id.in_(won)))
-    session.execute(delete(TestPoint).where(TestPoint.run_id.in_(won)))
     session.commit()
+    # What an earlier attempt stored stays until the worker knows where the run resumes (:func:`resume_at`).
     return [Claim(run_id, int(attempts[run_id])) for run_id in won]
+
+
+def resume_at(session: Session, c: Claim, worker: str, episodes: int = 0, tests: int = 0, step: int = 0) -> bool:
+    """Keep a claimed run's first ``episodes`` training episodes and first ``tests`` test points (what its
+    checkpoint holds; 0 and 0 for a clean start) and drop every later point an earlier attempt stored, so a
+    resumed run's points are replaced, never duplicated. False (nothing changed) if the run is not ours."""
+    res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
+                                            Run.status == RunStatus.running).values(progress_step=step))
+    if res.rowcount != 1:
+        session.rollback()
+        return False
+    session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id == c.run_id, EpisodeReturn.episode > episodes))
+    session.execute(delete(TestPoint).where(TestPoint.run_id == c.run_id, TestPoint.idx >= tests))
+    session.commit()
+    return True
 
 
 def renew(session: Session, c: Claim, worker: str, progress_step: int | None = None) -> bool:

@@ -18,15 +18,19 @@ import threading
 import time
 import traceback
 from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
 
 from pydantic import ValidationError
 from sqlalchemy import select
+from sqlalchemy.engine import make_url
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from wqe.envs import EnvError
+from wqe.rl.checkpoint import RunCheckpoint
 from wqe.rl.config import ConfigError, MemberConfig, TrainConfig, describe_validation_error
-from wqe.store.engine import check_schema, make_engine, sessions
+from wqe.store.engine import check_schema, database_url, make_engine, sessions
 from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
 from wqe.study import queue
 
@@ -37,6 +41,52 @@ INTERRUPTED = 130
 RETRY_FIRST_S, RETRY_FACTOR, RETRY_MAX_S, RETRY_BUDGET_S = 0.2, 2.0, 5.0, 120.0
 T = TypeVar("T")
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CheckpointSettings:
+    """Where a worker's runs keep their checkpoints and how often they write them (``folder`` None: off)."""
+
+    folder: str | None
+    every_s: float
+
+    def file(self, run_id: int) -> RunCheckpoint | None:
+        """Run ``run_id``'s checkpoint file (None when checkpoints are off)."""
+        if self.folder is None:
+            return None
+        return RunCheckpoint(Path(self.folder) / f"run-{run_id}.ckpt", label=f"run {run_id}")
+
+
+def default_checkpoint_folder(url: str | None) -> str | None:
+    """Beside an SQLite file (``wqe.db`` -> ``wqe.db.checkpoints/``); for a server database a folder of this
+    host's cache, named after the database (set a shared path on a cluster); None for an in-memory SQLite."""
+    parsed = make_url(database_url(url))
+    if parsed.get_backend_name() == "sqlite":
+        db = parsed.database
+        if not db or db == ":memory:" or db.startswith("file:"):
+            return None
+        return str(Path(db).expanduser().resolve().with_name(Path(db).name + ".checkpoints"))
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    name = "-".join(str(x) for x in (parsed.get_backend_name(), parsed.host or "local", parsed.port or "",
+                                      parsed.database or "") if x != "")
+    return str(cache / "wqe" / "checkpoints" / name.replace("/", "_"))
+
+
+def checkpoint_settings(url: str | None, folder: str | None = None, every_s: float | None = None) -> CheckpointSettings:
+    """The settings a worker uses: the arguments, else ``WQE_CHECKPOINT_DIR`` / ``WQE_CHECKPOINT_SECONDS``,
+    else :func:`default_checkpoint_folder` and every 600 s. An interval of 0 turns checkpoints off."""
+    from wqe.rl.trainer import CHECKPOINT_SECONDS
+
+    if every_s is None:
+        raw = os.environ.get("WQE_CHECKPOINT_SECONDS")
+        try:
+            every_s = float(raw) if raw else CHECKPOINT_SECONDS
+        except ValueError:
+            raise ConfigError(f"WQE_CHECKPOINT_SECONDS={raw!r} is not a number of seconds") from None
+    if not every_s >= 0:
+        raise ConfigError(f"the checkpoint interval must be 0 (off) or more seconds, got {every_s}")
+    folder = folder or os.environ.get("WQE_CHECKPOINT_DIR") or default_checkpoint_folder(url)
+    return CheckpointSettings(folder if every_s > 0 else None, float(every_s))
 
 
 class LeaseLost(RuntimeError):
@@ -68,12 +118,13 @@ def with_retry(fn: Callable[[], T], what: str, budget_s: float = RETRY_BUDGET_S)
 class StoreWriter:
     """Trainer callback that batches a run's episodes and test points into the store."""
 
-    def __init__(self, session_factory, claim: queue.Claim, worker: str, beat: "Heartbeat | None" = None) -> None:
+    def __init__(self, session_factory, claim: queue.Claim, worker: str, beat: "Heartbeat | None" = None,
+                 n_tests: int = 0, step: int = 0) -> None:
         self.session_factory, self.claim, self.worker, self.beat = session_factory, claim, worker, beat
         self.episodes: list[EpisodeReturn] = []
         self.tests: list[TestPoint] = []
-        self.n_tests = 0
-        self.step = 0
+        self.n_tests = n_tests  # test points already stored (a resumed run goes on from its checkpoint's)
+        self.step = step
         self.last_flush = time.monotonic()
 
     def on_episode(self, rec: Any) -> None:
@@ -159,33 +210,80 @@ class _RunGuard:
         """Write what is left (unless the lease was lost)."""
         self._call(self.writer.flush)
 
+    def on_checkpoint(self) -> bool:
+        """Store everything so far before the run's checkpoint is written; False if the run is not ours."""
+        self.flush()
+        return not self.lost
 
-def train_claimed(session_factory, claims: queue.Claim | list[queue.Claim], worker: str, device: str = "cpu") -> None:
-    """Train claimed runs as one lockstep pack and record each done or failed (with its error)."""
+
+def train_claimed(session_factory, claims: queue.Claim | list[queue.Claim], worker: str, device: str = "cpu",
+                  checkpoints: CheckpointSettings | None = None) -> None:
+    """Train claimed runs as one lockstep pack and record each done or failed (with its error). With
+    ``checkpoints``, runs save their state periodically and resume from a saved one (:func:`_resume_plan`)."""
     claims = [claims] if isinstance(claims, queue.Claim) else list(claims)
+    checkpoints = checkpoints or CheckpointSettings(None, 0.0)
     beat = Heartbeat(session_factory, claims, worker)
     beat.start()
     try:
-        _train_claimed(session_factory, claims, worker, device, beat)
+        try:
+            cfgs, members = _load_pack(session_factory, claims)
+        except Exception as err:  # noqa: BLE001 - an unloadable config fails its runs, the queue goes on
+            _fail_all(session_factory, claims, [None] * len(claims), worker, err)
+            return
+        # Runs resume together only from one step: a pack whose runs were saved at different points (or some
+        # not at all) trains as one pack per step, one after the other, each bit-exact.
+        for part, states in _resume_plan(claims, cfgs, members, checkpoints):
+            _train_claimed(session_factory, [claims[i] for i in part], [cfgs[i] for i in part],
+                           [members[i] for i in part], states, worker, device, beat, checkpoints)
     finally:
         beat.stop.set()
 
 
-def _train_claimed(session_factory, claims: list[queue.Claim], worker: str, device: str, beat: Heartbeat) -> None:
-    from wqe.rl.trainer import train_runs
+def _resume_plan(claims: list[queue.Claim], cfgs: list[TrainConfig], members: list[list[MemberConfig]],
+                 checkpoints: CheckpointSettings) -> list[tuple[list[int], list[dict[str, Any] | None]]]:
+    """The claimed runs grouped by the step their usable checkpoint is at (0: none, a clean start), each
+    group with its states; a missing, corrupt or foreign checkpoint means a clean start (logged)."""
+    from wqe.rl.trainer import run_identity
 
-    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat)) for c in claims]
+    by_step: dict[int, tuple[list[int], list[dict[str, Any] | None]]] = {}
+    for i, c in enumerate(claims):
+        f = checkpoints.file(c.run_id)
+        state = f.load(run_identity(cfgs[i], members[i])) if f is not None else None
+        step = int(state["step"]) if state is not None else 0
+        if state is not None:
+            log.info("run %d resumes from its checkpoint at step %d (%.0f s of training kept)", c.run_id, step,
+                     state.get("wall_seconds", 0.0))
+        part, states = by_step.setdefault(step, ([], []))
+        part.append(i)
+        states.append(state)
+    return [by_step[k] for k in sorted(by_step, reverse=True)]
+
+
+def _train_claimed(session_factory, claims: list[queue.Claim], cfgs: list[TrainConfig],
+                   members: list[list[MemberConfig]], states: list[dict[str, Any] | None], worker: str, device: str,
+                   beat: Heartbeat, checkpoints: CheckpointSettings) -> None:
+    from wqe.rl.trainer import Checkpointing, train_runs
+
+    guards = []
+    for c, st in zip(claims, states):
+        kept = (len(st["curves"]["episodes"]), len(st["curves"]["tests"]), int(st["step"])) if st else (0, 0, 0)
+        # Points an earlier attempt stored past the checkpoint (or all, without one) go; the rest stay.
+        ours = with_retry(lambda c=c, kept=kept: _in_session(session_factory, queue.resume_at, c, worker, *kept),
+                          f"resuming run {c.run_id}")
+        g = _RunGuard(StoreWriter(session_factory, c, worker, beat, n_tests=kept[1], step=kept[2]))
+        g.lost = not ours
+        guards.append(g)
+    files = [checkpoints.file(c.run_id) for c in claims]
+    plan = Checkpointing(save=(lambda i, state: files[i].save(state)) if checkpoints.folder else None,
+                         every_s=checkpoints.every_s or 1.0,
+                         resume=states if states[0] is not None else None)
     try:
-        cfgs, members = _load_pack(session_factory, claims)
-        results = train_runs(cfgs, members, device=device, callbacks=guards)
+        results = train_runs(cfgs, members, device=device, callbacks=guards, checkpointing=plan)
         for g in guards:
             g.flush()
     except Exception as err:  # noqa: BLE001 - a pack that raises is recorded as failed, the queue goes on
-        msg = _failure_line(err)
-        log.error("runs %s failed: %s", [c.run_id for c in claims], msg)
-        for c, g in zip(claims, guards):
-            if not g.lost:
-                with_retry(lambda c=c: _finish(session_factory, c, worker, None, msg), "recording a failure")
+        _fail_all(session_factory, claims, guards, worker, err)
+        _remove(files)
         return
     for c, g, res in zip(claims, guards, results):
         if g.lost:
@@ -193,10 +291,31 @@ def _train_claimed(session_factory, claims: list[queue.Claim], worker: str, devi
         if res.error is not None:  # its task failed mid-run; its pack-mates trained on
             log.error("run %d failed: %s", c.run_id, res.error)
             with_retry(lambda c=c, e=res.error: _finish(session_factory, c, worker, None, e), "recording a failure")
-            continue
-        perf = res.performance if math.isfinite(res.performance) else None
-        log.info("run %d done: performance %s", c.run_id, perf)
-        with_retry(lambda c=c, perf=perf: _finish(session_factory, c, worker, perf, None), f"finishing run {c.run_id}")
+        else:
+            perf = res.performance if math.isfinite(res.performance) else None
+            log.info("run %d done: performance %s", c.run_id, perf)
+            with_retry(lambda c=c, perf=perf: _finish(session_factory, c, worker, perf, None),
+                       f"finishing run {c.run_id}")
+    _remove([f for f, g in zip(files, guards) if not g.lost])
+
+
+def _fail_all(session_factory, claims: list[queue.Claim], guards: list["_RunGuard | None"], worker: str,
+              err: Exception) -> None:  # noqa: ANN001
+    msg = _failure_line(err)
+    log.error("runs %s failed: %s", [c.run_id for c in claims], msg)
+    for c, g in zip(claims, guards):
+        if g is None or not g.lost:
+            with_retry(lambda c=c: _finish(session_factory, c, worker, None, msg), "recording a failure")
+
+
+def _remove(files: list[RunCheckpoint | None]) -> None:
+    # A run that is over needs its checkpoint no more.
+    for f in files:
+        if f is not None:
+            try:
+                f.remove()
+            except OSError as err:
+                log.warning("%s: its checkpoint %s could not be removed: %s", f.label, f.path, err)
 
 
 def _load_pack(session_factory, claims: list[queue.Claim]) -> tuple[list[TrainConfig], list[list[MemberConfig]]]:  # noqa: ANN001
@@ -249,12 +368,14 @@ def interrupts_deferred() -> Iterator[None]:
 
 
 def work(url: str | None, study_ids: list[int] | None = None, forever: bool = False, device: str = "cpu",
-         poll_s: float = 5.0, pack: int = 1) -> int:
+         poll_s: float = 5.0, pack: int = 1, checkpoints: CheckpointSettings | None = None) -> int:
     """Claim and train runs (``pack`` compatible ones at a time, in lockstep) until the queue is empty (or
-    forever); returns how many runs this worker ended. Ctrl-C gives the runs in hand back to the queue."""
+    forever); returns how many runs this worker ended. Ctrl-C gives the runs in hand back to the queue, and
+    they resume from their last checkpoint (``checkpoints``: default :func:`checkpoint_settings`)."""
     import torch
 
     torch.set_num_threads(1)
+    checkpoints = checkpoints or checkpoint_settings(url)
     engine = make_engine(url)
     check_schema(engine)
     session_factory = sessions(engine)
@@ -284,7 +405,7 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                     return n
                 time.sleep(poll_s)
                 continue
-            train_claimed(session_factory, claims, me, device)
+            train_claimed(session_factory, claims, me, device, checkpoints)
             n += len(claims)
             claims = []
     except KeyboardInterrupt:
@@ -306,20 +427,22 @@ def _in_session(session_factory, fn: Callable[..., T], *args: Any) -> T:
         return fn(s, *args)
 
 
-def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1) -> None:
+def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1,
+                 checkpoints: CheckpointSettings | None = None) -> None:
     level = os.environ.get("WQE_LOG_LEVEL")
     if level:  # a spawned process starts with no logging set up: use the parent's level and format
         from wqe.cli import configure_logging
 
         configure_logging(level)
     try:
-        work(url, study_ids, device=device, pack=pack)
+        work(url, study_ids, device=device, pack=pack, checkpoints=checkpoints)
     except KeyboardInterrupt:
         sys.exit(INTERRUPTED)  # its runs went back to the queue; tell the pool it was stopped, not done
 
 
 def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = "cpu",
-             on_tick: Callable[[], None] | None = None, tick_s: float = 1.0, pack: int = 1) -> None:
+             on_tick: Callable[[], None] | None = None, tick_s: float = 1.0, pack: int = 1,
+             checkpoints: CheckpointSettings | None = None) -> None:
     """Start ``workers`` local worker processes on the studies and wait for the queue to drain.
 
     ``on_tick`` is called about every ``tick_s`` seconds (the live progress display). A worker that dies is
@@ -332,7 +455,7 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
     session_factory = sessions(engine)
 
     def start() -> mp.Process:
-        p = ctx.Process(target=_worker_main, args=(url, study_ids, device, pack), daemon=False)
+        p = ctx.Process(target=_worker_main, args=(url, study_ids, device, pack, checkpoints), daemon=False)
         p.start()
         return p
 

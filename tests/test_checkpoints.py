@@ -1,0 +1,267 @@
+"""Checkpoints: a run interrupted anywhere resumes from its last one and ends bit for bit as if never stopped.
+
+Expectations come from the same runs trained uninterrupted in the same test (same machine), never from
+recorded numbers. The kill -9 tests use real worker processes and record the compute each kill lost in
+``test-output/reliability.txt``.
+"""
+
+import itertools
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+from sqlalchemy import func, select
+
+from wqe.rl import checkpoint as ck
+from wqe.rl.config import TrainConfig
+from wqe.rl.trainer import Checkpointing, train_runs
+from wqe.store.engine import make_engine, sessions
+from wqe.store.models import EpisodeReturn, Run, Study, TestPoint
+from wqe.study import worker
+
+import helpers
+from helpers import SUBPROCESS_ENV, small_member
+from test_reliability import record
+
+#: Two runs of one ensemble (they pack together), long enough for several checkpoints a second apart.
+SPEC = """
+description = "checkpoint test"
+envs = ["{env}"]
+aggregations = ["softmax_tderror", "average"]
+modes = ["online"]
+runs = 1
+steps = {steps}
+test_interval = 2
+metric_window = 2
+{extra}
+
+[members]
+source = "inline"
+defaults = {{ hidden1 = 8, hidden2 = 8, observation_steps = 100 }}
+[members.groups]
+pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax", reward_scale = 1.0 }}]
+"""
+
+
+def same(a, b):
+    """Curves, W trace, action counts, |TD| and performance identical (repr: NaN equals NaN)."""
+    return repr(a.episodes) == repr(b.episodes) and repr(a.tests) == repr(b.tests) and a.performance == b.performance
+
+
+class Killed(Exception):
+    pass
+
+
+def train_and_kill(configs, members, every, kill_at):
+    """Train with a checkpoint every ``every`` ticks of a counting clock and 'die' at step ``kill_at``;
+    returns the states last saved."""
+    saved = {}
+
+    class Die:
+        def on_episode(self, rec):
+            if rec.step >= kill_at:
+                raise Killed
+
+        def on_test(self, point):
+            pass
+
+    clock = itertools.count()
+    plan = Checkpointing(save=lambda i, st: saved.__setitem__(i, st), every_s=every, clock=lambda: float(next(clock)))
+    with pytest.raises(Killed):
+        train_runs(configs, members, "cpu", [Die() for _ in configs], checkpointing=plan)
+    return saved
+
+
+def configs(env, steps, precision="fp32", **kw):
+    return [TrainConfig(env=env, steps=steps, seed=s, aggregation=a, mode=m, test_interval=1, metric_window=2,
+                        precision=precision, **kw)
+            for s, a, m in [(3, "softmax_tderror", "online"), (4, "average", "alternate")]]
+
+
+# ------------------------------------------------------------------------------------------------ files
+def test_checkpoint_file_is_checked_and_written_atomically(tmp_path, monkeypatch, caplog):
+    import numpy as np
+    import torch
+
+    path = tmp_path / "run-1.ckpt"
+    state = {"identity": "x", "step": 7, "t": torch.arange(5.0), "a": np.ones(3)}
+    n = ck.write(path, state)
+    assert n == path.stat().st_size
+    back = ck.read(path)
+    assert back["step"] == 7 and torch.equal(back["t"], state["t"]) and np.array_equal(back["a"], state["a"])
+
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01  # one bit flipped in the payload
+    path.write_bytes(bytes(data))
+    with pytest.raises(ck.CheckpointError, match="corrupt: its checksum does not match"):
+        ck.read(path)
+    path.write_bytes(bytes(data[: len(data) // 3]))  # cut short
+    with pytest.raises(ck.CheckpointError, match="corrupt"):
+        ck.read(path)
+    path.write_bytes(b"PK\x03\x04 something else")
+    with pytest.raises(ck.CheckpointError, match="not a wqe checkpoint"):
+        ck.read(path)
+    with caplog.at_level(logging.WARNING):
+        assert ck.RunCheckpoint(path, "run 1").load() is None
+    assert "run 1: checkpoint" in caplog.text and "restarting it from step 0" in caplog.text
+    assert ck.RunCheckpoint(tmp_path / "none.ckpt").load() is None  # no checkpoint: no warning needed
+
+    # A write that dies before its rename leaves the old checkpoint whole and no temporary file behind.
+    ck.write(path, state)
+    before = path.read_bytes()
+
+    def die(*args):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ck.os, "replace", die)
+    with pytest.raises(OSError):
+        ck.write(path, {**state, "step": 8})
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["run-1.ckpt"]
+    monkeypatch.undo()
+    # Another run's checkpoint (a shared folder, a changed spec) is not resumed.
+    with caplog.at_level(logging.WARNING):
+        assert ck.RunCheckpoint(path, "run 1").load(identity="y") is None
+    assert "another run configuration" in caplog.text
+
+
+# ----------------------------------------------------------------------------------------- in-process
+@pytest.mark.parametrize("case", ["mixed algorithms", "across ensembles bf16"])
+def test_resume_is_bit_exact_together_and_in_other_packs(case):
+    # Mid-episode, mid-pack: resumed as the same pack and each run alone, every run ends exactly as the
+    # uninterrupted pack's, whose rows are themselves equal to a run trained alone (test_pack.py).
+    if case == "mixed algorithms":
+        ms = [small_member(algo="td3"), small_member(algo="sac"), small_member()]
+        members, cfgs = [ms, ms], configs("pendulum", 800)
+    else:
+        members = [[small_member(hidden1=12), small_member(lr_critic=3e-4), small_member(reward_scale=1.0)],
+                   [small_member(hidden1=12), small_member(hidden2=8), small_member(reward_scale=1.0)]]
+        cfgs = configs("pendulum", 800, precision="bf16")
+    full = train_runs(cfgs, members, "cpu")
+    saved = train_and_kill(cfgs, members, every=300, kill_at=750)
+    steps = {st["step"] for st in saved.values()}
+    assert len(steps) == 1 and 200 < steps.pop() < 750  # saved after training began, mid-episode
+    together = train_runs(cfgs, members, "cpu", checkpointing=Checkpointing(resume=[saved[0], saved[1]]))
+    alone = [train_runs([c], [m], "cpu", checkpointing=Checkpointing(resume=[saved[i]]))[0]
+             for i, (c, m) in enumerate(zip(cfgs, members))]
+    for f, t, a in zip(full, together, alone):
+        assert same(f, t) and same(f, a)
+        assert len(f.tests) == 9 and f.steps == t.steps == a.steps == 800
+
+
+def test_resume_refuses_what_does_not_fit():
+    ms = [small_member(), small_member(lr_actor=3e-4)]
+    cfgs = configs("pendulum", 600)
+    saved = train_and_kill(cfgs, [ms, ms], every=250, kill_at=500)
+    with pytest.raises(ValueError, match="all its runs from checkpoints, or none"):
+        train_runs(cfgs, [ms, ms], "cpu", checkpointing=Checkpointing(resume=[saved[0], None]))
+    with pytest.raises(ValueError, match="another run configuration"):  # run 1's state for run 0
+        train_runs(cfgs[:1], [ms], "cpu", checkpointing=Checkpointing(resume=[saved[1]]))
+    other = {**saved[1], "step": saved[1]["step"] - 1}
+    with pytest.raises(ValueError, match="same step"):
+        train_runs(cfgs, [ms, ms], "cpu", checkpointing=Checkpointing(resume=[saved[0], other]))
+
+
+# ----------------------------------------------------------------------------------------- kill -9
+def _points(url, study):
+    with sessions(make_engine(url))() as s:
+        sid = s.scalar(select(Study.id).where(Study.name == study))
+        out = []
+        for r in s.scalars(select(Run).where(Run.study_id == sid).order_by(Run.id)):
+            eps = [(e.episode, e.step, e.ret) for e in s.scalars(
+                select(EpisodeReturn).where(EpisodeReturn.run_id == r.id).order_by(EpisodeReturn.episode))]
+            tests = [(t.idx, t.step, t.episode, t.ret, t.weights, t.choices, t.mean_abs_td) for t in s.scalars(
+                select(TestPoint).where(TestPoint.run_id == r.id).order_by(TestPoint.idx))]
+            out.append((r.status, r.performance, eps, tests))
+        return out
+
+
+def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_after=600):
+    """Three studies of one spec: 'ref' uninterrupted; 'a' killed by kill -9 of its worker (a pack of 2) after
+    a checkpoint, then resumed by a worker that trains one run at a time (another pack than before); 'b'
+    given corrupted copies of a's checkpoints, which must restart its runs clean."""
+    spec = SPEC.format(env=env, steps=steps, extra=extra)
+    ids = {name: helpers.new_study(url, spec, name) for name in ("ref", "a", "b")}
+    worker.work(url, [ids["ref"]], pack=2, checkpoints=worker.CheckpointSettings(None, 0.0))
+    folders = {name: tmp_path / f"ckpt-{name}" for name in ("a", "b")}
+    p = subprocess.Popen([sys.executable, "-m", "wqe.cli", "worker", "--db", url, "--study", "a", "--pack", "2",
+                          "--checkpoint-every", "1", "--checkpoint-dir", str(folders["a"])],
+                         env=SUBPROCESS_ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 600
+        # Both runs of the pack have saved, well into training (the random phase is 100 steps).
+        while len(files := sorted(folders["a"].glob("run-*.ckpt"))) < 2 or ck.read(files[0])["step"] < kill_after:
+            assert p.poll() is None, p.communicate()[1]
+            assert time.time() < deadline, "no checkpoint was written"
+            time.sleep(0.1)
+        time.sleep(0.6)  # between two checkpoints
+        assert p.poll() is None, "the run finished before it could be killed"
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+    finally:
+        if p.poll() is None:
+            p.kill()
+    killed_at = time.time()
+    files = sorted(folders["a"].glob("run-*.ckpt"))
+    seconds, step = killed_at - max(f.stat().st_mtime for f in files), ck.read(files[0])["step"]
+    with sessions(make_engine(url))() as s:  # the killed attempt left points past its checkpoint behind
+        a_runs = s.scalars(select(Run.id).where(Run.study_id == ids["a"]).order_by(Run.id)).all()
+        b_runs = s.scalars(select(Run.id).where(Run.study_id == ids["b"]).order_by(Run.id)).all()
+        stored = s.scalar(select(func.max(EpisodeReturn.step)).where(EpisodeReturn.run_id.in_(a_runs)))
+    folders["b"].mkdir()
+    for ra, rb in zip(a_runs, b_runs):
+        data = bytearray((folders["a"] / f"run-{ra}.ckpt").read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        (folders["b"] / f"run-{rb}.ckpt").write_bytes(bytes(data))
+    with caplog.at_level(logging.INFO):
+        for name in ("a", "b"):
+            worker.work(url, [ids[name]], pack=1, checkpoints=worker.CheckpointSettings(str(folders[name]), 1.0))
+    ref, a, b = (_points(url, n) for n in ("ref", "a", "b"))
+    assert all(r[0] == "done" for r in ref) and len(ref) == 2
+    assert a == ref and b == ref  # curves, W traces, action counts, |TD| and performance, bit for bit
+    assert caplog.text.count("resumes from its checkpoint at step") == 2
+    assert caplog.text.count("is corrupt: its checksum does not match") == 2
+    assert not list(folders["a"].glob("*")) and not list(folders["b"].glob("*"))  # removed when done
+    record(capsys, f"kill -9 with checkpoints ({env}): worker of a 2-run pack killed {seconds:.1f} s after its "
+                   f"last checkpoint (interval 1 s; checkpoint at step {step}, points stored to step {stored}, of "
+                   f"{steps}); resumed one run per pack: curves, W and performance identical to the uninterrupted "
+                   f"runs; compute lost {seconds:.1f} s per run; corrupted checkpoints restarted their runs clean "
+                   f"(identical too)")
+    return seconds
+
+
+def test_kill_9_resumes_bit_exact_and_corrupt_checkpoint_restarts(sqlite_url, tmp_path, capsys, caplog):
+    seconds = kill_and_resume(sqlite_url, tmp_path, "pendulum", 1500, capsys, caplog)
+    assert seconds < 30  # an interval at most, plus a loaded machine's delays
+
+
+@pytest.mark.slow
+def test_kill_9_resumes_bit_exact_on_mujoco(sqlite_url, tmp_path, capsys, caplog):
+    kill_and_resume(sqlite_url, tmp_path, "halfcheetah", 2500, capsys, caplog, extra="test_steps = 500",
+                    kill_after=1200)
+
+
+def test_checkpoint_settings(tmp_path, monkeypatch):
+    from wqe.rl.config import ConfigError
+
+    monkeypatch.delenv("WQE_CHECKPOINT_DIR", raising=False)
+    monkeypatch.delenv("WQE_CHECKPOINT_SECONDS", raising=False)
+    url = f"sqlite:///{tmp_path / 'my.db'}"
+    st = worker.checkpoint_settings(url)
+    assert st.folder == str(tmp_path / "my.db.checkpoints") and st.every_s == 600
+    monkeypatch.setenv("WQE_CHECKPOINT_SECONDS", "30")
+    monkeypatch.setenv("WQE_CHECKPOINT_DIR", str(tmp_path / "shared"))
+    assert worker.checkpoint_settings(url) == worker.CheckpointSettings(str(tmp_path / "shared"), 30.0)
+    assert worker.checkpoint_settings(url, str(tmp_path / "x"), 5).folder == str(tmp_path / "x")
+    assert worker.checkpoint_settings(url, every_s=0).folder is None  # 0: off
+    monkeypatch.setenv("WQE_CHECKPOINT_SECONDS", "soon")
+    with pytest.raises(ConfigError, match="not a number of seconds"):
+        worker.checkpoint_settings(url)
+    assert "postgresql-db.example-5432-wqe" in worker.default_checkpoint_folder(
+        "postgresql+psycopg://u@db.example:5432/wqe")
+    out = subprocess.run([sys.executable, "-m", "wqe.cli", "worker", "--db", url, "--checkpoint-every", "-1"],
+                         env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
