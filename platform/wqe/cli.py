@@ -470,6 +470,30 @@ def study_status(
         _print_status(session_factory, study)
 
 
+@study_app.command("copy")
+def study_copy(
+    name: str = typer.Argument(..., help="study name"),
+    source: str = typer.Option(..., "--from", help="database URL the study is in"),
+    dest: str = typer.Option(..., "--to", help="database URL to copy it into (its schema is created if needed)"),
+) -> None:
+    """Copy a study (spec, runs, members, curves, W traces, states) to another database, checked row by row."""
+    from wqe.study.queue import QueueError
+    from wqe.study.transfer import copy_study
+
+    _, src = _store(source)
+    _, dst = _store(dest, migrate=True)
+    with src() as a, dst() as b:
+        try:
+            report = copy_study(a, b, name)
+        except QueueError as err:
+            fail(str(err))
+    c = report.counts
+    typer.echo(f"copied study {name!r}: {c['runs']} runs, {c['ensembles']} ensembles, {c['members']} members, "
+               f"{c['episode_returns']} episode returns, {c['test_points']} test points; counts match"
+               + ("" if report.kept_ids else "; ids were taken there, so rows got new ids")
+               + (f"; {report.requeued} running runs copied as pending" if report.requeued else ""))
+
+
 @study_app.command("export")
 def study_export(
     name: str = typer.Argument(..., help="study name"),

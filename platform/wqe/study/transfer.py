@@ -1,0 +1,132 @@
+"""Moving a study between databases (SQLite <-> PostgreSQL or any two URLs): everything it stored, checked.
+
+A copy takes the study row (spec as written, resolved spec, overrides), its ensembles, members, runs (with
+their status, attempts, performance and errors), and every run's episode returns and test points (curves, W
+traces, action counts, |TD|). It is one transaction on the destination: it commits only after the number of
+rows of each kind there equals the source's, so a failed or refused copy leaves the destination as it was.
+
+Ids are kept when none of them is taken in the destination (a fresh database), so every export, run ids
+included, is identical there; otherwise rows get new ids and only the ``run_id`` columns of the exports differ.
+A run that was running in the source is copied as pending (no worker holds it in the destination); its
+checkpoint stays with the source's checkpoint folder, so it restarts from step 0 there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import func, insert, select, text
+from sqlalchemy.orm import Session
+
+from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint
+from wqe.study.queue import QueueError
+from wqe.vocab import RunStatus
+
+CHUNK = 5000
+
+
+@dataclass
+class CopyReport:
+    """What a copy moved: rows per table, whether ids were kept, runs that were running."""
+
+    counts: dict[str, int] = field(default_factory=dict)
+    kept_ids: bool = True
+    requeued: int = 0
+
+
+def _columns(model: Any) -> list[str]:
+    return [c.key for c in model.__table__.columns]
+
+
+def _rows(session: Session, model: Any, where: Any) -> list[dict[str, Any]]:
+    cols = _columns(model)
+    return [dict(zip(cols, row)) for row in session.execute(select(*(getattr(model, c) for c in cols)).where(where))]
+
+
+def _count(session: Session, model: Any, where: Any) -> int:
+    return int(session.scalar(select(func.count()).select_from(model).where(where)))
+
+
+def _study_filters(study_id: int, run_ids: Any) -> dict[str, Any]:
+    return {"ensembles": Ensemble.study_id == study_id,
+            "members": Member.ensemble_id.in_(select(Ensemble.id).where(Ensemble.study_id == study_id)),
+            "runs": Run.study_id == study_id,
+            "episode_returns": EpisodeReturn.run_id.in_(run_ids),
+            "test_points": TestPoint.run_id.in_(run_ids)}
+
+
+def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
+    """Copy study ``name`` from ``source`` to ``dest`` (both at this code's schema); QueueError if it is not
+    in the source, already in the destination, or the counts after the copy do not match."""
+    study = source.scalar(select(Study).where(Study.name == name))
+    if study is None:
+        known = source.scalars(select(Study.name).order_by(Study.id)).all()
+        raise QueueError(f"no study {name!r} in the source database (studies: {', '.join(known) or 'none'})")
+    if dest.scalar(select(Study.id).where(Study.name == name)) is not None:
+        raise QueueError(f"study {name!r} already exists in the destination database; it is never overwritten "
+                         "(delete it there, or copy into another database)")
+    src_runs = select(Run.id).where(Run.study_id == study.id)
+    studies = _rows(source, Study, Study.id == study.id)
+    ensembles = _rows(source, Ensemble, Ensemble.study_id == study.id)
+    members = _rows(source, Member, _study_filters(study.id, src_runs)["members"])
+    runs = _rows(source, Run, Run.study_id == study.id)
+    report = CopyReport()
+    # Ids stay as they are if the destination has none of them (then exports match column for column).
+    report.kept_ids = all(
+        _count(dest, model, model.id.in_([r["id"] for r in rows])) == 0
+        for model, rows in ((Study, studies), (Ensemble, ensembles), (Member, members), (Run, runs)))
+
+    def put(model: Any, rows: list[dict[str, Any]]) -> dict[int, int]:
+        """Insert rows; returns old id -> new id."""
+        mapping = {}
+        for row in rows:
+            values = dict(row) if report.kept_ids else {k: v for k, v in row.items() if k != "id"}
+            new_id = dest.execute(insert(model).values(**values).returning(model.id)).scalar_one()
+            mapping[row["id"]] = new_id
+        return mapping
+
+    try:
+        study_id = put(Study, studies)[study.id]
+        ens_ids = put(Ensemble, [{**e, "study_id": study_id} for e in ensembles])
+        put(Member, [{**m, "ensemble_id": ens_ids[m["ensemble_id"]]} for m in members])
+        for r in runs:
+            if r["status"] == RunStatus.running:
+                report.requeued += 1
+                r.update(status=RunStatus.pending, worker=None, lease_expires=None, progress_step=0)
+        run_ids = put(Run, [{**r, "study_id": study_id, "ensemble_id": ens_ids[r["ensemble_id"]]} for r in runs])
+        for model in (EpisodeReturn, TestPoint):
+            # Series in chunks: a paper-size study holds millions of points.
+            cols = _columns(model)
+            q = select(*(getattr(model, c) for c in cols)).where(model.run_id.in_(src_runs))
+            chunk: list[dict[str, Any]] = []
+            for row in source.execute(q.execution_options(yield_per=CHUNK)):
+                d = dict(zip(cols, row))
+                d["run_id"] = run_ids[d["run_id"]]
+                chunk.append(d)
+                if len(chunk) >= CHUNK:
+                    dest.execute(insert(model), chunk)
+                    chunk = []
+            if chunk:
+                dest.execute(insert(model), chunk)
+        dest.flush()
+        src_filters = _study_filters(study.id, src_runs)
+        dst_filters = _study_filters(study_id, select(Run.id).where(Run.study_id == study_id))
+        report.counts["studies"] = 1
+        for table, model in (("ensembles", Ensemble), ("members", Member), ("runs", Run),
+                             ("episode_returns", EpisodeReturn), ("test_points", TestPoint)):
+            n_src, n_dst = _count(source, model, src_filters[table]), _count(dest, model, dst_filters[table])
+            if n_src != n_dst:
+                raise QueueError(f"copy of study {name!r} checked {n_dst} {table} in the destination against "
+                                 f"{n_src} in the source; nothing was written")
+            report.counts[table] = n_dst
+        if report.kept_ids and dest.get_bind().dialect.name == "postgresql":
+            # Explicit ids leave the serial sequences behind: move them past the largest id.
+            for table in ("studies", "ensembles", "members", "runs"):
+                dest.execute(text(f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), "
+                                  f"(SELECT COALESCE(MAX(id), 1) FROM {table}))"))
+        dest.commit()
+    except BaseException:
+        dest.rollback()
+        raise
+    return report
