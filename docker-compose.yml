@@ -46,6 +46,10 @@ services:
     environment:
       WQE_DB: postgresql+psycopg://wqe:wqe@db:5432/wqe
       OMP_NUM_THREADS: "1"
+      # Every worker container shares one checkpoint folder: a run resumes wherever it is reclaimed.
+      WQE_CHECKPOINT_DIR: /checkpoints
+    volumes:
+      - checkpoints:/checkpoints
     depends_on:
       migrate:
         condition: service_completed_successfully
@@ -53,3 +57,4 @@ services:
 
 volumes:
   pgdata:
+  checkpoints:
