@@ -165,6 +165,20 @@ def test_resume_refuses_what_does_not_fit():
         train_runs(cfgs, [ms, ms], "cpu", checkpointing=Checkpointing(resume=[saved[0], other]))
 
 
+def test_a_stop_request_checkpoints_that_step_then_interrupts():
+    # What a worker does on Ctrl-C: the pack saves every run at the step it is in, then stops; nothing is lost.
+    ms = [small_member(), small_member(lr_actor=3e-4)]
+    cfgs = configs("pendulum", 600)
+    full = train_runs(cfgs, [ms, ms], "cpu")
+    saved, calls = {}, itertools.count(1)
+    plan = Checkpointing(save=lambda i, st: saved.__setitem__(i, st), every_s=1e9, stop=lambda: next(calls) >= 450)
+    with pytest.raises(KeyboardInterrupt):
+        train_runs(cfgs, [ms, ms], "cpu", checkpointing=plan)
+    assert {st["step"] for st in saved.values()} == {450} and sorted(saved) == [0, 1]
+    resumed = train_runs(cfgs, [ms, ms], "cpu", checkpointing=Checkpointing(resume=[saved[0], saved[1]]))
+    assert all(same(f, r) for f, r in zip(full, resumed))
+
+
 # ----------------------------------------------------------------------------------------- kill -9
 def _points(url, study):
     with sessions(make_engine(url))() as s:

@@ -86,6 +86,7 @@ def test_expired_lease_is_requeued_then_failed_after_max_attempts(sqlite_url):
         for attempt in range(1, queue.MAX_ATTEMPTS + 1):
             c = queue.claim(s, "otherhost:1")
             assert c is not None and c.attempt == attempt
+            assert queue.resume_at(s, c, "otherhost:1")  # as a worker starts: no checkpoint, a clean start
             s.execute(EpisodeReturn.__table__.insert().values(run_id=c.run_id, episode=1, step=100, ret=-1.0))
             s.commit()
             # the worker on another host went silent: after the lease the reaper acts

@@ -14,6 +14,7 @@ import pytest
 from sqlalchemy import func, select
 
 from wqe.analysis.stats import mean_ci
+from wqe.rl import checkpoint as ck
 from wqe.store.engine import make_engine, sessions
 from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, TestPoint
 from wqe.study.sampling import sample_ensembles
@@ -132,12 +133,19 @@ def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
     _wait_for(url, lambda st, pts: st.get("running", 0) >= 1 and pts >= 3)
     os.killpg(proc.pid, sig)  # the whole pool: the parent and both workers
     proc.wait(timeout=60)
+    folder = tmp_path / "wqe.db.checkpoints"
     if sig == signal.SIGINT:
         assert proc.returncode == 130, proc.stderr.read()
         with sessions(make_engine(url))() as s:  # Ctrl-C gives the runs back at once
             assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "running")) == 0
-    out = cli("study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
+        # ... after saving a checkpoint of each run it held, at the step it stopped in: nothing is lost.
+        saved = {int(f.stem.split("-")[1]) for f in folder.glob("run-*.ckpt")}
+        assert saved and all(ck.read(f)["step"] > 0 for f in folder.glob("run-*.ckpt"))
+    out = cli("--log-level", "info", "study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
+    if sig == signal.SIGINT:
+        assert out.stderr.count("resumes from its checkpoint") == len(saved), out.stderr
+    assert not list(folder.glob("*"))  # every run is done: no checkpoint is left
     with sessions(make_engine(url))() as s:
         assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "done")) == 4, out.stdout
         for run in s.scalars(select(Run)):

@@ -124,11 +124,14 @@ class Checkpointing:
 
     ``save(i, state)`` stores run i's state (``wqe.rl.checkpoint.RunCheckpoint.save`` in a study);
     ``resume[i]`` is run i's saved state or None. A pack resumes all its runs or none, all from one step.
-    ``clock`` is the time source the interval is measured on (tests pass their own)."""
+    ``stop``, asked after every step: True makes the pack checkpoint at once and raise KeyboardInterrupt (a
+    Ctrl-C that loses no training). ``clock`` is the time source the interval is measured on (tests pass
+    their own)."""
 
     save: Callable[[int, dict[str, Any]], Any] | None = None
     every_s: float = CHECKPOINT_SECONDS
     resume: Sequence[dict[str, Any] | None] | None = None
+    stop: Callable[[], bool] | None = None
     clock: Callable[[], float] = time.monotonic
 
 
@@ -431,6 +434,10 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
         if ckpt.save is not None and step < cfg0.steps and ckpt.clock() - last_checkpoint >= ckpt.every_s:
             checkpoint()
             last_checkpoint = ckpt.clock()
+        if ckpt.stop is not None and step < cfg0.steps and ckpt.stop():
+            if ckpt.save is not None:
+                checkpoint()
+            raise KeyboardInterrupt
 
     wall = time.perf_counter() - started
     for i, (res, c) in enumerate(zip(results, configs)):

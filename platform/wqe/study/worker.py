@@ -274,11 +274,13 @@ def _train_claimed(session_factory, claims: list[queue.Claim], cfgs: list[TrainC
         g.lost = not ours
         guards.append(g)
     files = [checkpoints.file(c.run_id) for c in claims]
-    plan = Checkpointing(save=(lambda i, state: files[i].save(state)) if checkpoints.folder else None,
-                         every_s=checkpoints.every_s or 1.0,
-                         resume=states if states[0] is not None else None)
     try:
-        results = train_runs(cfgs, members, device=device, callbacks=guards, checkpointing=plan)
+        with ctrl_c_checkpoints(bool(checkpoints.folder)) as stop:
+            plan = Checkpointing(save=(lambda i, state: files[i].save(state)) if checkpoints.folder else None,
+                                 every_s=checkpoints.every_s or 1.0,
+                                 resume=states if states[0] is not None else None, stop=stop)
+            results = train_runs(cfgs, members, device=device, callbacks=guards, checkpointing=plan)
+            interrupted = stop is not None and stop()  # asked in the pack's last step: record it, then stop
         for g in guards:
             g.flush()
     except Exception as err:  # noqa: BLE001 - a pack that raises is recorded as failed, the queue goes on
@@ -297,6 +299,8 @@ def _train_claimed(session_factory, claims: list[queue.Claim], cfgs: list[TrainC
             with_retry(lambda c=c, perf=perf: _finish(session_factory, c, worker, perf, None),
                        f"finishing run {c.run_id}")
     _remove([f for f, g in zip(files, guards) if not g.lost])
+    if interrupted:
+        raise KeyboardInterrupt
 
 
 def _fail_all(session_factory, claims: list[queue.Claim], guards: list["_RunGuard | None"], worker: str,
@@ -348,6 +352,30 @@ def _failure_line(err: Exception) -> str:
 def _finish(session_factory, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
     with session_factory() as s:
         queue.finish(s, claim, worker, perf, error)
+
+
+@contextmanager
+def ctrl_c_checkpoints(enabled: bool = True) -> Iterator[Callable[[], bool] | None]:
+    """While a pack trains, a first Ctrl-C (SIGINT) asks it to checkpoint at the end of the current step and
+    then stop (KeyboardInterrupt), so that the runs given back lose no training; a second Ctrl-C stops at once.
+    Yields the trainer's ``stop`` question (None where signals cannot be caught: not the main thread, or
+    SIGINT ignored); if the pack ends in the step it was asked in, the caller records it and then stops."""
+    previous = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
+    if not enabled or previous is None or previous == signal.SIG_IGN:
+        yield None
+        return
+    asked = threading.Event()
+
+    def first(signum: int, _frame: Any) -> None:
+        asked.set()
+        log.info("Ctrl-C: saving checkpoints at the end of this step, then stopping (Ctrl-C again: stop now)")
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    signal.signal(signal.SIGINT, first)
+    try:
+        yield asked.is_set
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @contextmanager
@@ -487,8 +515,10 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
                 log.info("a worker was interrupted: stopping the pool")
                 raise KeyboardInterrupt
     except KeyboardInterrupt:
-        deadline = time.monotonic() + 5
-        for p in procs:  # the workers saw the same Ctrl-C and are giving their runs back
+        # The workers saw the same Ctrl-C: each saves its runs' checkpoints and gives them back (a pack of big
+        # replay buffers takes seconds); a second SIGINT would cut that short, so it waits for them first.
+        deadline = time.monotonic() + 30
+        for p in procs:
             p.join(timeout=max(0.0, deadline - time.monotonic()))
         for p in procs:  # one that did not (it was not in the terminal's process group): ask it to
             if p.is_alive():
