@@ -196,7 +196,8 @@ def _points(url, study):
 def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_after=600):
     """Three studies of one spec: 'ref' uninterrupted; 'a' killed by kill -9 of its worker (a pack of 2) after
     a checkpoint, then resumed by a worker that trains one run at a time (another pack than before); 'b'
-    given corrupted copies of a's checkpoints, which must restart its runs clean."""
+    given copies of a's checkpoints, one corrupted, one whole but ahead of b's stored points (as if another
+    database's), which must both restart their runs clean."""
     spec = SPEC.format(env=env, steps=steps, extra=extra)
     ids = {name: helpers.new_study(url, spec, name) for name in ("ref", "a", "b")}
     worker.work(url, [ids["ref"]], pack=2, checkpoints=worker.CheckpointSettings(None, 0.0))
@@ -207,7 +208,7 @@ def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_af
     try:
         deadline = time.time() + 600
         # Both runs of the pack have saved, well into training (the random phase is 100 steps).
-        while len(files := sorted(folders["a"].glob("run-*.ckpt"))) < 2 or ck.read(files[0])["step"] < kill_after:
+        while len(files := sorted(folders["a"].rglob("run-*.ckpt"))) < 2 or ck.read(files[0])["step"] < kill_after:
             assert p.poll() is None, p.communicate()[1]
             assert time.time() < deadline, "no checkpoint was written"
             time.sleep(0.1)
@@ -219,17 +220,22 @@ def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_af
         if p.poll() is None:
             p.kill()
     killed_at = time.time()
-    files = sorted(folders["a"].glob("run-*.ckpt"))
+    files = sorted(folders["a"].rglob("run-*.ckpt"))
     seconds, step = killed_at - max(f.stat().st_mtime for f in files), ck.read(files[0])["step"]
     with sessions(make_engine(url))() as s:  # the killed attempt left points past its checkpoint behind
         a_runs = s.scalars(select(Run.id).where(Run.study_id == ids["a"]).order_by(Run.id)).all()
         b_runs = s.scalars(select(Run.id).where(Run.study_id == ids["b"]).order_by(Run.id)).all()
         stored = s.scalar(select(func.max(EpisodeReturn.step)).where(EpisodeReturn.run_id.in_(a_runs)))
-    folders["b"].mkdir()
-    for ra, rb in zip(a_runs, b_runs):
-        data = bytearray((folders["a"] / f"run-{ra}.ckpt").read_bytes())
-        data[len(data) // 2] ^= 0xFF
-        (folders["b"] / f"run-{rb}.ckpt").write_bytes(bytes(data))
+        b_study = s.get(Study, ids["b"])
+        scope_b = folders["b"] / worker.checkpoint_scope(b_study.name, b_study.created_at)
+    scope_b.mkdir(parents=True)
+    for k, (ra, rb, fa) in enumerate(zip(a_runs, b_runs, files)):
+        assert fa.name == f"run-{ra}.ckpt"
+        data = bytearray(fa.read_bytes())
+        if k == 0:  # corrupted
+            data[len(data) // 2] ^= 0xFF
+        # else whole, and b's run has the same config: but b's database lacks the points it covers
+        (scope_b / f"run-{rb}.ckpt").write_bytes(bytes(data))
     with caplog.at_level(logging.INFO):
         for name in ("a", "b"):
             worker.work(url, [ids[name]], pack=1, checkpoints=worker.CheckpointSettings(str(folders[name]), 1.0))
@@ -237,13 +243,14 @@ def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_af
     assert all(r[0] == "done" for r in ref) and len(ref) == 2
     assert a == ref and b == ref  # curves, W traces, action counts, |TD| and performance, bit for bit
     assert caplog.text.count("resumes from its checkpoint at step") == 2
-    assert caplog.text.count("is corrupt: its checksum does not match") == 2
+    assert caplog.text.count("is corrupt: its checksum does not match") == 1
+    assert caplog.text.count("is ahead of the points the database holds; restarting it from step 0") == 1
     assert not list(folders["a"].glob("*")) and not list(folders["b"].glob("*"))  # removed when done
     record(capsys, f"kill -9 with checkpoints ({env}): worker of a 2-run pack killed {seconds:.1f} s after its "
                    f"last checkpoint (interval 1 s; checkpoint at step {step}, points stored to step {stored}, of "
                    f"{steps}); resumed one run per pack: curves, W and performance identical to the uninterrupted "
-                   f"runs; compute lost {seconds:.1f} s per run; corrupted checkpoints restarted their runs clean "
-                   f"(identical too)")
+                   f"runs; compute lost {seconds:.1f} s per run; a corrupted checkpoint and one ahead of the "
+                   f"database restarted their runs clean (identical too)")
     return seconds
 
 
@@ -256,6 +263,32 @@ def test_kill_9_resumes_bit_exact_and_corrupt_checkpoint_restarts(sqlite_url, tm
 def test_kill_9_resumes_bit_exact_on_mujoco(sqlite_url, tmp_path, capsys, caplog):
     kill_and_resume(sqlite_url, tmp_path, "halfcheetah", 2500, capsys, caplog, extra="test_steps = 500",
                     kill_after=1200)
+
+
+def test_resume_keeps_only_points_the_database_holds(sqlite_url):
+    from wqe.study import queue
+
+    helpers.new_study(sqlite_url, SPEC.format(env="pendulum", steps=300, extra=""))
+    S = sessions(make_engine(sqlite_url))
+    with S() as s:
+        c = queue.claim(s, "me:1")
+        for e in (1, 2, 3):
+            s.execute(EpisodeReturn.__table__.insert().values(run_id=c.run_id, episode=e, step=100 * e, ret=-1.0))
+        for i in (0, 1, 2):
+            s.execute(TestPoint.__table__.insert().values(run_id=c.run_id, idx=i, step=100 * i, episode=i, ret=-1.0,
+                                                          weights=[], choices=[], mean_abs_td=[]))
+        s.commit()
+        assert queue.resume_at(s, c, "me:1", episodes=2, tests=2, step=200) is True  # points past it go
+        eps = s.scalars(select(EpisodeReturn.episode).where(EpisodeReturn.run_id == c.run_id)).all()
+        idx = s.scalars(select(TestPoint.idx).where(TestPoint.run_id == c.run_id)).all()
+        assert sorted(eps) == [1, 2] and sorted(idx) == [0, 1] and s.get(Run, c.run_id).progress_step == 200
+        # A checkpoint that covers more than is stored (another database's, a host that saved later than the
+        # points it wrote): every point goes and the caller starts clean.
+        assert queue.resume_at(s, c, "me:1", episodes=5, tests=3, step=500) is None
+        assert s.scalar(select(func.count()).select_from(EpisodeReturn)) == 0
+        assert s.scalar(select(func.count()).select_from(TestPoint)) == 0
+        assert s.get(Run, c.run_id).progress_step == 0
+        assert queue.resume_at(s, c, "other:2") is False
 
 
 def test_checkpoint_settings(tmp_path, monkeypatch):
@@ -276,6 +309,14 @@ def test_checkpoint_settings(tmp_path, monkeypatch):
         worker.checkpoint_settings(url)
     assert "postgresql-db.example-5432-wqe" in worker.default_checkpoint_folder(
         "postgresql+psycopg://u@db.example:5432/wqe")
+    from datetime import datetime, timedelta, timezone
+
+    # A study's checkpoints live in a folder of their own: two databases sharing one folder, or a database
+    # recreated with the same study, never meet each other's files.
+    t = datetime(2026, 12, 16, 9, 0, tzinfo=timezone.utc)
+    assert worker.checkpoint_scope("s", t) == worker.checkpoint_scope("s", t.replace(tzinfo=None))
+    assert len({worker.checkpoint_scope("s", t), worker.checkpoint_scope("s", t + timedelta(microseconds=1)),
+                worker.checkpoint_scope("t", t)}) == 3
     out = subprocess.run([sys.executable, "-m", "wqe.cli", "worker", "--db", url, "--checkpoint-every", "-1"],
                          env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr

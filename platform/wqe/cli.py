@@ -482,11 +482,16 @@ def study_copy(
 
     _, src = _store(source)
     _, dst = _store(dest, migrate=True)
+    from sqlalchemy.exc import SQLAlchemyError
+
     with src() as a, dst() as b:
         try:
             report = copy_study(a, b, name)
         except QueueError as err:
             fail(str(err))
+        except SQLAlchemyError as err:  # the destination's transaction was rolled back: nothing was written
+            why = str(getattr(err, "orig", None) or err).splitlines()[0]
+            fail(f"copy of study {name!r} failed, nothing was written: {why}")
     c = report.counts
     typer.echo(f"copied study {name!r}: {c['runs']} runs, {c['ensembles']} ensembles, {c['members']} members, "
                f"{c['episode_returns']} episode returns, {c['test_points']} test points; counts match"

@@ -119,10 +119,14 @@ class Contained(gym.Wrapper):
         return self._zero.copy(), {"wqe_error": self.error}
 
     @property
-    def wqe_state(self) -> bytes:
-        """This copy's whole state (:func:`env_state`); set it to restore (gymnasium's vector envs reach
-        sub-envs by attribute, also across processes)."""
-        return env_state(self)
+    def wqe_state(self) -> bytes | str:
+        """This copy's whole state (:func:`env_state`), or why it cannot be saved (a message: raising here
+        would end an async sub-env's process); set it to restore. Gymnasium's vector envs reach sub-envs by
+        attribute, also across processes."""
+        try:
+            return env_state(self)
+        except CheckpointUnsupported as err:
+            return str(err)
 
     @wqe_state.setter
     def wqe_state(self, blob: bytes) -> None:
@@ -230,7 +234,11 @@ def vector_states(env: VectorEnv) -> list[bytes]:
     saved)."""
     if isinstance(env, GRLVectorEnv):
         return env.row_states()
-    return list(env.get_attr("wqe_state"))
+    states = list(env.get_attr("wqe_state"))
+    for st in states:
+        if isinstance(st, str):
+            raise CheckpointUnsupported(st)
+    return states
 
 
 def load_vector_states(env: VectorEnv, states: Sequence[bytes]) -> None:

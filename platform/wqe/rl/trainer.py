@@ -52,6 +52,9 @@ from wqe.rl.replay import OUNoise, ReplayBuffer
 CHECKPOINT_SECONDS = 600.0
 #: The layout of a checkpoint's run state; a file of another format restarts its run clean.
 STATE_FORMAT = 1
+#: What a run state holds at its top level (a file without one of them restarts its run clean).
+STATE_KEYS = frozenset({"format", "identity", "step", "episodes", "ret", "obs", "wall_seconds", "curves", "ensemble",
+                        "replay", "streams", "env", "test_env"})
 log = logging.getLogger(__name__)
 
 
@@ -383,6 +386,9 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             raise ValueError("a pack resumes all its runs from checkpoints, or none")
         obs = np.zeros((runs, obs_dim), dtype=np.float32)
         step = restore(resume)
+        if isinstance(ckpt.resume, list):
+            ckpt.resume.clear()  # the loaded states are in the pack now; a replay buffer can be 168 MB
+        ckpt.resume = resume = None
     else:
         step = 0
         test(0, episodes, list(range(runs)), first=True)
@@ -431,11 +437,12 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             due = [i for i in range(runs) if alive[i]]
         if due:
             test(step, episodes, due)
+        saved = False
         if ckpt.save is not None and step < cfg0.steps and ckpt.clock() - last_checkpoint >= ckpt.every_s:
             checkpoint()
-            last_checkpoint = ckpt.clock()
+            last_checkpoint, saved = ckpt.clock(), True
         if ckpt.stop is not None and step < cfg0.steps and ckpt.stop():
-            if ckpt.save is not None:
+            if ckpt.save is not None and not saved:
                 checkpoint()
             raise KeyboardInterrupt
 

@@ -21,6 +21,11 @@ class UTCDateTime(TypeDecorator):
     impl = DateTime(timezone=True)
     cache_ok = True
 
+    def process_bind_param(self, value: Optional[datetime], dialect: Any) -> Optional[datetime]:
+        """Store UTC: SQLite keeps the wall time without its zone, so an aware value in another zone (one read
+        back from PostgreSQL in a non-UTC session, say) is converted first."""
+        return value.astimezone(timezone.utc) if value is not None and value.tzinfo is not None else value
+
     def process_result_value(self, value: Optional[datetime], dialect: Any) -> Optional[datetime]:
         """Attach UTC to a naive value read back."""
         return value.replace(tzinfo=timezone.utc) if value is not None and value.tzinfo is None else value

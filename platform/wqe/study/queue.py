@@ -176,19 +176,30 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
     return [Claim(run_id, int(attempts[run_id])) for run_id in won]
 
 
-def resume_at(session: Session, c: Claim, worker: str, episodes: int = 0, tests: int = 0, step: int = 0) -> bool:
+def resume_at(session: Session, c: Claim, worker: str, episodes: int = 0, tests: int = 0,
+              step: int = 0) -> bool | None:
     """Keep a claimed run's first ``episodes`` training episodes and first ``tests`` test points (what its
     checkpoint holds; 0 and 0 for a clean start) and drop every later point an earlier attempt stored, so a
-    resumed run's points are replaced, never duplicated. False (nothing changed) if the run is not ours."""
+    resumed run's points are replaced, never duplicated. True if so; None if the store does not hold all the
+    points the checkpoint covers (a checkpoint ahead of the database: then every point is dropped and the run
+    must start clean); False (nothing changed) if the run is not ours."""
     res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
                                             Run.status == RunStatus.running).values(progress_step=step))
     if res.rowcount != 1:
         session.rollback()
         return False
+    held = (session.scalar(select(func.count()).select_from(EpisodeReturn).where(
+                EpisodeReturn.run_id == c.run_id, EpisodeReturn.episode <= episodes)),
+            session.scalar(select(func.count()).select_from(TestPoint).where(
+                TestPoint.run_id == c.run_id, TestPoint.idx < tests)))
+    whole = held == (episodes, tests)
+    if not whole:
+        episodes = tests = 0
+        session.execute(update(Run).where(Run.id == c.run_id).values(progress_step=0))
     session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id == c.run_id, EpisodeReturn.episode > episodes))
     session.execute(delete(TestPoint).where(TestPoint.run_id == c.run_id, TestPoint.idx >= tests))
     session.commit()
-    return True
+    return True if whole else None
 
 
 def renew(session: Session, c: Claim, worker: str, progress_step: int | None = None) -> bool:
@@ -212,7 +223,8 @@ def finish(session: Session, c: Claim, worker: str, performance: float | None, e
 
 
 def release(session: Session, c: Claim, worker: str) -> None:
-    """Give a run back to the queue unfinished (Ctrl-C): it will restart clean, the attempt not counted."""
+    """Give a run back to the queue unfinished (Ctrl-C): it resumes from its checkpoint (or restarts clean),
+    the attempt not counted."""
     session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
                                       Run.status == RunStatus.running).values(
         status=RunStatus.pending, worker=None, lease_expires=None, attempts=Run.attempts - 1, progress_step=0))

@@ -59,6 +59,10 @@ def _study_filters(study_id: int, run_ids: Any) -> dict[str, Any]:
 def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
     """Copy study ``name`` from ``source`` to ``dest`` (both at this code's schema); QueueError if it is not
     in the source, already in the destination, or the counts after the copy do not match."""
+    if source.get_bind().dialect.name == "postgresql":
+        # Every read of the copy sees one snapshot, even while workers write (SQLite's read transaction
+        # in WAL mode is one already).
+        source.connection(execution_options={"isolation_level": "REPEATABLE READ"})
     study = source.scalar(select(Study).where(Study.name == name))
     if study is None:
         known = source.scalars(select(Study.name).order_by(Study.id)).all()
@@ -74,8 +78,9 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
     report = CopyReport()
     # Ids stay as they are if the destination has none of them (then exports match column for column).
     report.kept_ids = all(
-        _count(dest, model, model.id.in_([r["id"] for r in rows])) == 0
-        for model, rows in ((Study, studies), (Ensemble, ensembles), (Member, members), (Run, runs)))
+        _count(dest, model, model.id.in_([r["id"] for r in rows[i:i + 500]])) == 0  # SQLite caps bound values
+        for model, rows in ((Study, studies), (Ensemble, ensembles), (Member, members), (Run, runs))
+        for i in range(0, len(rows), 500))
 
     def put(model: Any, rows: list[dict[str, Any]]) -> dict[int, int]:
         """Insert rows; returns old id -> new id."""

@@ -8,6 +8,7 @@ lost its lease cannot write into a run that another worker restarted.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import math
 import multiprocessing as mp
@@ -19,6 +20,7 @@ import time
 import traceback
 from contextlib import contextmanager
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
 
@@ -31,7 +33,7 @@ from wqe.envs import EnvError
 from wqe.rl.checkpoint import RunCheckpoint
 from wqe.rl.config import ConfigError, MemberConfig, TrainConfig, describe_validation_error
 from wqe.store.engine import check_schema, database_url, make_engine, sessions
-from wqe.store.models import EpisodeReturn, Member, Run, TestPoint
+from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
 from wqe.study import queue
 
 FLUSH_SECONDS = 2.0
@@ -50,11 +52,19 @@ class CheckpointSettings:
     folder: str | None
     every_s: float
 
-    def file(self, run_id: int) -> RunCheckpoint | None:
-        """Run ``run_id``'s checkpoint file (None when checkpoints are off)."""
+    def file(self, run_id: int, scope: str) -> RunCheckpoint | None:
+        """Run ``run_id``'s checkpoint file in its study's subfolder ``scope`` (None when checkpoints are off)."""
         if self.folder is None:
             return None
-        return RunCheckpoint(Path(self.folder) / f"run-{run_id}.ckpt", label=f"run {run_id}")
+        return RunCheckpoint(Path(self.folder) / scope / f"run-{run_id}.ckpt", label=f"run {run_id}")
+
+
+def checkpoint_scope(study: str, created_at: datetime) -> str:
+    """The subfolder of a study's checkpoints: its name and creation time digested, so that databases sharing
+    one folder (a cluster path, a recreated SQLite file) never read or remove each other's files."""
+    aware = created_at if created_at.tzinfo else created_at.replace(tzinfo=timezone.utc)  # stored as UTC
+    stamp = aware.astimezone(timezone.utc).isoformat()
+    return "study-" + hashlib.sha256(f"{study}\n{stamp}".encode()).hexdigest()[:16]
 
 
 def default_checkpoint_folder(url: str | None) -> str | None:
@@ -219,73 +229,105 @@ class _RunGuard:
 def train_claimed(session_factory, claims: queue.Claim | list[queue.Claim], worker: str, device: str = "cpu",
                   checkpoints: CheckpointSettings | None = None) -> None:
     """Train claimed runs as one lockstep pack and record each done or failed (with its error). With
-    ``checkpoints``, runs save their state periodically and resume from a saved one (:func:`_resume_plan`)."""
+    ``checkpoints``, runs save their state periodically and resume from a saved one (:func:`_prepare`)."""
     claims = [claims] if isinstance(claims, queue.Claim) else list(claims)
     checkpoints = checkpoints or CheckpointSettings(None, 0.0)
     beat = Heartbeat(session_factory, claims, worker)
     beat.start()
     try:
         try:
-            cfgs, members = _load_pack(session_factory, claims)
+            parts = _prepare(session_factory, claims, worker, checkpoints)
         except Exception as err:  # noqa: BLE001 - an unloadable config fails its runs, the queue goes on
             _fail_all(session_factory, claims, [None] * len(claims), worker, err)
             return
         # Runs resume together only from one step: a pack whose runs were saved at different points (or some
         # not at all) trains as one pack per step, one after the other, each bit-exact.
-        for part, states in _resume_plan(claims, cfgs, members, checkpoints):
-            _train_claimed(session_factory, [claims[i] for i in part], [cfgs[i] for i in part],
-                           [members[i] for i in part], states, worker, device, beat, checkpoints)
+        while parts:
+            _train_claimed(session_factory, parts.pop(0), worker, device, beat, checkpoints)
     finally:
         beat.stop.set()
 
 
-def _resume_plan(claims: list[queue.Claim], cfgs: list[TrainConfig], members: list[list[MemberConfig]],
-                 checkpoints: CheckpointSettings) -> list[tuple[list[int], list[dict[str, Any] | None]]]:
-    """The claimed runs grouped by the step their usable checkpoint is at (0: none, a clean start), each
-    group with its states; a missing, corrupt or foreign checkpoint means a clean start (logged)."""
-    from wqe.rl.trainer import run_identity
+@dataclass
+class _Part:
+    """Claimed runs that train as one pack: each with its config, members, checkpoint file and saved state."""
 
-    by_step: dict[int, tuple[list[int], list[dict[str, Any] | None]]] = {}
-    for i, c in enumerate(claims):
-        f = checkpoints.file(c.run_id)
-        state = f.load(run_identity(cfgs[i], members[i])) if f is not None else None
-        step = int(state["step"]) if state is not None else 0
-        if state is not None:
-            log.info("run %d resumes from its checkpoint at step %d (%.0f s of training kept)", c.run_id, step,
-                     state.get("wall_seconds", 0.0))
-        part, states = by_step.setdefault(step, ([], []))
-        part.append(i)
-        states.append(state)
-    return [by_step[k] for k in sorted(by_step, reverse=True)]
+    claims: list[queue.Claim]
+    cfgs: list[TrainConfig]
+    members: list[list[MemberConfig]]
+    files: list[RunCheckpoint | None]
+    states: list[dict[str, Any] | None]
 
 
-def _train_claimed(session_factory, claims: list[queue.Claim], cfgs: list[TrainConfig],
-                   members: list[list[MemberConfig]], states: list[dict[str, Any] | None], worker: str, device: str,
-                   beat: Heartbeat, checkpoints: CheckpointSettings) -> None:
-    from wqe.rl.trainer import Checkpointing, train_runs
+def _usable(f: RunCheckpoint | None, cfg: TrainConfig, members: list[MemberConfig]) -> dict[str, Any] | None:
+    """The checkpoint's state if it is whole and this run's, else None (logged as a clean restart)."""
+    from wqe.rl.trainer import STATE_FORMAT, STATE_KEYS, run_identity
 
-    guards = []
-    for c, st in zip(claims, states):
-        kept = (len(st["curves"]["episodes"]), len(st["curves"]["tests"]), int(st["step"])) if st else (0, 0, 0)
+    if f is None:
+        return None
+    state = f.load(run_identity(cfg, members))
+    if state is not None and (state.get("format") != STATE_FORMAT or not STATE_KEYS <= state.keys()):
+        log.warning("%s: checkpoint %s is of another format; restarting it from step 0", f.label, f.path)
+        return None
+    return state
+
+
+def _prepare(session_factory, claims: list[queue.Claim], worker: str,
+             checkpoints: CheckpointSettings) -> list[_Part]:
+    """Load the claimed runs and their checkpoints, set each run's stored points to what its checkpoint covers
+    (:func:`queue.resume_at`), and group them by the step they resume from (0: a clean start), latest first.
+
+    A missing, corrupt or foreign checkpoint, or one ahead of what the database holds (another database's
+    folder, a host that saved later than the points it stored), means a clean start, logged. A run that is
+    no longer ours is left out."""
+    cfgs, members, scopes = _load_pack(session_factory, claims)
+    by_step: dict[int, _Part] = {}
+    for c, cfg, ms, scope in zip(claims, cfgs, members, scopes):
+        f = checkpoints.file(c.run_id, scope)
+        state = _usable(f, cfg, ms)
+        kept = (len(state["curves"]["episodes"]), len(state["curves"]["tests"]), int(state["step"])) if state \
+            else (0, 0, 0)
         # Points an earlier attempt stored past the checkpoint (or all, without one) go; the rest stay.
         ours = with_retry(lambda c=c, kept=kept: _in_session(session_factory, queue.resume_at, c, worker, *kept),
                           f"resuming run {c.run_id}")
-        g = _RunGuard(StoreWriter(session_factory, c, worker, beat, n_tests=kept[1], step=kept[2]))
-        g.lost = not ours
-        guards.append(g)
-    files = [checkpoints.file(c.run_id) for c in claims]
+        if ours is False:
+            log.warning("run %d: lease lost before it started; leaving it to its new owner", c.run_id)
+            continue
+        if ours is None:
+            log.warning("run %d: its checkpoint at step %d is ahead of the points the database holds; restarting "
+                        "it from step 0", c.run_id, kept[2])
+            state = None
+        elif state is not None:
+            log.info("run %d resumes from its checkpoint at step %d (%.0f s of training kept)", c.run_id,
+                     kept[2], state.get("wall_seconds", 0.0))
+        part = by_step.setdefault(kept[2] if state else 0, _Part([], [], [], [], []))
+        for field_, value in zip(("claims", "cfgs", "members", "files", "states"), (c, cfg, ms, f, state)):
+            getattr(part, field_).append(value)
+    return [by_step[k] for k in sorted(by_step, reverse=True)]
+
+
+def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat: Heartbeat,
+                   checkpoints: CheckpointSettings) -> None:
+    from wqe.rl.trainer import Checkpointing, train_runs
+
+    claims, files = part.claims, part.files
+    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat,
+                                    n_tests=len(st["curves"]["tests"]) if st else 0, step=int(st["step"]) if st else 0))
+              for c, st in zip(claims, part.states)]
+    resume = part.states if part.states[0] is not None else None
+    part.states = []  # the trainer drops the loaded states once restored: a replay buffer can be 168 MB
     try:
         with ctrl_c_checkpoints(bool(checkpoints.folder)) as stop:
             plan = Checkpointing(save=(lambda i, state: files[i].save(state)) if checkpoints.folder else None,
-                                 every_s=checkpoints.every_s or 1.0,
-                                 resume=states if states[0] is not None else None, stop=stop)
-            results = train_runs(cfgs, members, device=device, callbacks=guards, checkpointing=plan)
+                                 every_s=checkpoints.every_s or 1.0, resume=resume, stop=stop)
+            del resume
+            results = train_runs(part.cfgs, part.members, device=device, callbacks=guards, checkpointing=plan)
             interrupted = stop is not None and stop()  # asked in the pack's last step: record it, then stop
         for g in guards:
             g.flush()
     except Exception as err:  # noqa: BLE001 - a pack that raises is recorded as failed, the queue goes on
         _fail_all(session_factory, claims, guards, worker, err)
-        _remove(files)
+        _remove([f for f, g in zip(files, guards) if not g.lost])  # a lost run's file is its new owner's
         return
     for c, g, res in zip(claims, guards, results):
         if g.lost:
@@ -320,14 +362,22 @@ def _remove(files: list[RunCheckpoint | None]) -> None:
                 f.remove()
             except OSError as err:
                 log.warning("%s: its checkpoint %s could not be removed: %s", f.label, f.path, err)
+                continue
+            try:
+                f.path.parent.rmdir()  # the study's folder, once its last run is over
+            except OSError:
+                pass  # other runs' checkpoints are still in it
 
 
-def _load_pack(session_factory, claims: list[queue.Claim]) -> tuple[list[TrainConfig], list[list[MemberConfig]]]:  # noqa: ANN001
-    """The claimed runs' configs and members (each ensemble's members load once; a pack may hold several)."""
-    cfgs, members, by_ensemble = [], [], {}
+def _load_pack(session_factory, claims: list[queue.Claim]) -> tuple[list[TrainConfig], list[list[MemberConfig]], list[str]]:  # noqa: ANN001, E501
+    """The claimed runs' configs and members (each ensemble's members load once; a pack may hold several), and
+    each run's checkpoint scope (its study, as created: a recreated database never meets old checkpoints)."""
+    cfgs, members, scopes, by_ensemble = [], [], [], {}
     with session_factory() as s:
         for c in claims:
             run = s.get(Run, c.run_id)
+            study = s.get(Study, run.study_id)
+            scopes.append(checkpoint_scope(study.name, study.created_at))
             if run.ensemble_id not in by_ensemble:
                 by_ensemble[run.ensemble_id] = [MemberConfig(**m.config) for m in s.scalars(
                     select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
@@ -336,7 +386,7 @@ def _load_pack(session_factory, claims: list[queue.Claim]) -> tuple[list[TrainCo
                 cfgs.append(TrainConfig(**run.config))
             except ValidationError as err:  # e.g. a task this worker cannot import
                 raise ConfigError(describe_validation_error(err, "run config")) from None
-    return cfgs, members
+    return cfgs, members, scopes
 
 
 def _failure_line(err: Exception) -> str:
