@@ -334,9 +334,16 @@ def study_run(
     pack: int = typer.Option(8, min=1, help=PACK_HELP + "; at most pending runs / workers"),
     checkpoint_every: Optional[float] = typer.Option(None, min=0, help=CKPT_EVERY_HELP),
     checkpoint_dir: Optional[str] = typer.Option(None, help=CKPT_DIR_HELP),
+    executor: Literal["local", "ray"] = typer.Option("local", help="local: worker processes on this machine; "
+                                                     "ray: Ray actors on a Ray cluster (the ray extra)"),
+    address: Optional[str] = typer.Option(None, help="Ray cluster to join (auto, ray://host:10001); default: "
+                                          "start a local one (--executor ray)"),
+    gpus_per_worker: float = typer.Option(0.0, min=0, help="GPUs (a fraction shares one) each Ray worker asks "
+                                          "for; above 0 the workers train on cuda (--executor ray)"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
-    """Train a study's unfinished runs with a local pool of worker processes, showing live progress."""
+    """Train a study's unfinished runs with a pool of workers (local processes or Ray actors), showing live
+    progress."""
     from rich.live import Live
     from rich.table import Table
 
@@ -351,13 +358,17 @@ def study_run(
     with session_factory() as s:
         queue.reap(s)
         pending = counts(s, study.id)["pending"]
-    n_workers = _worker_count(workers, oversubscribe)
+    ray_pool = None
+    if executor == "ray" and pending:
+        ray_pool = _ray_pool(database_url(db), study.id, workers or None, address, gpus_per_worker, device, checkpoints)
+    n_workers = ray_pool.workers if ray_pool is not None else _worker_count(workers, oversubscribe)
     pack = max(1, min(pack, -(-pending // n_workers)))  # ceil: no worker idles while another holds a big pack
 
     def render() -> Table:
         st = _status(session_factory, study)
         c = st.runs
-        t = Table(title=f"study {study.name} ({n_workers} workers, up to {pack} runs per pack)")
+        where = " on Ray" if ray_pool is not None else ""
+        t = Table(title=f"study {study.name} ({n_workers} workers{where}, up to {pack} runs per pack)")
         for col in ("done", "running", "failed", "pending", "total", "steps/s", "ETA"):
             t.add_column(col, justify="right")
         t.add_row(str(c["done"]), str(c["running"]), str(c["failed"]), str(c["pending"]), str(c["total"]),
@@ -370,13 +381,35 @@ def study_run(
         return
     try:
         with Live(render(), refresh_per_second=2, transient=False) as live:
-            run_pool(database_url(db), [study.id], n_workers, device=device,
-                     on_tick=lambda: live.update(render()), pack=pack, checkpoints=checkpoints)
+            if ray_pool is not None:
+                ray_pool.pack = pack
+                ray_pool.run(on_tick=lambda: live.update(render()))
+            else:
+                run_pool(database_url(db), [study.id], n_workers, device=device,
+                         on_tick=lambda: live.update(render()), pack=pack, checkpoints=checkpoints)
     except KeyboardInterrupt:
         typer.echo("\nstopped: unfinished runs went back to the queue; run this command again to resume")
         raise typer.Exit(130)
+    finally:
+        if ray_pool is not None:
+            ray_pool.close()
     typer.echo("")
     _print_status(session_factory, study)
+
+
+def _ray_pool(url: str, study_id: int, workers: Optional[int], address: Optional[str], gpus: float, device: str,
+              checkpoints):  # noqa: ANN001, ANN202
+    """The study's workers as Ray actors, or a one-line error (no Ray, a cluster that does not answer)."""
+    try:
+        from wqe.study.ray_executor import RayExecutor, RayMissing
+    except ImportError as err:  # pragma: no cover
+        fail(str(err))
+    try:
+        return RayExecutor(url, [study_id], workers, address, gpus, device=device, checkpoints=checkpoints)
+    except RayMissing as err:
+        fail(str(err))
+    except (ConnectionError, ValueError, RuntimeError) as err:
+        fail(f"cannot use the Ray cluster {address or '(local)'}: {str(err).splitlines()[0] if str(err) else err}")
 
 
 def _checkpoints(db: Optional[str], folder: Optional[str], every: Optional[float]):  # noqa: ANN202

@@ -245,15 +245,17 @@ def _pid_alive(pid: int) -> bool:
         return True
 
 
-def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | None = None) -> int:
-    """Return runs with an expired lease, or a dead worker on this host, to the queue; returns how many."""
+def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | None = None,
+         dead: set[str] | frozenset[str] = frozenset()) -> int:
+    """Return runs with an expired lease, or a dead worker on this host, to the queue; returns how many.
+    ``dead``: worker ids known to be dead wherever they ran (an executor saw them die, e.g. a Ray actor)."""
     now = now or utcnow()
     host = socket.gethostname()
     count = 0
     for run in session.scalars(select(Run).where(Run.status == RunStatus.running)).all():
         expires = run.lease_expires
         w_host, _, w_pid = (run.worker or "").rpartition(":")
-        dead_local = w_host == host and w_pid.isdigit() and not _pid_alive(int(w_pid))
+        dead_local = run.worker in dead or (w_host == host and w_pid.isdigit() and not _pid_alive(int(w_pid)))
         if not (dead_local or expires is None or expires < now):
             continue
         reason = "its worker process died" if dead_local else "its lease expired"

@@ -227,9 +227,10 @@ class _RunGuard:
 
 
 def train_claimed(session_factory, claims: queue.Claim | list[queue.Claim], worker: str, device: str = "cpu",
-                  checkpoints: CheckpointSettings | None = None) -> None:
+                  checkpoints: CheckpointSettings | None = None, stop: threading.Event | None = None) -> None:
     """Train claimed runs as one lockstep pack and record each done or failed (with its error). With
-    ``checkpoints``, runs save their state periodically and resume from a saved one (:func:`_prepare`)."""
+    ``checkpoints``, runs save their state periodically and resume from a saved one (:func:`_prepare`);
+    ``stop`` set (or Ctrl-C) makes the pack checkpoint and raise KeyboardInterrupt."""
     claims = [claims] if isinstance(claims, queue.Claim) else list(claims)
     checkpoints = checkpoints or CheckpointSettings(None, 0.0)
     beat = Heartbeat(session_factory, claims, worker)
@@ -243,7 +244,7 @@ def train_claimed(session_factory, claims: queue.Claim | list[queue.Claim], work
         # Runs resume together only from one step: a pack whose runs were saved at different points (or some
         # not at all) trains as one pack per step, one after the other, each bit-exact.
         while parts:
-            _train_claimed(session_factory, parts.pop(0), worker, device, beat, checkpoints)
+            _train_claimed(session_factory, parts.pop(0), worker, device, beat, checkpoints, stop)
     finally:
         beat.stop.set()
 
@@ -307,7 +308,7 @@ def _prepare(session_factory, claims: list[queue.Claim], worker: str,
 
 
 def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat: Heartbeat,
-                   checkpoints: CheckpointSettings) -> None:
+                   checkpoints: CheckpointSettings, external: threading.Event | None = None) -> None:
     from wqe.rl.trainer import Checkpointing, train_runs
 
     claims, files = part.claims, part.files
@@ -317,7 +318,7 @@ def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat:
     resume = part.states if part.states[0] is not None else None
     part.states = []  # the trainer drops the loaded states once restored: a replay buffer can be 168 MB
     try:
-        with ctrl_c_checkpoints(bool(checkpoints.folder)) as stop:
+        with ctrl_c_checkpoints(bool(checkpoints.folder), external) as stop:
             plan = Checkpointing(save=(lambda i, state: files[i].save(state)) if checkpoints.folder else None,
                                  every_s=checkpoints.every_s or 1.0, resume=resume, stop=stop)
             del resume
@@ -405,14 +406,19 @@ def _finish(session_factory, claim, worker, perf, error) -> None:  # noqa: ANN00
 
 
 @contextmanager
-def ctrl_c_checkpoints(enabled: bool = True) -> Iterator[Callable[[], bool] | None]:
+def ctrl_c_checkpoints(enabled: bool = True, external: threading.Event | None = None) -> Iterator[Callable[[], bool] | None]:
     """While a pack trains, a first Ctrl-C (SIGINT) asks it to checkpoint at the end of the current step and
     then stop (KeyboardInterrupt), so that the runs given back lose no training; a second Ctrl-C stops at once.
-    Yields the trainer's ``stop`` question (None where signals cannot be caught: not the main thread, or
-    SIGINT ignored); if the pack ends in the step it was asked in, the caller records it and then stops."""
+    ``external`` set asks the same (a worker stopped by its executor, e.g. a Ray actor, which gets no signal).
+    Yields the trainer's ``stop`` question (None where neither can ask: no checkpoints, or no ``external``
+    and signals cannot be caught: not the main thread, or SIGINT ignored); if the pack ends in the step it
+    was asked in, the caller records it and then stops."""
     previous = signal.getsignal(signal.SIGINT) if threading.current_thread() is threading.main_thread() else None
-    if not enabled or previous is None or previous == signal.SIG_IGN:
-        yield None
+    if previous is None or previous == signal.SIG_IGN:
+        yield external.is_set if external is not None else None
+        return
+    if not enabled:  # no checkpoints: Ctrl-C stops at once, as it always did
+        yield external.is_set if external is not None else None
         return
     asked = threading.Event()
 
@@ -423,7 +429,7 @@ def ctrl_c_checkpoints(enabled: bool = True) -> Iterator[Callable[[], bool] | No
 
     signal.signal(signal.SIGINT, first)
     try:
-        yield asked.is_set
+        yield (lambda: asked.is_set() or external.is_set()) if external is not None else asked.is_set
     finally:
         signal.signal(signal.SIGINT, previous)
 
@@ -446,10 +452,12 @@ def interrupts_deferred() -> Iterator[None]:
 
 
 def work(url: str | None, study_ids: list[int] | None = None, forever: bool = False, device: str = "cpu",
-         poll_s: float = 5.0, pack: int = 1, checkpoints: CheckpointSettings | None = None) -> int:
+         poll_s: float = 5.0, pack: int = 1, checkpoints: CheckpointSettings | None = None,
+         stop: threading.Event | None = None) -> int:
     """Claim and train runs (``pack`` compatible ones at a time, in lockstep) until the queue is empty (or
-    forever); returns how many runs this worker ended. Ctrl-C gives the runs in hand back to the queue, and
-    they resume from their last checkpoint (``checkpoints``: default :func:`checkpoint_settings`)."""
+    forever); returns how many runs this worker ended. Ctrl-C, or ``stop`` set from another thread, gives the
+    runs in hand back to the queue after checkpointing them (``checkpoints``: default
+    :func:`checkpoint_settings`), and raises KeyboardInterrupt."""
     import torch
 
     torch.set_num_threads(1)
@@ -463,6 +471,8 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
     claims: list[queue.Claim] = []
     try:
         while True:
+            if stop is not None and stop.is_set():
+                raise KeyboardInterrupt
             if time.monotonic() - last_reap > queue.LEASE_SECONDS / 2:
                 with_retry(lambda: _in_session(session_factory, queue.reap), "reaping expired leases")
                 last_reap = time.monotonic()
@@ -481,9 +491,12 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                     continue
                 if not forever:
                     return n
-                time.sleep(poll_s)
+                if stop is not None:
+                    stop.wait(poll_s)
+                else:
+                    time.sleep(poll_s)
                 continue
-            train_claimed(session_factory, claims, me, device, checkpoints)
+            train_claimed(session_factory, claims, me, device, checkpoints, stop)
             n += len(claims)
             claims = []
     except KeyboardInterrupt:

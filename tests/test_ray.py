@@ -1,0 +1,154 @@
+"""Ray executor (the optional ``ray`` extra): actors drain a study through the same queue as every worker.
+
+Each test runs a local Ray cluster (``ray.init(num_cpus=2)``). Without Ray installed they skip with the reason;
+``.ci/run`` installs the extra, so there they run.
+"""
+
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from sqlalchemy import func, select
+
+from wqe.store.engine import make_engine, sessions
+from wqe.store.models import EpisodeReturn, Run
+from wqe.study.worker import CheckpointSettings
+
+import helpers
+from helpers import SUBPROCESS_ENV, tiny_spec
+from test_reliability import check_exactly_once, record
+
+ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
+
+from wqe.study.ray_executor import RayExecutor  # noqa: E402
+
+OFF = CheckpointSettings(None, 0.0)
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def test_actors_drain_a_study_exactly_once(local_ray, sqlite_url, capsys):
+    helpers.new_study(sqlite_url, tiny_spec(runs=3, steps=200))  # 12 runs of 2 episodes
+    ex = RayExecutor(sqlite_url, None, workers=2, pack=2, checkpoints=OFF)
+    assert ex.workers == 2 and not ex.owns_ray
+    t0 = time.time()
+    ended = ex.run()
+    runs, lost, dup = check_exactly_once(sqlite_url, episodes=2, tests=3)
+    assert ended == 12 and len(runs) == 12 and all(r.attempts == 1 for r in runs)
+    assert len({r.worker for r in runs}) == 2  # both actors took part
+    ex.close()
+    record(capsys, f"ray drain: {len(runs)} runs by 2 Ray actors in {time.time() - t0:.0f} s, each trained exactly "
+                   f"once; points lost {lost}, duplicated {dup}")
+
+
+@pytest.mark.parametrize("how", ["ray.kill", "process crash"])
+def test_a_killed_actor_s_runs_are_requeued_and_the_study_finishes(local_ray, sqlite_url, capsys, how):
+    # ray.kill, or a crash of the actor's process (SIGKILL): the driver hands its runs back at once and a new
+    # actor takes its place.
+    import os
+    import signal
+
+    helpers.new_study(sqlite_url, tiny_spec(runs=1, steps=1200))  # 4 runs of 12 episodes
+    ex = RayExecutor(sqlite_url, None, workers=2, pack=1, checkpoints=OFF)
+    S = sessions(make_engine(sqlite_url))
+    killed = []
+
+    def kill_one():
+        # Once a run is in flight with points stored, kill the actor that holds it, for good.
+        if killed:
+            return
+        with S() as s:
+            for r in s.scalars(select(Run).where(Run.status == "running")):
+                n = s.scalar(select(func.count()).select_from(EpisodeReturn).where(EpisodeReturn.run_id == r.id))
+                if n >= 2:
+                    for call, (actor, wid) in ex._calls.items():
+                        if wid == r.worker:
+                            if how == "ray.kill":
+                                ray.kill(actor, no_restart=True)
+                            else:
+                                os.kill(int(wid.rsplit(":", 1)[1]), signal.SIGKILL)
+                            killed.append((r.id, wid, actor))
+                            return
+
+    ex.run(on_tick=kill_one, tick_s=0.2)
+    assert killed, "no run was in flight long enough to kill its actor"
+    run_id, wid, actor = killed[0]
+    runs, lost, dup = check_exactly_once(sqlite_url, episodes=12, tests=13)
+    victim = next(r for r in runs if r.id == run_id)
+    assert victim.attempts == 2 and victim.worker != wid  # requeued at once, finished by another worker process
+    assert all(r.attempts == 1 for r in runs if r.id != run_id)
+    assert actor not in ex.actors and len(ex.actors) == 2  # replaced
+    ex.close()
+    record(capsys, f"ray {how}: actor {wid} killed mid-run (run {run_id}), a new actor replaced it, {len(runs)} "
+                   f"runs done, points lost {lost}, duplicated {dup}")
+
+
+def test_ray_and_plain_workers_share_one_queue(local_ray, sqlite_url, capsys):
+    helpers.new_study(sqlite_url, tiny_spec(runs=5, steps=200))  # 20 runs
+    plain = subprocess.Popen([sys.executable, "-m", "wqe.cli", "worker", "--db", sqlite_url, "--pack", "2"],
+                             env=SUBPROCESS_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ex = RayExecutor(sqlite_url, None, workers=1, pack=2, checkpoints=OFF)
+    result = {}
+    t = threading.Thread(target=lambda: result.setdefault("ended", ex.run()))
+    t.start()
+    _, err = plain.communicate(timeout=600)
+    t.join(timeout=600)
+    assert plain.returncode == 0, err
+    runs, lost, dup = check_exactly_once(sqlite_url, episodes=2, tests=3)
+    assert len(runs) == 20 and all(r.attempts == 1 for r in runs)
+    by = {r.worker for r in runs}
+    assert len(by) == 2 and result["ended"] == sum(r.worker != f"{plain_host()}:{plain.pid}" for r in runs)
+    ex.close()
+    record(capsys, f"ray + plain worker: {len(runs)} runs shared by a Ray actor ({result['ended']}) and a platform "
+                   f"worker ({len(runs) - result['ended']}), each trained exactly once, duplicated {dup}")
+
+
+def plain_host():
+    import socket
+
+    return socket.gethostname()
+
+
+def test_stop_gives_the_runs_back_checkpointed(local_ray, sqlite_url, tmp_path):
+    from wqe.rl import checkpoint as ck
+
+    helpers.new_study(sqlite_url, tiny_spec(runs=1, steps=3000))  # 4 long runs
+    folder = tmp_path / "ckpt"
+    ex = RayExecutor(sqlite_url, None, workers=1, pack=4, checkpoints=CheckpointSettings(str(folder), 600.0))
+    S = sessions(make_engine(sqlite_url))
+
+    def stop_when_running():
+        with S() as s:
+            if s.scalar(select(func.count()).select_from(EpisodeReturn)) >= 4:
+                raise KeyboardInterrupt  # as a Ctrl-C in the driver
+
+    with pytest.raises(KeyboardInterrupt):
+        ex.run(on_tick=stop_when_running, tick_s=0.2)
+    with S() as s:
+        states = dict(s.execute(select(Run.status, func.count()).group_by(Run.status)).all())
+    assert states == {"pending": 4}  # given back, not left running for the reaper
+    files = list(folder.rglob("run-*.ckpt"))
+    assert len(files) == 4 and all(ck.read(f)["step"] > 0 for f in files)  # saved where they stopped
+    ex.close()
+
+
+def test_missing_ray_is_one_line(tmp_path):
+    url = f"sqlite:///{tmp_path / 'r.db'}"
+    helpers.new_study(url, tiny_spec(1, 100), name="t")
+    code = ("import sys, builtins; real = builtins.__import__\n"
+            "def imp(name, *a, **k):\n"
+            "    if name == 'ray' or name.startswith('ray.'): raise ImportError('no ray')\n"
+            "    return real(name, *a, **k)\n"
+            "builtins.__import__ = imp\n"
+            "from wqe.cli import main; sys.argv = ['platform', 'study', 'run', 't', '--executor', 'ray', '--db', "
+            f"{url!r}]; main()")
+    out = subprocess.run([sys.executable, "-c", code], env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "needs Ray: pip install -e '.[ray]'" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr
