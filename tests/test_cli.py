@@ -6,6 +6,8 @@ import sys
 
 import pytest
 
+from helpers import SUBPROCESS_ENV
+
 from wqe.rl.config import ConfigError, member_from_dict
 
 
@@ -95,3 +97,20 @@ def test_member_validation_names_field_and_range(field, value, allowed):
         member_from_dict({field: value}, "member 3")
     msg = str(err.value)
     assert msg.startswith("member 3: ") and field in msg and allowed in msg and "\n" not in msg
+
+
+def test_missing_ray_is_one_line(tmp_path):
+    url = f"sqlite:///{tmp_path / 'r.db'}"
+    from helpers import new_study, tiny_spec
+
+    new_study(url, tiny_spec(1, 100), name="t")
+    code = ("import sys, builtins; real = builtins.__import__\n"
+            "def imp(name, *a, **k):\n"
+            "    if name == 'ray' or name.startswith('ray.'): raise ImportError('no ray')\n"
+            "    return real(name, *a, **k)\n"
+            "builtins.__import__ = imp\n"
+            "from wqe.cli import main; sys.argv = ['platform', 'study', 'run', 't', '--executor', 'ray', '--db', "
+            f"{url!r}]; main()")
+    out = subprocess.run([sys.executable, "-c", code], env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "needs Ray: pip install -e '.[ray]'" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1, out.stderr

@@ -104,6 +104,17 @@ def test_expired_lease_is_requeued_then_failed_after_max_attempts(sqlite_url):
         assert s.scalar(select(func.count()).select_from(EpisodeReturn).where(EpisodeReturn.run_id == c.run_id)) == 0
 
 
+def test_reap_hands_back_the_runs_of_workers_known_dead_at_once(sqlite_url):
+    # An executor that saw a worker die on another host (a Ray actor) need not wait for the lease.
+    new_study(sqlite_url, runs=1, steps=100)
+    S = sessions(make_engine(sqlite_url))
+    with S() as s:
+        a, b = queue.claim(s, "farhost:11"), queue.claim(s, "farhost:12")
+        assert queue.reap(s) == 0  # leases valid, pids of another host: nothing to do yet
+        assert queue.reap(s, dead={"farhost:11"}) == 1
+        assert s.get(Run, a.run_id).status == "pending" and s.get(Run, b.run_id).status == "running"
+
+
 def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
     from wqe.study.worker import LeaseLost, StoreWriter
     from wqe.rl.trainer import EpisodeRecord

@@ -382,8 +382,13 @@ def study_run(
     try:
         with Live(render(), refresh_per_second=2, transient=False) as live:
             if ray_pool is not None:
+                from wqe.study.ray_executor import RayWorkersFailed
+
                 ray_pool.pack = pack
-                ray_pool.run(on_tick=lambda: live.update(render()))
+                try:
+                    ray_pool.run(on_tick=lambda: live.update(render()))
+                except (RayWorkersFailed, RuntimeError) as err:
+                    fail(str(err).splitlines()[0])
             else:
                 run_pool(database_url(db), [study.id], n_workers, device=device,
                          on_tick=lambda: live.update(render()), pack=pack, checkpoints=checkpoints)

@@ -22,10 +22,12 @@ import logging
 import os
 import threading
 import time
+from dataclasses import replace
+from pathlib import Path
 from typing import Any, Callable
 
 from wqe.study import queue
-from wqe.study.worker import CheckpointSettings, _in_session, with_retry
+from wqe.study.worker import CheckpointSettings, _in_session, checkpoint_settings, with_retry
 
 #: Dead or failed workers the driver replaces, per worker asked for, before it gives up.
 MAX_RESTARTS = 3
@@ -36,6 +38,21 @@ log = logging.getLogger(__name__)
 
 class RayMissing(RuntimeError):
     """Ray is not installed; the message says how to get it (one line)."""
+
+
+class RayWorkersFailed(RuntimeError):
+    """The workers kept dying or failing; the study is not finished (one line)."""
+
+
+def _absolute(url: str) -> str:
+    # Actors on other hosts, or in other folders, must open the driver's database, not one of their own.
+    from sqlalchemy.engine import make_url
+
+    parsed = make_url(url)
+    db = parsed.database
+    if parsed.get_backend_name() == "sqlite" and db and db != ":memory:" and not db.startswith("file:"):
+        return parsed.set(database=str(Path(db).expanduser().resolve())).render_as_string(hide_password=False)
+    return url
 
 
 def _ray() -> Any:
@@ -74,7 +91,6 @@ class RayWorker:
             from wqe.cli import configure_logging
 
             configure_logging(level)
-        self._stop.clear()
         try:
             return work(url, study_ids, device=device, pack=pack, checkpoints=checkpoints, stop=self._stop)
         except KeyboardInterrupt:
@@ -94,6 +110,8 @@ class RayExecutor:
         ray = _ray()
         if gpus_per_worker < 0 or cpus_per_worker <= 0:
             raise ValueError("--gpus-per-worker must be 0 or more, and a worker needs a positive number of CPUs")
+        if device.startswith("cuda") and gpus_per_worker == 0:
+            raise ValueError("Ray workers on cuda need a GPU share: give --gpus-per-worker (e.g. 1, or 0.25)")
         self.ray = ray
         self.owns_ray = not ray.is_initialized()  # a local cluster this executor started, or a connection
         if self.owns_ray:
@@ -101,18 +119,32 @@ class RayExecutor:
             if address:
                 kwargs["address"] = address
             ray.init(**kwargs)
-        self.url, self.study_ids, self.pack, self.checkpoints = url, study_ids, pack, checkpoints
-        self.device = "cuda" if gpus_per_worker > 0 and device == "cpu" else device
-        if workers is None:
-            workers = max(1, int(ray.cluster_resources().get("CPU", 1) // cpus_per_worker))
-        self.workers = workers
-        env = {k: v for k, v in os.environ.items() if k.startswith("WQE_")}  # lease, log level, checkpoint folder
+        self.url, self.study_ids, self.pack = _absolute(url), study_ids, pack
+        checkpoints = checkpoints or checkpoint_settings(url)
+        if checkpoints.folder:
+            checkpoints = replace(checkpoints, folder=str(Path(checkpoints.folder).expanduser().resolve()))
+        self.checkpoints = checkpoints
+        # Ray shows an actor only the GPUs it was given, as device 0 onwards.
+        self.device = "cuda" if gpus_per_worker > 0 else device
+        room = ray.cluster_resources()
+        fits = int(room.get("CPU", 0) // cpus_per_worker)
+        if gpus_per_worker > 0:
+            fits = min(fits, int(room.get("GPU", 0) // gpus_per_worker))
+        if fits < 1:
+            raise ValueError(f"the Ray cluster has no room for one worker of {cpus_per_worker:g} CPU and "
+                             f"{gpus_per_worker:g} GPU (it has {room.get('CPU', 0):g} CPUs, {room.get('GPU', 0):g} GPUs)")
+        if workers is not None and workers > fits:
+            log.warning("the Ray cluster has room for %d workers now; the other %d start when it grows", fits,
+                        workers - fits)
+        self.workers = workers if workers is not None else fits
+        # Settings that must agree across the cluster; each node keeps its other WQE_* variables.
+        env = {k: os.environ[k] for k in ("WQE_LOG_LEVEL", "WQE_LEASE_SECONDS", "WQE_MAX_ATTEMPTS") if k in os.environ}
         self.actor_class = ray.remote(RayWorker).options(
             num_cpus=cpus_per_worker, num_gpus=gpus_per_worker, max_restarts=0, max_task_retries=0,
             max_concurrency=2, runtime_env={"env_vars": env} if env else None)
         self.actors: list[Any] = []
         self.failures = 0
-        self._calls: dict[Any, tuple[Any, str | None]] = {}  # pending work() call -> (actor, its worker id)
+        self._calls: dict[Any, tuple[Any, Any]] = {}  # pending work() call -> (actor, its where() call)
 
     def close(self) -> None:
         """Let go of the actors, and disconnect from Ray (or shut down the local cluster) if this started it."""
@@ -125,79 +157,106 @@ class RayExecutor:
         if self.owns_ray:
             self.ray.shutdown()
 
-    def _start(self, actor: Any | None = None) -> None:
-        actor = actor or self.actor_class.remote()
-        if actor not in self.actors:
-            self.actors.append(actor)
-        try:
-            wid = self.ray.get(actor.where.remote(), timeout=300)[0]
-        except Exception as err:  # noqa: BLE001 - an actor that cannot start: the loop below replaces it
-            log.warning("a Ray worker did not start: %s", str(err).splitlines()[0] if str(err) else type(err).__name__)
-            wid = None
+    def _start(self) -> None:
+        # Nothing here waits for the actor to be placed: on a full cluster it starts when room frees up.
+        actor = self.actor_class.remote()
+        self.actors.append(actor)
+        where = actor.where.remote()
         call = actor.work.remote(self.url, self.study_ids, self.device, self.pack, self.checkpoints)
-        self._calls[call] = (actor, wid)
-        log.info("Ray worker %s started", wid)
+        self._calls[call] = (actor, where)
 
-    def _pending(self) -> int:
+    def _worker_id(self, where: Any) -> str | None:
+        try:
+            return self.ray.get(where, timeout=10)[0]
+        except Exception:  # noqa: BLE001 - it never started (or died before it said): it holds no runs
+            return None
+
+    def _session(self):  # noqa: ANN202
         from wqe.store.engine import make_engine, sessions
 
-        factory = sessions(make_engine(self.url))
+        return sessions(make_engine(self.url))
+
+    def _open_runs(self) -> int:
+        """Runs of the study not yet done or failed (pending, or running anywhere)."""
+        from sqlalchemy import func, select
+
+        from wqe.store.models import Run
+        from wqe.vocab import RunStatus
+
+        def count(s) -> int:  # noqa: ANN001
+            q = select(func.count()).select_from(Run).where(Run.status.in_([RunStatus.pending, RunStatus.running]))
+            if self.study_ids is not None:
+                q = q.where(Run.study_id.in_(self.study_ids))
+            return int(s.scalar(q))
+
+        factory = self._session()
+        return with_retry(lambda: _in_session(factory, count), "counting open runs")
+
+    def _pending(self) -> int:
+        factory = self._session()
         return with_retry(lambda: _in_session(factory, queue.pending_count, self.study_ids), "counting pending runs")
 
     def _reap(self, dead: set[str]) -> None:
-        from wqe.store.engine import make_engine, sessions
-
-        factory = sessions(make_engine(self.url))
+        factory = self._session()
         with_retry(lambda: _in_session(factory, queue.reap, queue.MAX_ATTEMPTS, None, dead), "reaping dead workers")
 
+    def _bury(self, actor: Any, where: Any) -> None:
+        # Kill it first (a worker Ray calls unavailable may still be alive), then hand its runs back.
+        wid = self._worker_id(where)
+        try:
+            self.ray.kill(actor)
+        except Exception:  # noqa: BLE001 - already gone
+            pass
+        if actor in self.actors:
+            self.actors.remove(actor)
+        time.sleep(1.0)  # ray.kill is asynchronous: let the process go before its runs change hands
+        self._reap({wid} if wid else set())
+
     def run(self, on_tick: Callable[[], None] | None = None, tick_s: float = 1.0) -> int:
-        """Start the actors and wait until the queue is drained; returns the runs they ended. Ctrl-C stops
-        them (:meth:`stop`) and raises KeyboardInterrupt."""
+        """Start the actors and wait until the study's runs are all done or failed; returns the runs they
+        ended. Ctrl-C (or any error) stops them (:meth:`stop`) and raises; workers that keep failing raise
+        :class:`RayWorkersFailed`."""
         ray = self.ray
-        for _ in range(self.workers):
-            self._start()
         ended = 0
         try:
+            for _ in range(self.workers):
+                self._start()
             while self._calls:
                 done, _ = ray.wait(list(self._calls), num_returns=1, timeout=tick_s)
                 if on_tick:
                     on_tick()
                 for call in done:
-                    actor, wid = self._calls.pop(call)
+                    actor, where = self._calls.pop(call)
                     try:
                         ended += max(0, ray.get(call))
                         continue
                     except ray.exceptions.RayTaskError as err:  # the worker loop raised (e.g. the database)
-                        log.error("Ray worker %s failed: %s", wid, str(err).strip().splitlines()[-1])
+                        log.error("a Ray worker failed: %s", str(err).strip().splitlines()[-1])
                     except ray.exceptions.RayError as err:  # its process died: RayActorError, ActorUnavailableError
-                        reason = str(err).splitlines()[0] if str(err) else "its process died"
-                        log.warning("Ray worker %s died (%s: %s); its runs go back to the queue", wid,
-                                    type(err).__name__, reason[:200])
-                    self._reap({wid} if wid else set())
+                        log.warning("a Ray worker died (%s); its runs go back to the queue", type(err).__name__)
+                    self._bury(actor, where)
                     self.failures += 1
                     if self.failures > MAX_RESTARTS * self.workers:
-                        log.error("Ray workers failed %d times: not starting any more", self.failures)
-                    elif self._pending():
-                        self._restart(actor)
-        except KeyboardInterrupt:
+                        raise RayWorkersFailed(f"Ray workers died or failed {self.failures} times; "
+                                               f"{self._open_runs()} runs are not finished (see the log)")
+                    if self._pending():
+                        self._start()
+                if not done and self._calls and not self._open_runs():
+                    break  # every run is over: actors still waiting for room on the cluster are not needed
+        except BaseException:
             self.stop()
             raise
         finally:
             if on_tick:
                 on_tick()
+        for actor, _ in list(self._calls.values()):  # never placed, holding nothing
+            ray.kill(actor)
+        self._calls.clear()
         return ended
 
-    def _restart(self, actor: Any) -> None:
-        # A dead actor is replaced by a new one; one whose loop failed is killed and replaced too.
-        try:
-            self.ray.kill(actor)
-        except Exception:  # noqa: BLE001 - already gone
-            pass
-        self.actors.remove(actor)
-        self._start()
-
     def stop(self, grace_s: float = STOP_GRACE_S) -> None:
-        """Ask every actor to checkpoint and give its runs back; kill those still busy after ``grace_s``."""
+        """Ask every actor to checkpoint and give its runs back; kill those still busy after ``grace_s``
+        (their runs go back to the queue from their last periodic checkpoint)."""
         ray = self.ray
         for actor in self.actors:
             try:
@@ -205,16 +264,25 @@ class RayExecutor:
             except Exception:  # noqa: BLE001 - a dead actor has nothing to give back
                 pass
         deadline = time.monotonic() + grace_s
+        dead: set[str] = set()
         while self._calls and time.monotonic() < deadline:
             done, _ = ray.wait(list(self._calls), num_returns=len(self._calls), timeout=1.0)
             for call in done:
-                self._calls.pop(call, None)
-        for actor, wid in list(self._calls.values()):
+                actor, where = self._calls.pop(call)
+                try:
+                    ray.get(call)
+                except Exception:  # noqa: BLE001 - it died meanwhile: its runs must not wait for the lease
+                    wid = self._worker_id(where)
+                    if wid:
+                        dead.add(wid)
+        for actor, where in list(self._calls.values()):
+            wid = self._worker_id(where)
             log.warning("Ray worker %s did not stop in %.0f s: killing it (its runs resume from their last "
                         "checkpoint)", wid, grace_s)
             ray.kill(actor)
-        dead = {wid for _, wid in self._calls.values() if wid}
+            if wid:
+                dead.add(wid)
         self._calls.clear()
         if dead:
+            time.sleep(1.0)  # ray.kill is asynchronous
             self._reap(dead)
-
