@@ -142,6 +142,9 @@ class RayExecutor:
         self.actor_class = ray.remote(RayWorker).options(
             num_cpus=cpus_per_worker, num_gpus=gpus_per_worker, max_restarts=0, max_task_retries=0,
             max_concurrency=2, runtime_env={"env_vars": env} if env else None)
+        from wqe.store.engine import make_engine, sessions
+
+        self._sessions = sessions(make_engine(self.url))  # one engine for the driver's every query
         self.actors: list[Any] = []
         self.failures = 0
         self._calls: dict[Any, tuple[Any, Any]] = {}  # pending work() call -> (actor, its where() call)
@@ -171,11 +174,6 @@ class RayExecutor:
         except Exception:  # noqa: BLE001 - it never started (or died before it said): it holds no runs
             return None
 
-    def _session(self):  # noqa: ANN202
-        from wqe.store.engine import make_engine, sessions
-
-        return sessions(make_engine(self.url))
-
     def _open_runs(self) -> int:
         """Runs of the study not yet done or failed (pending, or running anywhere)."""
         from sqlalchemy import func, select
@@ -189,16 +187,15 @@ class RayExecutor:
                 q = q.where(Run.study_id.in_(self.study_ids))
             return int(s.scalar(q))
 
-        factory = self._session()
-        return with_retry(lambda: _in_session(factory, count), "counting open runs")
+        return with_retry(lambda: _in_session(self._sessions, count), "counting open runs")
 
     def _pending(self) -> int:
-        factory = self._session()
-        return with_retry(lambda: _in_session(factory, queue.pending_count, self.study_ids), "counting pending runs")
+        return with_retry(lambda: _in_session(self._sessions, queue.pending_count, self.study_ids),
+                          "counting pending runs")
 
     def _reap(self, dead: set[str]) -> None:
-        factory = self._session()
-        with_retry(lambda: _in_session(factory, queue.reap, queue.MAX_ATTEMPTS, None, dead), "reaping dead workers")
+        with_retry(lambda: _in_session(self._sessions, queue.reap, queue.MAX_ATTEMPTS, None, dead),
+                   "reaping dead workers")
 
     def _bury(self, actor: Any, where: Any) -> None:
         # Kill it first (a worker Ray calls unavailable may still be alive), then hand its runs back.

@@ -258,6 +258,7 @@ class _Part:
     members: list[list[MemberConfig]]
     files: list[RunCheckpoint | None]
     states: list[dict[str, Any] | None]
+    kept: list[tuple[int, int, int]]  # (episodes, test points, step) each run's checkpoint covers
 
 
 def _usable(f: RunCheckpoint | None, cfg: TrainConfig, members: list[MemberConfig]) -> dict[str, Any] | None:
@@ -301,8 +302,11 @@ def _prepare(session_factory, claims: list[queue.Claim], worker: str,
         elif state is not None:
             log.info("run %d resumes from its checkpoint at step %d (%.0f s of training kept)", c.run_id,
                      kept[2], state.get("wall_seconds", 0.0))
-        part = by_step.setdefault(kept[2] if state else 0, _Part([], [], [], [], []))
-        for field_, value in zip(("claims", "cfgs", "members", "files", "states"), (c, cfg, ms, f, state)):
+        if state is None:
+            kept = (0, 0, 0)
+        part = by_step.setdefault(kept[2], _Part([], [], [], [], [], []))
+        for field_, value in zip(("claims", "cfgs", "members", "files", "states", "kept"),
+                                 (c, cfg, ms, f, state, kept)):
             getattr(part, field_).append(value)
     return [by_step[k] for k in sorted(by_step, reverse=True)]
 
@@ -312,9 +316,8 @@ def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat:
     from wqe.rl.trainer import Checkpointing, train_runs
 
     claims, files = part.claims, part.files
-    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat,
-                                    n_tests=len(st["curves"]["tests"]) if st else 0, step=int(st["step"]) if st else 0))
-              for c, st in zip(claims, part.states)]
+    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat, n_tests=tests, step=step))
+              for c, (_, tests, step) in zip(claims, part.kept)]
     resume = part.states if part.states[0] is not None else None
     part.states = []  # the trainer drops the loaded states once restored: a replay buffer can be 168 MB
     try:
