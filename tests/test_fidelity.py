@@ -200,7 +200,7 @@ def test_stored_cartpole_runs_are_renamed_to_what_they_ran(tmp_path):
         runs = {r.id: (r.env, json.loads(r.config)) for r in c.execute(sa.text("SELECT id, env, config FROM runs"))}
         ens = dict(c.execute(sa.text("SELECT id, env FROM ensembles")).all())
         specs = {r.id: (json.loads(r.spec), r.spec_text) for r in c.execute(sa.text("SELECT id, spec, spec_text "
-                                                                                    "FROM studies"))}
+                                                                                    "FROM wqe_studies"))}
     assert runs[1] == ("cartpole-corrected", {"env": "cartpole-corrected", "env_options": {}, "seed": 0})
     assert runs[2][0] == "pendulum" and runs[3] == ("cartpole", {"env": "cartpole", "env_options": {}, "seed": 0})
     assert ens == {1: "cartpole-corrected", 2: "pendulum", 3: "cartpole"}

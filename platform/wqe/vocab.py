@@ -5,6 +5,7 @@
 - :data:`BEST_SINGLE`: the name of the single-member baseline in studies and tables.
 - :data:`Mode`: the training modes of Section 3.2.
 - :class:`RunStatus`: a run's state in the job queue (the values stored in ``runs.status``).
+- :data:`SINGLE`: the aggregation name of a tuning study's single-member runs (its trials and retrains).
 """
 
 from __future__ import annotations
@@ -16,19 +17,22 @@ Strategy = Literal["average", "softmax_average", "tderror", "softmax_tderror"]
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
 WEIGHTED_STRATEGIES: tuple[str, ...] = ("tderror", "softmax_tderror")
 BEST_SINGLE = "best_single"
+SINGLE = "single"
 #: A run's aggregation in studies and tables: a strategy, or the single-member baseline.
-Aggregation = Literal[Strategy, "best_single"]
+Aggregation = Literal[Strategy, "best_single", "single"]
 Mode = Literal["online", "alternate"]
 MODES: tuple[str, ...] = get_args(Mode)
 
 
 class RunStatus(str, enum.Enum):
-    """A run's state in the queue: pending -> running -> done | failed (running -> pending when released)."""
+    """A run's state in the queue: pending -> running -> done | failed | pruned (running -> pending when
+    released). Only a tuning trial is pruned: its tuner's pruner stopped it early (docs/studies.md)."""
 
     pending = "pending"
     running = "running"
     done = "done"
     failed = "failed"
+    pruned = "pruned"
 
     def __str__(self) -> str:
         return self.value

@@ -93,6 +93,7 @@ class RunResult:
     wall_seconds: float = 0.0
     steps: int = 0
     error: str | None = None  # why the run stopped early (its task raised), None if it trained to the end
+    pruned_at: int | None = None  # the step its callback stopped it at (a tuner's pruner), None if it did not
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (non-finite numbers become None)."""
@@ -114,7 +115,8 @@ class Callback(Protocol):
 
     A callback may also have ``on_checkpoint() -> bool``: called just before the run's checkpoint is written,
     it makes everything reported so far durable (a study writes it to the store) and answers whether the
-    checkpoint may be written (False: this run is no longer ours to save)."""
+    checkpoint may be written (False: this run is no longer ours to save). A callback whose attribute
+    ``stop_run`` is true after ``on_test`` stops its run there (a tuner's pruner); its pack-mates go on."""
 
     def on_episode(self, rec: EpisodeRecord) -> None: ...
 
@@ -318,6 +320,9 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             results[i].tests.append(point)
             if callbacks[i]:
                 callbacks[i].on_test(point)
+                if getattr(callbacks[i], "stop_run", False) and alive[i]:
+                    alive[i] = False
+                    results[i].pruned_at = results[i].steps = step
 
     identities = [run_identity(c, ms) for c, ms in zip(configs, members)]
 
@@ -448,7 +453,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
 
     wall = time.perf_counter() - started
     for i, (res, c) in enumerate(zip(results, configs)):
-        res.steps = step if res.error is None else res.steps
+        res.steps = step if res.error is None and res.pruned_at is None else res.steps
         res.performance = performance(res.tests, c.metric_window) if res.error is None else float("nan")
         res.wall_seconds = prior_wall[i] + wall
     return results

@@ -17,6 +17,11 @@ from sqlalchemy.orm import Session, sessionmaker
 
 DEFAULT_URL = "sqlite:///wqe.db"
 MIGRATIONS = Path(__file__).with_name("migrations")
+#: wqe's Alembic version table. Not Alembic's default ``alembic_version``: Optuna's storage (tuning studies keep
+#: theirs on the same URL) uses that one.
+VERSION_TABLE = "wqe_alembic_version"
+#: Revisions stored in ``alembic_version`` before wqe had its own version table (schema 0001 and 0002).
+_LEGACY_REVISIONS = ("0001", "0002")
 BUSY_TIMEOUT_MS = 30_000
 
 
@@ -88,7 +93,19 @@ def _alembic_config(engine: Engine):  # noqa: ANN202
     cfg = Config()
     cfg.set_main_option("script_location", str(MIGRATIONS))
     cfg.attributes["engine"] = engine
+    cfg.attributes["version_table"] = VERSION_TABLE
     return cfg
+
+
+def _legacy_revision(conn) -> str | None:  # noqa: ANN001
+    """wqe's revision in the old shared ``alembic_version`` table (a database of schema 0001 or 0002), or None."""
+    from sqlalchemy import inspect, text
+
+    names = set(inspect(conn).get_table_names())
+    if "alembic_version" not in names or VERSION_TABLE in names:
+        return None
+    revs = conn.execute(text("SELECT version_num FROM alembic_version")).scalars().all()
+    return revs[0] if len(revs) == 1 and revs[0] in _LEGACY_REVISIONS else None
 
 
 def head_revision() -> str:
@@ -104,7 +121,8 @@ def current_revision(engine: Engine) -> str | None:
 
     try:
         with engine.connect() as conn:
-            return MigrationContext.configure(conn).get_current_revision()
+            return (MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}).get_current_revision()
+                    or _legacy_revision(conn))
     except Exception as err:  # noqa: BLE001 - any driver error becomes one line
         raise StoreError(f"cannot open database {engine.url.render_as_string(hide_password=True)}: "
                          f"{str(err).splitlines()[0]}") from None
@@ -114,7 +132,15 @@ def upgrade(engine: Engine) -> None:
     """Bring the schema to the newest revision (the schema owner: ``study create``/``study run``)."""
     from alembic import command
 
+    from sqlalchemy import text
+
     current_revision(engine)  # a clear error first if the database is unreachable
+    with engine.begin() as conn:
+        if _legacy_revision(conn):  # schema 0001/0002 kept its revision in Alembic's default table: move it
+            conn.execute(text(f"ALTER TABLE alembic_version RENAME TO {VERSION_TABLE}"))
+            if conn.dialect.name == "postgresql":  # its key's name would block Optuna's table of that name
+                conn.execute(text(f"ALTER TABLE {VERSION_TABLE} RENAME CONSTRAINT alembic_version_pkc "
+                                  f"TO {VERSION_TABLE}_pkc"))
     command.upgrade(_alembic_config(engine), "head")
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any, Optional
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator
+from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from wqe.vocab import RunStatus
@@ -45,7 +45,8 @@ class Base(DeclarativeBase):
 class Study(Base):
     """A named study: its spec as written, the resolved spec, and any command-line overrides."""
 
-    __tablename__ = "studies"
+    # wqe_ prefixed: Optuna's own tables (tuning studies keep them on the same URL) include a "studies".
+    __tablename__ = "wqe_studies"
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200), unique=True)
     spec_name: Mapped[str] = mapped_column(String(200))
@@ -61,7 +62,7 @@ class Ensemble(Base):
 
     __tablename__ = "ensembles"
     id: Mapped[int] = mapped_column(primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("wqe_studies.id", ondelete="CASCADE"), index=True)
     env: Mapped[str] = mapped_column(String(100))
     group_name: Mapped[str] = mapped_column(String(100))
     study: Mapped[Study] = relationship(back_populates="ensembles")
@@ -85,7 +86,7 @@ class Run(Base):
 
     __tablename__ = "runs"
     id: Mapped[int] = mapped_column(primary_key=True)
-    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"))
+    study_id: Mapped[int] = mapped_column(ForeignKey("wqe_studies.id", ondelete="CASCADE"))
     ensemble_id: Mapped[int] = mapped_column(ForeignKey("ensembles.id", ondelete="CASCADE"))
     env: Mapped[str] = mapped_column(String(100))
     group_name: Mapped[str] = mapped_column(String(100))
@@ -104,6 +105,9 @@ class Run(Base):
     steps_total: Mapped[int] = mapped_column(Integer)
     performance: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     error: Mapped[Optional[str]] = mapped_column(Text, nullable=True)
+    #: Seconds of one single-threaded worker process the run took, its pack's time shared equally among the
+    #: pack's runs (a tuning study's compute cost); None for runs that ended before schema 0003.
+    compute_seconds: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     __table_args__ = (Index("ix_runs_study_status", "study_id", "status"),)
 
 
@@ -131,3 +135,39 @@ class TestPoint(Base):
     weights: Mapped[list[Any]] = mapped_column(JSON)
     choices: Mapped[list[Any]] = mapped_column(JSON)
     mean_abs_td: Mapped[list[Any]] = mapped_column(JSON)
+
+
+class Tuner(Base):
+    """One tuner stream of a tuning study: a sampler (and pruner) with one seed, driving one Optuna study.
+
+    ``lock_owner``/``lock_until`` are a lease on the stream: whoever holds it asks and tells for it, so a
+    trial is never asked or told twice, and a holder that dies lets go when the lease runs out."""
+
+    __tablename__ = "wqe_tuners"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("wqe_studies.id", ondelete="CASCADE"), index=True)
+    tuner: Mapped[str] = mapped_column(String(100))
+    seed: Mapped[int] = mapped_column(Integer)
+    optuna_study: Mapped[str] = mapped_column(String(400), unique=True)
+    lock_owner: Mapped[Optional[str]] = mapped_column(String(200), nullable=True)
+    lock_until: Mapped[Optional[datetime]] = mapped_column(UTCDateTime(), nullable=True)
+    finished: Mapped[bool] = mapped_column(Boolean, default=False)
+    note: Mapped[Optional[str]] = mapped_column(Text, nullable=True)
+
+
+class TuningRun(Base):
+    """A run of a tuning study: one trial of a tuner stream, or one fresh-seed retrain of its best trial.
+
+    ``state`` is what was told to Optuna: ``running`` (not yet), ``complete``, ``pruned`` or ``failed``;
+    retrains are never told. ``steps``: the environment steps the run spent (a pruned trial stops early)."""
+
+    __tablename__ = "wqe_tuning_runs"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    tuner_id: Mapped[int] = mapped_column(ForeignKey("wqe_tuners.id", ondelete="CASCADE"), index=True)
+    role: Mapped[str] = mapped_column(String(20))  # trial | retrain
+    number: Mapped[int] = mapped_column(Integer)  # the Optuna trial number (a retrain: its best trial's)
+    optuna_trial_id: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+    state: Mapped[str] = mapped_column(String(20), default="running")
+    value: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
+    steps: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)

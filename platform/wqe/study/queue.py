@@ -47,6 +47,11 @@ def create_study(session: Session, name: str, spec_name: str, spec_text: str, sp
         raise QueueError(f"bad study name {name!r}: 1-200 characters, no '/' and no control characters")
     if session.scalar(select(Study.id).where(Study.name == name)) is not None:
         raise QueueError(f"study {name!r} already exists (use --name to create another copy)")
+    if spec.kind == "tuning":
+        from wqe.study import tuning
+
+        session.commit()  # Optuna's storage writes on its own connection: no transaction of ours may be open
+        tuning.check_free(session, name, spec)
     plans, runs = expand(spec)
     study = Study(name=name, spec_name=spec_name, spec_text=spec_text, spec=spec.model_dump(mode="json"),
                   overrides=overrides)
@@ -62,6 +67,12 @@ def create_study(session: Session, name: str, spec_name: str, spec_text: str, sp
     session.add_all(Run(study_id=study.id, ensemble_id=ens_rows[r.ensemble].id, env=r.env, group_name=r.group,
                         aggregation=r.aggregation, mode=r.mode, seed=r.seed, replicate=r.replicate,
                         config=r.config, steps_total=r.config["steps"]) for r in runs)
+    if spec.kind == "tuning":
+        from wqe.study import tuning
+
+        session.commit()
+        tuning.start(session, study, spec)
+        return study
     session.commit()
     return study
 
@@ -212,12 +223,17 @@ def renew(session: Session, c: Claim, worker: str, progress_step: int | None = N
     return res.rowcount == 1
 
 
-def finish(session: Session, c: Claim, worker: str, performance: float | None, error: str | None = None) -> bool:
-    """Mark the run done (or failed with ``error``); False if the lease was lost meanwhile."""
+def finish(session: Session, c: Claim, worker: str, performance: float | None, error: str | None = None,
+           pruned_at: int | None = None, compute_seconds: float | None = None) -> bool:
+    """Mark the run done (or failed with ``error``, or pruned at step ``pruned_at``), with the worker seconds
+    it took; False if the lease was lost meanwhile."""
+    status = RunStatus.failed if error else RunStatus.pruned if pruned_at is not None else RunStatus.done
+    extra: dict[str, Any] = {"progress_step": pruned_at} if pruned_at is not None else {}
+    if compute_seconds is not None:
+        extra["compute_seconds"] = compute_seconds
     res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
                                             Run.status == RunStatus.running).values(
-        status=RunStatus.failed if error else RunStatus.done, performance=performance, error=error, finished_at=utcnow(),
-        lease_expires=None))
+        status=status, performance=performance, error=error, finished_at=utcnow(), lease_expires=None, **extra))
     session.commit()
     return res.rowcount == 1
 

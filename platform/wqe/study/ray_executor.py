@@ -175,17 +175,20 @@ class RayExecutor:
             return None
 
     def _open_runs(self) -> int:
-        """Runs of the study not yet done or failed (pending, or running anywhere)."""
+        """Runs of the study not yet over (pending, or running anywhere), plus one while a tuner may queue more."""
         from sqlalchemy import func, select
 
         from wqe.store.models import Run
         from wqe.vocab import RunStatus
 
+        from wqe.study import tuning
+
         def count(s) -> int:  # noqa: ANN001
             q = select(func.count()).select_from(Run).where(Run.status.in_([RunStatus.pending, RunStatus.running]))
             if self.study_ids is not None:
                 q = q.where(Run.study_id.in_(self.study_ids))
-            return int(s.scalar(q))
+            # A tuning stream still to queue runs counts as open: its next trials come when the last are told.
+            return int(s.scalar(q)) + int(tuning.in_progress(s, self.study_ids))
 
         return with_retry(lambda: _in_session(self._sessions, count), "counting open runs")
 

@@ -28,9 +28,15 @@ def _sampler(kind: str, seed: int):  # noqa: ANN202
 BATCH_FIELDS = ("replay_steps", "minibatch")
 
 
-def sample_members(n: int, sampler: str = "random", seed: int = 0) -> list[MemberConfig]:
-    """Draw ``n`` member configs from paper Table 1 (``wqe.rl.presets.SEARCH_SPACE``)."""
-    return [MemberConfig(**p) for p in _draw(n, sampler, seed, SEARCH_SPACE)]
+def search_space(overrides: dict | None = None) -> dict[str, tuple]:
+    """Paper Table 1's space (``wqe.rl.presets.SEARCH_SPACE``) with a spec's ``space`` entries replacing or
+    adding to it (name -> allowed values)."""
+    return {**SEARCH_SPACE, **{k: tuple(v) for k, v in (overrides or {}).items()}}
+
+
+def sample_members(n: int, sampler: str = "random", seed: int = 0, space: dict | None = None) -> list[MemberConfig]:
+    """Draw ``n`` member configs from paper Table 1 (or ``space``'s changes to it)."""
+    return [MemberConfig(**p) for p in _draw(n, sampler, seed, search_space(space))]
 
 
 def _draw(n: int, sampler: str, seed: int, space: dict) -> list[dict]:
@@ -58,18 +64,19 @@ def _draw(n: int, sampler: str, seed: int, space: dict) -> list[dict]:
 
 
 def sample_ensembles(n_ensembles: int, size: int, sampler: str = "random", seed: int = 0,
-                     batch_draw: str = "ensemble") -> list[list[MemberConfig]]:
+                     batch_draw: str = "ensemble", space: dict | None = None) -> list[list[MemberConfig]]:
     """``n_ensembles`` ensembles of ``size`` members each, from one seeded sampler stream.
 
     ``batch_draw = "ensemble"``: replay_steps and minibatch are drawn once per ensemble (from a second seeded
     stream) and shared by its members, as in the authors' code; ``"member"`` draws them per member."""
     if batch_draw not in ("ensemble", "member"):
         raise ValueError(f"unknown batch_draw {batch_draw!r}: choose ensemble or member")
+    full = search_space(space)
     if batch_draw == "member":
-        flat = sample_members(n_ensembles * size, sampler, seed)
+        flat = sample_members(n_ensembles * size, sampler, seed, space)
     else:
-        per_member = {k: v for k, v in SEARCH_SPACE.items() if k not in BATCH_FIELDS}
-        schedules = _draw(n_ensembles, sampler, seed + 2**31, {k: SEARCH_SPACE[k] for k in BATCH_FIELDS})
+        per_member = {k: v for k, v in full.items() if k not in BATCH_FIELDS}
+        schedules = _draw(n_ensembles, sampler, seed + 2**31, {k: full[k] for k in BATCH_FIELDS})
         rows = _draw(n_ensembles * size, sampler, seed, per_member)
         flat = [MemberConfig(**{**row, **{k: schedules[i // size][k] for k in BATCH_FIELDS}})
                 for i, row in enumerate(rows)]

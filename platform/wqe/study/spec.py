@@ -25,7 +25,7 @@ from wqe.envs import action_half_range, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
-from wqe.vocab import BEST_SINGLE, Mode, Strategy
+from wqe.vocab import BEST_SINGLE, STRATEGIES, Mode, Strategy
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -33,6 +33,11 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 SEED_STRIDE = 100_000
+#: Seeds of a tuning study within its block of SEED_STRIDE: the random ensembles' runs take the first
+#: TRIAL_SEEDS; tuner stream k's trials take TRIAL_SEEDS + k * SEED_BLOCK + trial number; retrain r of stream k's
+#: best trial takes RETRAIN_SEEDS + k * SEED_BLOCK + r: never a seed any trial or ensemble run used.
+TRIAL_SEEDS, SEED_BLOCK, TUNING_STREAMS = 20_000, 1_000, 40
+RETRAIN_SEEDS = TRIAL_SEEDS + TUNING_STREAMS * SEED_BLOCK
 #: Random ensembles are the groups random-00, random-01, ... of their study.
 RANDOM_PREFIX = "random-"
 
@@ -73,6 +78,66 @@ class RandomMembers(_Strict):
     #: replay_steps and minibatch: drawn once per ensemble (the authors' code has one pair per experiment, so
     #: every member of an ensemble updates at the same rate), or per member.
     batch_draw: Literal["ensemble", "member"] = "ensemble"
+    #: Replaces entries of the Table 1 space (name -> allowed values; one value: a constant), e.g. smaller
+    #: hidden layers for a scaled-down study, or ``algo = ["td3"]``. A tuning study tunes over the same space.
+    space: dict[str, list[Any]] = Field(default_factory=dict)
+
+    @field_validator("space")
+    @classmethod
+    def _space(cls, v: dict[str, list[Any]]) -> dict[str, list[Any]]:
+        for name, values in v.items():
+            if name in ("label", "role"):
+                raise ValueError(f"space.{name}: not a hyperparameter")
+            if not isinstance(values, list) or not values:
+                raise ValueError(f"space.{name}: give a non-empty list of allowed values")
+            for value in values:
+                try:
+                    member_from_dict({name: value}, f"space.{name}")
+                except ConfigError as err:
+                    raise ValueError(str(err).split(": ", 1)[-1]) from None
+        return v
+
+
+#: A tuner is a sampler, optionally with a pruner on the intermediate test returns: ``tpe``, ``random``,
+#: ``tpe+hyperband``, ``random+successive_halving``...
+TUNER_SAMPLERS = ("tpe", "random")
+TUNER_PRUNERS = ("hyperband", "successive_halving")
+
+
+class TuningSpec(_Strict):
+    """How a tuning study tunes one member over its space with Optuna (``kind = "tuning"``)."""
+
+    tuners: list[str] = Field(min_length=1)
+    #: Independent tuner seeds per tuner: the CI of a tuning curve is over them.
+    seeds: int = Field(5, ge=1, le=20)
+    #: Trials each tuner seed runs (its budget, in runs of ``steps`` environment steps).
+    trials: int = Field(ge=1, le=1000)
+    #: Trials of one tuner seed in flight at once: it asks a batch of this many, and the next batch once all
+    #: are told (TPE's constant liar spreads a batch).
+    parallel: int = Field(1, ge=1, le=64)
+    #: Fresh seeds the best configuration of each tuner seed is retrained on (selection bias).
+    retrain: int = Field(5, ge=0, le=100)
+    #: TPE's random trials before it models (Optuna's default is 10; None: min(10, max(2, trials // 3))).
+    startup_trials: Optional[int] = Field(None, ge=0)
+    #: Pruners: the environment steps before the first rung (None: steps // 9), and the reduction factor.
+    min_resource: Optional[int] = Field(None, ge=1)
+    reduction_factor: int = Field(3, ge=2)
+
+    @field_validator("tuners")
+    @classmethod
+    def _tuners(cls, v: list[str]) -> list[str]:
+        for t in v:
+            sampler, _, pruner = t.partition("+")
+            if sampler not in TUNER_SAMPLERS or (pruner and pruner not in TUNER_PRUNERS):
+                raise ValueError(f"unknown tuner {t!r}: a sampler ({', '.join(TUNER_SAMPLERS)}), optionally "
+                                 f"'+' a pruner ({', '.join(TUNER_PRUNERS)}), e.g. tpe+hyperband")
+        if len(set(v)) != len(v):
+            raise ValueError("each tuner may appear only once")
+        return v
+
+    def startup(self) -> int:
+        """TPE's random startup trials."""
+        return self.startup_trials if self.startup_trials is not None else min(10, max(2, self.trials // 3))
 
 
 MemberSource = Annotated[Union[PresetMembers, InlineMembers, RandomMembers], Field(discriminator="source")]
@@ -82,6 +147,10 @@ class StudySpec(_Strict):
     """A validated study spec."""
 
     description: str = ""
+    #: ``ensembles`` (the default): every run is created up front. ``tuning``: tuners (``[tuning]``) tune one
+    #: member over the random members' space with Optuna, against the spec's random ensembles.
+    kind: Literal["ensembles", "tuning"] = "ensembles"
+    tuning: Optional[TuningSpec] = None
     #: Modules to import before the envs are looked up (they register a user's own tasks with gymnasium).
     env_modules: list[str] = Field(default_factory=list)
     envs: list[str] = Field(min_length=1)
@@ -149,6 +218,24 @@ class StudySpec(_Strict):
         if self.best_single and (not isinstance(self.members, PresetMembers)
                                  or any(e not in presets.preset_envs() for e in self.envs)):
             raise ValueError("best_single needs preset members (it is the preset's good member alone)")
+        if self.kind == "tuning":
+            if self.tuning is None:
+                raise ValueError("a tuning study needs a [tuning] table (tuners, trials, ...)")
+            if not isinstance(self.members, RandomMembers):
+                raise ValueError("a tuning study compares against random ensembles drawn from the tuned space: "
+                                 "members.source must be \"random\"")
+            if len(self.envs) != 1:
+                raise ValueError("a tuning study tunes on one env")
+            if self.best_single:
+                raise ValueError("best_single is for preset groups, not tuning studies")
+            t = self.tuning
+            if len(t.tuners) * t.seeds > TUNING_STREAMS or t.trials >= SEED_BLOCK:
+                raise ValueError(f"tuners x seeds must be at most {TUNING_STREAMS} and trials below {SEED_BLOCK} "
+                                 "(each tuner seed's trials take seeds of their own)")
+            if self.members.ensembles * self.runs_for(self.envs[0]) > TRIAL_SEEDS:
+                raise ValueError(f"random ensembles x runs must be at most {TRIAL_SEEDS} in a tuning study")
+        elif self.tuning is not None:
+            raise ValueError("a [tuning] table needs kind = \"tuning\"")
         bad_opts = [e for e in self.env_options if e not in self.envs]
         if bad_opts:
             raise ValueError(f"env_options names envs not in the study: {bad_opts}")
@@ -239,6 +326,15 @@ class RunPlan:
     config: dict[str, Any]
 
 
+def run_config(spec: StudySpec, env: str, aggregation: str, mode: str, seed: int) -> dict[str, Any]:
+    """The TrainConfig fields of one of the study's runs (a single member's runs: ``best_single``/``single``)."""
+    return dict(env=env, aggregation=aggregation if aggregation in STRATEGIES else "softmax_tderror",
+                mode=mode, steps=spec.steps_for(env), seed=seed, test_interval=spec.test_interval,
+                test_steps=spec.test_steps, env_modules=tuple(spec.env_modules), precision=spec.precision,
+                metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=spec.td_units,
+                member_epsilon=spec.member_epsilon, env_options=spec.env_options.get(env, {}))
+
+
 def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
     """Resolve every ensemble (sampling random ones) and every run of the study."""
     from wqe.study.sampling import sample_ensembles
@@ -254,7 +350,8 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
             ensembles += [EnsemblePlan(env, g, [MemberConfig(**{**m.defaults, **row}) for row in rows])
                           for g, rows in m.groups.items()]
         else:
-            drawn = sample_ensembles(m.ensembles, m.size, m.sampler, m.seed + spec.envs.index(env), m.batch_draw)
+            drawn = sample_ensembles(m.ensembles, m.size, m.sampler, m.seed + spec.envs.index(env), m.batch_draw,
+                                     m.space)
             width = len(str(m.ensembles))
             ensembles += [EnsemblePlan(env, f"{RANDOM_PREFIX}{k:0{width}d}", members) for k, members in enumerate(drawn)]
     runs: list[RunPlan] = []
@@ -270,12 +367,7 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
         offset = (ix - first_of_env[plan.env]) * n_runs if random and plan.group != BEST_SINGLE else 0
         for r in range(n_runs):
             seed = spec.seed * SEED_STRIDE + offset + r
-            cfg = dict(env=plan.env, aggregation="softmax_tderror" if aggregation == BEST_SINGLE else aggregation,
-                       mode=mode, steps=spec.steps_for(plan.env), seed=seed, test_interval=spec.test_interval,
-                       test_steps=spec.test_steps, env_modules=tuple(spec.env_modules),
-                       precision=spec.precision,
-                       metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=spec.td_units,
-                       member_epsilon=spec.member_epsilon, env_options=spec.env_options.get(plan.env, {}))
+            cfg = run_config(spec, plan.env, aggregation, mode, seed)
             runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
 
     n_main = len(ensembles)

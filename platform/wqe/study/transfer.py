@@ -127,7 +127,7 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
             report.counts[table] = n_dst
         if report.kept_ids and dest.get_bind().dialect.name == "postgresql":
             # Explicit ids leave the serial sequences behind: move them past the largest id.
-            for table in ("studies", "ensembles", "members", "runs"):
+            for table in (m.__tablename__ for m in (Study, Ensemble, Member, Run)):
                 dest.execute(text(f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), "
                                   f"(SELECT COALESCE(MAX(id), 1) FROM {table}))"))
         dest.commit()

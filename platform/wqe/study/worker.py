@@ -196,11 +196,17 @@ class Heartbeat(threading.Thread):
 
 
 class _RunGuard:
-    """One run's writer inside a pack: a lost lease silences this run only; its pack-mates go on."""
+    """One run's writer inside a pack: a lost lease silences this run only; its pack-mates go on. A tuning
+    trial with a pruner also reports to it after each test point (``stop_run``: the pruner stopped it)."""
 
-    def __init__(self, writer: StoreWriter) -> None:
-        self.writer = writer
+    def __init__(self, writer: StoreWriter, pruner: Any = None) -> None:
+        self.writer, self.pruner = writer, pruner
         self.lost = False
+
+    @property
+    def stop_run(self) -> bool:
+        """Whether the run's pruner asked to stop it (the trainer checks after each test point)."""
+        return self.pruner is not None and self.pruner.stop_run
 
     def _call(self, fn: Callable[[], None]) -> None:
         if self.lost:
@@ -215,6 +221,8 @@ class _RunGuard:
 
     def on_test(self, p: Any) -> None:
         self._call(lambda: self.writer.on_test(p))
+        if self.pruner is not None and not self.lost:
+            self.pruner.on_test(p)
 
     def flush(self) -> None:
         """Write what is left (unless the lease was lost)."""
@@ -316,7 +324,8 @@ def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat:
     from wqe.rl.trainer import Checkpointing, train_runs
 
     claims, files = part.claims, part.files
-    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat, n_tests=tests, step=step))
+    pruners = with_retry(lambda: _pruners(session_factory, part), "loading the tuning trials")
+    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat, n_tests=tests, step=step), pruners.get(c.run_id))
               for c, (_, tests, step) in zip(claims, part.kept)]
     resume = part.states if part.states[0] is not None else None
     part.states = []  # the trainer drops the loaded states once restored: a replay buffer can be 168 MB
@@ -336,14 +345,19 @@ def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat:
     for c, g, res in zip(claims, guards, results):
         if g.lost:
             continue
+        cost = res.wall_seconds / len(claims)  # the pack's process time, shared equally by its runs
         if res.error is not None:  # its task failed mid-run; its pack-mates trained on
             log.error("run %d failed: %s", c.run_id, res.error)
-            with_retry(lambda c=c, e=res.error: _finish(session_factory, c, worker, None, e), "recording a failure")
+            with_retry(lambda c=c, e=res.error, cost=cost: _finish(session_factory, c, worker, None, e, None, cost),
+                       "recording a failure")
         else:
             perf = res.performance if math.isfinite(res.performance) else None
-            log.info("run %d done: performance %s", c.run_id, perf)
-            with_retry(lambda c=c, perf=perf: _finish(session_factory, c, worker, perf, None),
-                       f"finishing run {c.run_id}")
+            if res.pruned_at is not None:
+                log.info("run %d pruned at step %d: performance so far %s", c.run_id, res.pruned_at, perf)
+            else:
+                log.info("run %d done: performance %s", c.run_id, perf)
+            with_retry(lambda c=c, perf=perf, at=res.pruned_at, cost=cost:
+                       _finish(session_factory, c, worker, perf, None, at, cost), f"finishing run {c.run_id}")
     _remove([f for f, g in zip(files, guards) if not g.lost])
     if interrupted:
         raise KeyboardInterrupt
@@ -403,9 +417,20 @@ def _failure_line(err: Exception) -> str:
     return f"{type(err).__name__}: {text} (at {last.filename.rsplit('/', 1)[-1]}:{last.lineno})"
 
 
-def _finish(session_factory, claim, worker, perf, error) -> None:  # noqa: ANN001, N803
+def _finish(session_factory, claim, worker, perf, error, pruned_at=None, cost=None) -> None:  # noqa: ANN001, N803
     with session_factory() as s:
-        queue.finish(s, claim, worker, perf, error)
+        queue.finish(s, claim, worker, perf, error, pruned_at, cost)
+
+
+def _pruners(session_factory, part: _Part) -> dict[int, Any]:  # noqa: ANN001
+    """The pruners of the part's tuning trials (run id -> TrialPruner), each given the test returns its run's
+    checkpoint already holds."""
+    from wqe.study import tuning
+
+    earlier = {c.run_id: [(t["step"], t["ret"]) for t in st["curves"]["tests"]]
+               for c, st in zip(part.claims, part.states) if st is not None}
+    with session_factory() as s:
+        return tuning.pruners_for(s, [c.run_id for c in part.claims], earlier)
 
 
 @contextmanager
@@ -492,6 +517,17 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                 if with_retry(lambda: _in_session(session_factory, queue.reap), "reaping expired leases"):
                     last_reap = time.monotonic()
                     continue
+                # A tuning study queues its next trials as earlier ones end: tell them, ask, and wait for the
+                # trials others are training before calling it done.
+                if with_retry(lambda: _advance(session_factory, study_ids, me), "advancing the tuners"):
+                    continue
+                if with_retry(lambda: _in_session(session_factory, _tuning_in_progress, study_ids),
+                              "checking the tuners"):
+                    if stop is not None:
+                        stop.wait(min(poll_s, 1.0))
+                    else:
+                        time.sleep(min(poll_s, 1.0))
+                    continue
                 if not forever:
                     return n
                 if stop is not None:
@@ -502,6 +538,7 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
             train_claimed(session_factory, claims, me, device, checkpoints, stop)
             n += len(claims)
             claims = []
+            with_retry(lambda: _advance(session_factory, study_ids, me), "advancing the tuners")
     except KeyboardInterrupt:
         if claims:  # runs already finished stay finished: release only touches runs still running as ours
             log.info("%s interrupted: giving runs %s back to the queue", me, [c.run_id for c in claims])
@@ -509,6 +546,18 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                 for c in claims:
                     with_retry(lambda c=c: _release(session_factory, c, me), f"releasing run {c.run_id}")
         raise
+
+
+def _advance(session_factory, study_ids: list[int] | None, me: str) -> int:  # noqa: ANN001
+    from wqe.study import tuning
+
+    return tuning.advance(session_factory, study_ids, me)
+
+
+def _tuning_in_progress(session, study_ids: list[int] | None) -> bool:  # noqa: ANN001
+    from wqe.study import tuning
+
+    return tuning.in_progress(session, study_ids)
 
 
 def _release(session_factory, claim: queue.Claim, worker: str) -> None:

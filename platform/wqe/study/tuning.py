@@ -1,0 +1,413 @@
+"""Tuning studies: tuning one member over a space with Optuna, against ensembles drawn from that space.
+
+The paper's claim is that an online weighted ensemble decreases the hyperparameter tuning effort; a study of
+``kind = "tuning"`` measures it. Its ``[tuning]`` table names tuners (a sampler, TPE or random search,
+optionally with a pruner on the intermediate test returns: Hyperband or successive halving), each run with
+``seeds`` independent seeds (*streams*). Each stream is one Optuna study in Optuna's own RDB storage on the
+study's database URL (``optuna-dashboard URL`` opens them), named ``STUDY/TUNER/seed-K``.
+
+How a stream goes (:func:`advance`, called by every worker between packs, so no driver process is needed):
+
+- It asks a batch of ``parallel`` trials through Optuna's ask-and-tell API (TPE's constant liar treats the
+  batch's pending trials as bad, so a batch spreads out) and queues each trial as a run of a one-member
+  ensemble. Workers train trial runs like any other, in packs with other runs.
+- A trial whose run ended is told: done with a finite performance: COMPLETE with it (the mean of its last
+  ``metric_window`` tests, as for every run); failed (its task raised, a NaN, a worker that kept dying: the
+  queue's ``max_attempts``) or a non-finite performance (a diverged member): FAIL; stopped by the pruner:
+  PRUNED. The tuner goes on either way. A run whose worker died is retried by the queue first (it resumes
+  from its checkpoint) and told once, when it has ended.
+- When every trial of a batch is told, the next batch is asked: a stream is a sequence of batches, so its
+  trials are the same whatever the workers' timing (a pruner's decision with ``parallel > 1`` can depend on
+  which trial of a batch reaches a rung first, as in Optuna itself).
+- When all ``trials`` are told, the best COMPLETE trial is retrained on ``retrain`` fresh seeds (seeds no
+  trial and no ensemble run used), so selection bias does not flatter tuning.
+
+Never asked or told twice: a stream is advanced only by whoever holds its lease (a conditional UPDATE of
+``wqe_tuners``, like a run's claim), a tell skips a trial Optuna already has finished, and a trial asked by
+a worker that died before queueing its run is adopted (queued) by the next advance.
+
+Pruning happens inside the worker: after each test point a trial with a pruner reports its running
+performance (the mean of its last ``metric_window`` tests so far) at that environment step and asks
+``should_prune``; a pruned run stops there (its pack-mates go on), is stored as ``pruned`` with the steps it
+spent, and is told PRUNED.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import warnings
+from datetime import timedelta
+from typing import Any, Callable, Sequence
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from wqe.measure import performance
+from wqe.study.queue import QueueError
+from wqe.store.models import Ensemble, Member, Run, Study, TestPoint, Tuner, TuningRun, utcnow
+from wqe.study.spec import (RETRAIN_SEEDS, SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, StudySpec, run_config,
+                            validate_spec)
+from wqe.vocab import SINGLE, RunStatus
+
+#: Seconds a stream's lease lasts: one advance takes well under a second; a holder that died lets go after it.
+STREAM_LEASE_S = 60.0
+TRIAL_PREFIX, BEST_PREFIX = "tune-", "best-"
+log = logging.getLogger(__name__)
+
+
+class TuningError(QueueError):
+    """A tuning study cannot proceed as asked; the message is one line."""
+
+
+def _optuna():  # noqa: ANN202
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    return optuna
+
+
+_STORAGES: dict[str, Any] = {}
+
+
+def storage_url(session: Session) -> str:
+    """The study database's URL (Optuna's storage lives on the same one)."""
+    return session.get_bind().url.render_as_string(hide_password=False)
+
+
+def optuna_storage(url: str):  # noqa: ANN201
+    """Optuna's RDB storage on ``url`` (one per process and URL)."""
+    if url not in _STORAGES:
+        optuna = _optuna()
+        kwargs: dict[str, Any] = {"pool_pre_ping": True}
+        if url.startswith("sqlite"):
+            kwargs = {"connect_args": {"timeout": 30}}  # workers write the same file: wait for the lock
+        _STORAGES[url] = optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
+    return _STORAGES[url]
+
+
+def stream_name(study: str, tuner: str, seed: int) -> str:
+    """The Optuna study of one stream (wqe study names have no '/')."""
+    return f"{study}/{tuner}/seed-{seed}"
+
+
+def split_tuner(tuner: str) -> tuple[str, str | None]:
+    """``tpe+hyperband`` -> (``tpe``, ``hyperband``)."""
+    sampler, _, pruner = tuner.partition("+")
+    return sampler, pruner or None
+
+
+def space_of(spec: StudySpec) -> tuple[dict[str, Any], dict[str, list[Any]]]:
+    """The tuned space: (constants, name -> allowed values of the varying hyperparameters)."""
+    from wqe.study.sampling import search_space
+
+    full = search_space(spec.members.space)
+    return ({k: v[0] for k, v in full.items() if len(v) == 1}, {k: list(v) for k, v in full.items() if len(v) > 1})
+
+
+def _sampler(tuner: str, seed: int, spec: StudySpec):  # noqa: ANN202
+    optuna = _optuna()
+    kind, _ = split_tuner(tuner)
+    if kind == "random":
+        return optuna.samplers.RandomSampler(seed=seed)
+    return optuna.samplers.TPESampler(seed=seed, n_startup_trials=spec.tuning.startup(), constant_liar=True)
+
+
+def make_pruner(tuner: str, spec: StudySpec):  # noqa: ANN201
+    """The Optuna pruner of ``tuner`` (NopPruner without one), in environment steps."""
+    optuna = _optuna()
+    _, kind = split_tuner(tuner)
+    steps = spec.steps_for(spec.envs[0])
+    t = spec.tuning
+    low = t.min_resource or max(1, steps // 9)
+    if kind == "hyperband":
+        return optuna.pruners.HyperbandPruner(min_resource=low, max_resource=steps, reduction_factor=t.reduction_factor)
+    if kind == "successive_halving":
+        return optuna.pruners.SuccessiveHalvingPruner(min_resource=low, reduction_factor=t.reduction_factor)
+    return optuna.pruners.NopPruner()
+
+
+def _ask_seed(spec: StudySpec, stream_ix: int, number: int) -> int:
+    # A sampler is made again for every ask (asks happen in whichever worker advances), seeded by the stream
+    # and the trial number: a fixed seed would repeat its first draw at every ask.
+    return (spec.seed * SEED_STRIDE + TRIAL_SEEDS + stream_ix * SEED_BLOCK + number) * 7919 + 1
+
+
+def check_free(session: Session, name: str, spec: StudySpec) -> None:
+    """TuningError if the database already holds an Optuna study a new tuning study ``name`` would create."""
+    optuna = _optuna()
+    taken = {s.study_name for s in optuna.get_all_study_summaries(optuna_storage(storage_url(session)))}
+    clash = sorted(taken & {stream_name(name, t, k) for t in spec.tuning.tuners for k in range(spec.tuning.seeds)})
+    if clash:
+        raise TuningError(f"the database already holds the Optuna study {clash[0]!r}: create the wqe study "
+                          "under another name (--name)")
+
+
+def start(session: Session, study: Study, spec: StudySpec) -> None:
+    """Create a new tuning study's streams (one Optuna study each) and ask their first batches."""
+    optuna = _optuna()
+    store = optuna_storage(storage_url(session))
+    for tuner in spec.tuning.tuners:
+        for k in range(spec.tuning.seeds):
+            name = stream_name(study.name, tuner, k)
+            try:
+                optuna.create_study(storage=store, study_name=name, direction="maximize",
+                                    pruner=make_pruner(tuner, spec))
+            except optuna.exceptions.DuplicatedStudyError:
+                raise TuningError(f"the database already holds an Optuna study {name!r}: create the wqe study "
+                                  "under another name (--name)") from None
+            session.add(Tuner(study_id=study.id, tuner=tuner, seed=k, optuna_study=name, finished=False))
+    session.commit()
+    advance(_factory(session), [study.id], "study-create")
+
+
+def _factory(session: Session) -> Callable[[], Session]:
+    from sqlalchemy.orm import sessionmaker
+
+    return sessionmaker(session.get_bind(), expire_on_commit=False)
+
+
+def _lock(s: Session, tuner_id: int, me: str) -> bool:
+    now = utcnow()
+    res = s.execute(update(Tuner).where(
+        Tuner.id == tuner_id, Tuner.finished.is_(False),
+        (Tuner.lock_owner.is_(None)) | (Tuner.lock_until < now) | (Tuner.lock_owner == me)).values(
+        lock_owner=me, lock_until=now + timedelta(seconds=STREAM_LEASE_S)))
+    s.commit()
+    return res.rowcount == 1
+
+
+def _unlock(s: Session, tuner_id: int, me: str) -> None:
+    s.execute(update(Tuner).where(Tuner.id == tuner_id, Tuner.lock_owner == me).values(lock_owner=None,
+                                                                                         lock_until=None))
+    s.commit()
+
+
+def in_progress(session: Session, study_ids: Sequence[int] | None = None) -> bool:
+    """Whether some tuning stream (of ``study_ids``, or of any study) may still queue runs."""
+    q = select(Tuner.id).where(Tuner.finished.is_(False)).limit(1)
+    if study_ids is not None:
+        q = q.where(Tuner.study_id.in_(list(study_ids)))
+    return session.scalar(q) is not None
+
+
+def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | None, me: str) -> int:
+    """Tell every ended trial, ask new batches and queue retrains, for each stream nobody else is advancing;
+    returns how many runs it queued."""
+    with session_factory() as s:
+        q = select(Tuner.id, Tuner.study_id).where(Tuner.finished.is_(False)).order_by(Tuner.id)
+        if study_ids is not None:
+            q = q.where(Tuner.study_id.in_(list(study_ids)))
+        streams = s.execute(q).all()
+    if not streams:
+        return 0
+    specs: dict[int, StudySpec] = {}
+    created = 0
+    for tuner_id, study_id in streams:
+        with session_factory() as s:
+            if not _lock(s, tuner_id, me):
+                continue
+            try:
+                if study_id not in specs:
+                    specs[study_id] = validate_spec(s.get(Study, study_id).spec, "stored tuning spec")
+                created += _advance_stream(s, tuner_id, specs[study_id])
+            except _optuna().exceptions.StorageInternalError as err:  # the database was away: next time
+                log.warning("tuner stream %d not advanced now: %s", tuner_id, str(err).splitlines()[0])
+            finally:
+                s.rollback()
+                _unlock(s, tuner_id, me)
+    return created
+
+
+def _tell_state(run: Run) -> tuple[str, float | None] | None:
+    """What an ended trial run tells: (state, value); None while it has not ended."""
+    if run.status == RunStatus.done:
+        ok = run.performance is not None and math.isfinite(run.performance)
+        return ("complete", run.performance) if ok else ("failed", None)
+    if run.status == RunStatus.failed:
+        return ("failed", None)
+    if run.status == RunStatus.pruned:
+        return ("pruned", None)
+    return None
+
+
+def _advance_stream(s: Session, tuner_id: int, spec: StudySpec) -> int:
+    optuna = _optuna()
+    from optuna.distributions import CategoricalDistribution
+    from optuna.trial import TrialState
+
+    t = s.get(Tuner, tuner_id)
+    study = s.get(Study, t.study_id)
+    streams = [(x.tuner, x.seed) for x in s.scalars(select(Tuner).where(Tuner.study_id == study.id).order_by(Tuner.id))]
+    stream_ix = streams.index((t.tuner, t.seed))
+    ostudy = optuna.load_study(study_name=t.optuna_study, storage=optuna_storage(storage_url(s)),
+                               pruner=make_pruner(t.tuner, spec))
+    states = {"complete": TrialState.COMPLETE, "failed": TrialState.FAIL, "pruned": TrialState.PRUNED}
+    rows = s.execute(select(TuningRun, Run).join(Run, Run.id == TuningRun.run_id).where(
+        TuningRun.tuner_id == t.id, TuningRun.role == "trial")).all()
+    by_number = {tr.number: (tr, run) for tr, run in rows}
+    # No transaction of ours stays open while Optuna writes on its own connection: an SQLite reader whose
+    # snapshot is older than another connection's write could not write afterwards. Each write of ours below
+    # is a short transaction of its own.
+    s.commit()
+    # 1. Tell every trial whose run ended (Optuna first: a crash between the two is caught by skip_if_finished).
+    for tr, run in rows:
+        if tr.state != "running":
+            continue
+        told = _tell_state(run)
+        if told is None:
+            continue
+        state, value = told
+        ostudy.tell(tr.number, value if state == "complete" else None, state=states[state], skip_if_finished=True)
+        tr.state, tr.value = state, value
+        tr.steps = run.steps_total if run.status == RunStatus.done else int(run.progress_step or 0)
+        s.commit()
+        log.info("%s: trial %d told %s%s", t.optuna_study, tr.number, state,
+                 f" ({value:.4g})" if value is not None else "")
+    constants, varying = space_of(spec)
+    dists = {k: CategoricalDistribution(v) for k, v in varying.items()}
+    created = 0
+    # 2. A trial asked by a worker that died before queueing its run: queue it now.
+    for ft in ostudy.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
+        if ft.number not in by_number:
+            _queue_trial(s, t, spec, stream_ix, ft.number, ft._trial_id, {**constants, **ft.params})
+            created += 1
+    in_flight = sum(1 for tr, _ in rows if tr.state == "running") + created
+    asked = len(ostudy.get_trials(deepcopy=False))
+    # 3. The next batch, once the last one is all told.
+    if in_flight == 0 and asked < spec.tuning.trials:
+        for _ in range(min(spec.tuning.parallel, spec.tuning.trials - asked)):
+            ostudy.sampler = _sampler(t.tuner, _ask_seed(spec, stream_ix, asked), spec)
+            trial = ostudy.ask(dists)
+            _queue_trial(s, t, spec, stream_ix, trial.number, trial._trial_id, {**constants, **trial.params})
+            asked += 1
+            created += 1
+        return created
+    # 4. Every trial told: retrain the best on fresh seeds, and the stream is done.
+    if in_flight == 0 and asked >= spec.tuning.trials:
+        done = ostudy.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        if done:
+            best = max(done, key=lambda ft: (ft.value, -ft.number))  # the first of equals, as Optuna's best_trial
+            best_tr, best_run = by_number[best.number]
+            created += _queue_retrains(s, t, spec, stream_ix, best.number, best_tr.params, best_run.ensemble_id)
+            t.note = f"best trial {best.number}: {best.value:.6g}"
+        else:
+            t.note = "no trial completed: no best configuration to retrain"
+            log.warning("%s: %s", t.optuna_study, t.note)
+        t.finished = True
+        s.commit()
+    return created
+
+
+def _queue_trial(s: Session, t: Tuner, spec: StudySpec, stream_ix: int, number: int, trial_id: int,
+                 params: dict[str, Any]) -> None:
+    from wqe.rl.config import MemberConfig
+
+    env = spec.envs[0]
+    member = MemberConfig(**params)
+    member = member.model_copy(update={"label": f"{t.tuner} seed {t.seed} trial {number}: {member.short()}"})
+    ens = Ensemble(study_id=t.study_id, env=env, group_name=TRIAL_PREFIX + t.tuner,
+                   members=[Member(position=0, config=member.model_dump(mode="json"))])
+    s.add(ens)
+    s.flush()
+    seed = spec.seed * SEED_STRIDE + TRIAL_SEEDS + stream_ix * SEED_BLOCK + number
+    cfg = run_config(spec, env, SINGLE, "online", seed)
+    run = Run(study_id=t.study_id, ensemble_id=ens.id, env=env, group_name=ens.group_name, aggregation=SINGLE,
+              mode="online", seed=seed, replicate=number, config=cfg, steps_total=cfg["steps"])
+    s.add(run)
+    s.flush()
+    stored = {k: v for k, v in params.items()}
+    s.add(TuningRun(run_id=run.id, tuner_id=t.id, role="trial", number=number, optuna_trial_id=trial_id,
+                    state="running", params=stored))
+    s.commit()  # one trial at a time: a crash leaves at most one asked trial unqueued, which is adopted
+
+
+def _queue_retrains(s: Session, t: Tuner, spec: StudySpec, stream_ix: int, number: int, params: dict[str, Any],
+                    ensemble_id: int) -> int:
+    env = spec.envs[0]
+    for r in range(spec.tuning.retrain):
+        seed = spec.seed * SEED_STRIDE + RETRAIN_SEEDS + stream_ix * SEED_BLOCK + r
+        cfg = run_config(spec, env, SINGLE, "online", seed)
+        run = Run(study_id=t.study_id, ensemble_id=ensemble_id, env=env, group_name=BEST_PREFIX + t.tuner,
+                  aggregation=SINGLE, mode="online", seed=seed, replicate=r, config=cfg, steps_total=cfg["steps"])
+        s.add(run)
+        s.flush()
+        s.add(TuningRun(run_id=run.id, tuner_id=t.id, role="retrain", number=number, state="retrain",
+                        params=dict(params)))
+    s.commit()
+    return spec.tuning.retrain
+
+
+class TrialPruner:
+    """A trial run's pruning inside its worker: after each test point, report the running performance to
+    Optuna at that environment step and ask whether to prune; ``stop_run`` tells the trainer to stop the run.
+
+    The database being away does not stop training: a report that fails is logged and skipped."""
+
+    def __init__(self, url: str, optuna_study: str, trial_id: int, pruner: Any, window: int,
+                 earlier: Sequence[tuple[int, float]] = ()) -> None:
+        self.url, self.optuna_study, self.trial_id, self.pruner, self.window = url, optuna_study, trial_id, pruner, window
+        self.points = [_Point(step, ret) for step, ret in earlier]
+        self.stop_run = False
+        self._trial = None
+
+    def _get(self):  # noqa: ANN202
+        if self._trial is None:
+            optuna = _optuna()
+            study = optuna.load_study(study_name=self.optuna_study, storage=optuna_storage(self.url), pruner=self.pruner)
+            self._trial = optuna.trial.Trial(study, self.trial_id)
+        return self._trial
+
+    def on_test(self, point: Any) -> None:
+        """Report the trial's performance so far (after step 0) and decide whether it stops here."""
+        self.points.append(_Point(point.step, point.ret))
+        if point.step == 0:
+            return
+        value = performance(self.points, self.window)
+        if not math.isfinite(value):
+            return  # a diverging member: it fails on its own, as its task says
+        try:
+            trial = self._get()
+            trial.report(value, point.step)
+            self.stop_run = bool(trial.should_prune())
+        except Exception as err:  # noqa: BLE001 - pruning is an optimisation: never a reason to lose the run
+            log.warning("trial %d of %s: pruning skipped at step %d: %s", self.trial_id, self.optuna_study,
+                        point.step, str(err).splitlines()[0] if str(err) else type(err).__name__)
+            self._trial = None
+            return
+        if self.stop_run:
+            log.info("trial %d of %s pruned at step %d (running performance %.4g)", self.trial_id,
+                     self.optuna_study, point.step, value)
+
+
+class _Point:
+    __slots__ = ("step", "ret")
+
+    def __init__(self, step: int, ret: float) -> None:
+        self.step, self.ret = step, ret
+
+
+def pruners_for(session: Session, run_ids: Sequence[int], earlier: dict[int, Sequence[tuple[int, float]]]
+                ) -> dict[int, TrialPruner]:
+    """A :class:`TrialPruner` for each of ``run_ids`` that is a trial of a tuner with a pruner."""
+    rows = session.execute(select(TuningRun.run_id, TuningRun.optuna_trial_id, Tuner.tuner, Tuner.optuna_study,
+                                           Tuner.study_id).join(Tuner, Tuner.id == TuningRun.tuner_id).where(
+        TuningRun.run_id.in_(list(run_ids)), TuningRun.role == "trial")).all()
+    out: dict[int, TrialPruner] = {}
+    specs: dict[int, StudySpec] = {}
+    for run_id, trial_id, tuner, name, study_id in rows:
+        if split_tuner(tuner)[1] is None or trial_id is None:
+            continue
+        if study_id not in specs:
+            specs[study_id] = validate_spec(session.get(Study, study_id).spec, "stored tuning spec")
+        spec = specs[study_id]
+        out[run_id] = TrialPruner(storage_url(session), name, trial_id, make_pruner(tuner, spec), spec.metric_window,
+                                  earlier.get(run_id, ()))
+    return out
+
+
+def test_returns(session: Session, run_id: int) -> list[tuple[int, float]]:
+    """A run's stored test points as (step, return) pairs, in order."""
+    return [(tp.step, tp.ret) for tp in session.scalars(select(TestPoint).where(TestPoint.run_id == run_id)
+                                                         .order_by(TestPoint.idx))]
