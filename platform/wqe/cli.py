@@ -357,6 +357,11 @@ def study_run(
     checkpoints = _checkpoints(db, checkpoint_dir, checkpoint_every)
     with session_factory() as s:
         queue.reap(s)
+        if study.spec.get("kind") == "tuning":  # trials that ended while no worker ran: tell them, ask more
+            from wqe.study import tuning
+            from wqe.study.queue import worker_id
+
+            tuning.advance(session_factory, [study.id], worker_id())
         pending = counts(s, study.id)["pending"]
     ray_pool = None
     if executor == "ray" and pending:
@@ -468,8 +473,13 @@ def _print_status(session_factory, study) -> None:  # noqa: ANN001
     st = _status(session_factory, study)
     c = st.runs
     typer.echo(f"{st.name}: {c['done']} done, {c['running']} running, {c['failed']} failed, "
-               f"{c['pending']} pending of {c['total']} runs; {st.steps_done}/{st.steps_total} steps"
+               + (f"{c['pruned']} pruned, " if c["pruned"] else "")
+               + f"{c['pending']} pending of {c['total']} runs; {st.steps_done}/{st.steps_total} steps"
                + (f"; ETA {_eta(st.eta_seconds)}" if c["running"] else ""))
+    for t in st.tuners:
+        typer.echo(f"  tuner {t.tuner}: {t.finished}/{t.seeds} seeds finished; {t.queued}/{t.trials * t.seeds} "
+                   f"trials queued, {t.complete} complete, {t.pruned} pruned, {t.failed} failed; "
+                   f"{t.retrains} retrain runs")
     for f in st.failed[:10]:
         typer.echo(f"  failed run {f.run_id} ({f.env} {f.group} {f.aggregation} {f.mode} seed {f.seed}): {f.error}")
 
@@ -541,7 +551,7 @@ def study_copy(
 def study_export(
     name: str = typer.Argument(..., help="study name"),
     table: str = typer.Option(..., help="one of the export tables (docs/studies.md): regret, regret_groups, "
-                              "final, paired, robust, curves, weights"),
+                              "final, paired, robust, curves, weights, tuning, trials (tuning studies)"),
     out: str = typer.Option(..., help="CSV file to write, or - for stdout"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:

@@ -81,10 +81,10 @@ const wqe = (() => {
   };
   // Run counts of the cells matching f (the API's detail.cells: runs per state in every cell).
   const tally = (cells, f = () => true) => cells.filter(f).reduce((t, c) => {
-    for (const k of ["total", "done", "running", "pending", "failed"]) t[k] += c[k];
+    for (const k of ["total", "done", "running", "pending", "failed", "pruned"]) t[k] += c[k] || 0;
     return t;
-  }, { total: 0, done: 0, running: 0, pending: 0, failed: 0 });
-  const states = (t) => ["running", "pending", "failed"].filter((k) => t[k]).map((k) => `${t[k]} ${k}`).join(", ");
+  }, { total: 0, done: 0, running: 0, pending: 0, failed: 0, pruned: 0 });
+  const states = (t) => ["running", "pending", "failed", "pruned"].filter((k) => t[k]).map((k) => `${t[k]} ${k}`).join(", ");
   const noRunsYet = (t, what = "finished runs") => `No ${what} yet; ${t.done} of ${t.total} done` + (states(t) ? ` (${states(t)}).` : ".");
   const cellName = (c) => `${c.env} · ${c.group} · ${c.aggregation} · ${c.mode}`;
   const partial = (cells) => cells.filter((c) => c.done < c.total).map((c) =>
@@ -117,7 +117,7 @@ const wqe = (() => {
     const detail = await api(base);
     document.getElementById("title").textContent = `Study ${detail.summary.name}`;
     document.getElementById("description").textContent = detail.summary.description;
-    for (const t of ["regret", "regret_groups", "final", "paired", "robust", "curves", "weights"])
+    for (const t of ["regret", "regret_groups", "final", "paired", "robust", "curves", "weights", "tuning", "trials"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;
     document.getElementById("runs-csv").href = `${base}/runs.csv`;
     const state = { detail, running: true };
@@ -128,14 +128,73 @@ const wqe = (() => {
       const s = d.summary, box = $("progress");
       const rate = s.steps_per_second ? ` · ${fmt(s.steps_per_second, 0)} steps/s` : "";
       box.replaceChildren(el("span", `${s.runs.done} done, ${s.runs.running} running, ${s.runs.failed} failed, ` +
+        (s.runs.pruned ? `${s.runs.pruned} pruned, ` : "") +
         `${s.runs.pending} pending of ${s.runs.total} runs · ${s.steps_done}/${s.steps_total} steps${rate} · ETA ${etaOf(s)} `),
         bar(s.steps_total ? s.steps_done / s.steps_total : 0));
       $("failed-summary").textContent = d.failed.length < s.runs.failed
         ? `failed runs (${s.runs.failed}, the first ${d.failed.length} listed)` : `failed runs (${s.runs.failed})`;
       document.querySelector("#failed tbody").replaceChildren(...d.failed.map((f) => row([
         link(`/runs/${f.run_id}`, f.run_id), `${f.env} ${f.group} ${f.aggregation} ${f.mode}`, f.seed, f.error || ""])));
-      state.running = s.runs.pending + s.runs.running > 0;
+      // A tuning study queues its next trials as earlier ones end: it is live until every tuner seed is finished.
+      state.running = s.runs.pending + s.runs.running > 0 || s.tuners.some((t) => t.finished < t.seeds);
     };
+
+    // tuning (analysis.tuning: the rows are computed there; this only draws them)
+    const tuningX = $("tuning-x"), trialsTuner = $("trials-tuner");
+    let tuningData = null;
+    const drawTuning = () => {
+      const t = tuningData, x = tuningX.value;
+      const tuners = [...new Set(t.rows.filter((r) => r.kind === "tuner").map((r) => r.method))];
+      const msg = t.rows.length ? null : "No trial has ended yet: the curves start when each seed's first trial is told.";
+      if (note($("tuning-plot"), msg, true)) return;
+      const traces = [];
+      tuners.forEach((name, i) => {
+        const color = COLORS[i % COLORS.length];
+        const rows = t.rows.filter((r) => r.kind === "tuner" && r.method === name);
+        const xs = rows.map((r) => r[x]), lo = rows.map((r) => r.ci_low ?? r.mean), hi = rows.map((r) => r.ci_high ?? r.mean);
+        traces.push({ x: xs.concat([...xs].reverse()), y: hi.concat([...lo].reverse()), fill: "toself", type: "scatter",
+          mode: "lines", line: { width: 0 }, fillcolor: color + "33", hoverinfo: "skip", showlegend: false });
+        traces.push({ x: xs, y: rows.map((r) => r.mean), type: "scatter", mode: "lines+markers", line: { color, width: 2 },
+          name: `${esc(name)} best so far`, text: rows.map((r) => `${r.trials} trials, n=${r.n}`) });
+        const re = t.rows.filter((r) => r.kind === "retrain" && r.method === name && r.n > 0);
+        if (re.length) traces.push({ x: re.map((r) => r[x]), y: re.map((r) => r.mean), type: "scatter", mode: "markers",
+          marker: { color, symbol: "diamond", size: 11 }, name: `${esc(name)} pick retrained`,
+          error_y: { type: "data", symmetric: false, array: re.map((r) => r.ci_high === null ? 0 : r.ci_high - r.mean),
+            arrayminus: re.map((r) => r.ci_low === null ? 0 : r.mean - r.ci_low) } });
+      });
+      t.rows.filter((r) => r.kind === "ensemble").forEach((r, i) => {
+        const color = COLORS[(tuners.length + i) % COLORS.length];
+        const span = t.rows.filter((q) => q.kind === "tuner").map((q) => q[x]).concat([r[x]]);
+        const x0 = Math.min(...span), x1 = Math.max(...span);
+        if (r.ci_low !== null) traces.push({ x: [x0, x1, x1, x0], y: [r.ci_high, r.ci_high, r.ci_low, r.ci_low], fill: "toself",
+          type: "scatter", mode: "lines", line: { width: 0 }, fillcolor: color + "22", hoverinfo: "skip", showlegend: false });
+        traces.push({ x: [r[x]], y: [r.mean], type: "scatter", mode: "markers", marker: { color, symbol: "square", size: 10 },
+          name: `ensemble ${esc(r.method)} (n=${r.n})`,
+          error_y: { type: "data", symmetric: false, array: [r.ci_high === null ? 0 : r.ci_high - r.mean],
+            arrayminus: [r.ci_low === null ? 0 : r.mean - r.ci_low] } });
+      });
+      plot("tuning-plot", traces, { xaxis: { title: { text: x === "env_steps" ? "environment steps spent" : "compute spent (worker hours)" } },
+        yaxis: { title: { text: "performance (mean, 95% CI)" } }, margin: { t: 20 } });
+    };
+    const drawTrials = () => {
+      const rows = tuningData.trials.filter((r) => !trialsTuner.value || r.tuner === trialsTuner.value);
+      if (!note($("trials"), rows.length ? null : "No trials yet.", true))
+        fillTable($("trials"), tuningData.trial_columns, rows, (c, v) => c === "run_id" ? link(`/runs/${v}`, v) : num(c, v));
+    };
+    const renderTuning = async () => {
+      if (state.detail.summary.kind !== "tuning") return;
+      $("tuning-section").hidden = false;
+      tuningData = await api(`${base}/tuning`);
+      $("tuning-progress").replaceChildren(...state.detail.summary.tuners.map((t) => el("div",
+        `${t.tuner}: ${t.finished}/${t.seeds} seeds finished · ${t.queued}/${t.trials * t.seeds} trials queued · ` +
+        `${t.complete} complete, ${t.pruned} pruned, ${t.failed} failed · ${t.retrains} retrain runs`)));
+      setOptions(trialsTuner, [["", "all"], ...state.detail.summary.tuners.map((t) => t.tuner)], true);
+      fillTable($("tuning"), tuningData.columns, tuningData.rows, num);
+      drawTuning();
+      drawTrials();
+    };
+    tuningX.addEventListener("change", drawTuning);
+    trialsTuner.addEventListener("change", drawTrials);
 
     const renderTables = async () => {
       const t = await api(`${base}/tables`);
@@ -350,7 +409,7 @@ const wqe = (() => {
     const refreshAll = async () => {
       state.detail = await api(base);
       renderProgress(state.detail);
-      await Promise.all([renderTables(), loadCurves(), loadWeights(), renderRuns(),
+      await Promise.all([renderTables(), loadCurves(), loadWeights(), renderRuns(), renderTuning(),
         state.renderPairs ? state.renderPairs() : null]);
     };
     renderProgress(detail);

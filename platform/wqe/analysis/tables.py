@@ -14,6 +14,8 @@ Column names are stable (they are the CSV exports' headers):
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average.
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
 - ``weights``: run_id, env, group, aggregation, mode, seed, step, member, algo, weight, choices, mean_abs_td.
+- ``tuning`` and ``trials``: a tuning study's tuning curves and trials (:mod:`wqe.analysis.tuning`; empty for
+  other studies).
 A run's performance is the mean return of its last ``metric_window`` tests after step 0, recomputed here.
 """
 
@@ -296,13 +298,15 @@ def study_tables(session: Session, study: Study,
     return {k: out[k] for k in names}
 
 
-EXPORTS = ("regret", "regret_groups", "final", "paired", "robust", "curves", "weights")
+EXPORTS = ("regret", "regret_groups", "final", "paired", "robust", "curves", "weights", "tuning", "trials")
 
 
 def table_columns(study: Study, table: str) -> list[str]:
     """The columns of one exportable table of ``study`` (regret tables have one per aggregation)."""
+    from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
+
     aggs = list(study.spec["aggregations"])
-    columns = {"final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS,
+    columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS,
                "weights": WEIGHT_COLUMNS, "regret": ["mode", *aggs], "regret_groups": ["env", "group", "mode", *aggs]}
     if table not in columns:
         raise KeyError(f"unknown table {table!r}: choose one of {', '.join(EXPORTS)}")
@@ -311,7 +315,13 @@ def table_columns(study: Study, table: str) -> list[str]:
 
 def export_table(session: Session, study: Study, table: str) -> tuple[list[str], list[dict[str, Any]]]:
     """Columns and rows of one exportable table (the CSV exports and the dashboard's downloads)."""
+    from wqe.analysis import tuning
+
     columns = table_columns(study, table)
+    if table == "tuning":
+        return columns, tuning.tuning_table(session, study)
+    if table == "trials":
+        return tuning.trials_table(session, study)
     if table == "curves":
         return columns, list(curve_rows(session, study))
     if table == "weights":

@@ -23,6 +23,21 @@ class Counts(BaseModel):
     running: int
     done: int
     failed: int
+    pruned: int = Field(0, description="tuning trials their tuner's pruner stopped early")
+
+
+class TunerProgress(BaseModel):
+    """A tuner of a tuning study: its seeds, how many are finished, its trials by what was told to Optuna."""
+
+    tuner: str
+    seeds: int
+    finished: int
+    trials: int = Field(description="trials per seed (the budget)")
+    queued: int
+    complete: int
+    pruned: int
+    failed: int
+    retrains: int
 
 
 class StudySummary(BaseModel):
@@ -38,6 +53,8 @@ class StudySummary(BaseModel):
     steps_total: int
     steps_per_second: Optional[float]
     eta_seconds: Optional[float]
+    kind: Literal["ensembles", "tuning"] = "ensembles"
+    tuners: list[TunerProgress] = Field(default_factory=list, description="a tuning study's tuners (else empty)")
 
 
 class StudyVersion(BaseModel):
@@ -71,6 +88,16 @@ class CellCoverage(Cell):
     running: int
     done: int
     failed: int
+    pruned: int = 0
+
+
+class TuningTables(BaseModel):
+    """A tuning study's ``tuning`` and ``trials`` tables (docs/studies.md), non-finite numbers null."""
+
+    columns: list[str]
+    rows: list[dict[str, Any]]
+    trial_columns: list[str]
+    trials: list[dict[str, Any]]
 
 
 class MemberInfo(BaseModel):

@@ -40,7 +40,8 @@ def summary(st: StudyStatus) -> S.StudySummary:
     return S.StudySummary(name=st.name, spec=st.spec, description=st.description, created_at=st.created_at,
                           started_at=st.started_at, runs=S.Counts(**st.runs), steps_done=st.steps_done,
                           steps_total=st.steps_total, steps_per_second=finite(st.steps_per_second),
-                          eta_seconds=finite(st.eta_seconds))
+                          eta_seconds=finite(st.eta_seconds), kind=st.kind,
+                          tuners=[S.TunerProgress(**vars(t)) for t in st.tuners])
 
 
 def cell_of(run: Run) -> dict[str, str]:

@@ -65,6 +65,18 @@ def get_tables(study: StudyDep, session: SessionDep) -> S.Tables:
                     **{k: finite_rows(rows) for k, rows in tabs.items()})
 
 
+@router.get("/{name}/tuning", response_model=S.TuningTables, responses=NOT_FOUND, tags=["analysis"])
+def get_tuning(study: StudyDep, session: SessionDep) -> S.TuningTables:
+    """A tuning study's tuning curves (best so far against environment steps and compute, per tuner, with the
+    retrained picks and the ensembles at their cost) and its trials with their hyperparameters; empty for
+    other studies."""
+    from wqe.analysis import tuning
+
+    trial_columns, trials = tuning.trials_table(session, study)
+    return S.TuningTables(columns=list(tuning.TUNING_COLUMNS), rows=finite_rows(tuning.tuning_table(session, study)),
+                          trial_columns=trial_columns, trials=finite_rows(trials))
+
+
 @router.get("/{name}/tables/{table}.csv", response_class=CSVResponse, responses={**CSV_CONTENT, **NOT_FOUND},
             tags=["analysis"])
 def table_csv(study: StudyDep, session: SessionDep,
