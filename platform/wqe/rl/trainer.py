@@ -320,7 +320,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             results[i].tests.append(point)
             if callbacks[i]:
                 callbacks[i].on_test(point)
-                if getattr(callbacks[i], "stop_run", False) and alive[i]:
+                if getattr(callbacks[i], "stop_run", False) and alive[i] and step < cfg0.steps:  # not at the end
                     alive[i] = False
                     results[i].pruned_at = results[i].steps = step
 

@@ -134,7 +134,14 @@ def upgrade(engine: Engine) -> None:
 
     from sqlalchemy import text
 
-    current_revision(engine)  # a clear error first if the database is unreachable
+    if current_revision(engine) is None:  # (a clear error first if the database is unreachable)
+        # A database new to wqe gets the head schema in one go, then the revision stamp, rather than every
+        # migration from 0001 (whose table "studies" would collide with Optuna's if Optuna got there first).
+        from wqe.store.models import Base
+
+        Base.metadata.create_all(engine)
+        command.stamp(_alembic_config(engine), "head")
+        return
     with engine.begin() as conn:
         if _legacy_revision(conn):  # schema 0001/0002 kept its revision in Alembic's default table: move it
             conn.execute(text(f"ALTER TABLE alembic_version RENAME TO {VERSION_TABLE}"))

@@ -2,7 +2,8 @@
 
 A copy takes the study row (spec as written, resolved spec, overrides), its ensembles, members, runs (with
 their status, attempts, performance and errors), and every run's episode returns and test points (curves, W
-traces, action counts, |TD|). It is one transaction on the destination: it commits only after the number of
+traces, action counts, |TD|); of a tuning study also its tuner streams, its trial and retrain records, and
+its Optuna studies (copied by Optuna's ``copy_study``, trial ids remapped by trial number). It is one transaction on the destination: it commits only after the number of
 rows of each kind there equals the source's, so a failed or refused copy leaves the destination as it was.
 
 Ids are kept when none of them is taken in the destination (a fresh database), so every export, run ids
@@ -19,7 +20,7 @@ from typing import Any
 from sqlalchemy import func, insert, select, text
 from sqlalchemy.orm import Session
 
-from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint
+from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint, Tuner, TuningRun
 from wqe.study.queue import QueueError
 from wqe.vocab import RunStatus
 
@@ -53,7 +54,9 @@ def _study_filters(study_id: int, run_ids: Any) -> dict[str, Any]:
             "members": Member.ensemble_id.in_(select(Ensemble.id).where(Ensemble.study_id == study_id)),
             "runs": Run.study_id == study_id,
             "episode_returns": EpisodeReturn.run_id.in_(run_ids),
-            "test_points": TestPoint.run_id.in_(run_ids)}
+            "test_points": TestPoint.run_id.in_(run_ids),
+            "tuners": Tuner.study_id == study_id,
+            "tuning_runs": TuningRun.run_id.in_(run_ids)}
 
 
 def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
@@ -75,11 +78,13 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
     ensembles = _rows(source, Ensemble, Ensemble.study_id == study.id)
     members = _rows(source, Member, _study_filters(study.id, src_runs)["members"])
     runs = _rows(source, Run, Run.study_id == study.id)
+    tuners = _rows(source, Tuner, Tuner.study_id == study.id)
+    tuning_runs = _rows(source, TuningRun, TuningRun.run_id.in_(src_runs))
     report = CopyReport()
     # Ids stay as they are if the destination has none of them (then exports match column for column).
     report.kept_ids = all(
         _count(dest, model, model.id.in_([r["id"] for r in rows[i:i + 500]])) == 0  # SQLite caps bound values
-        for model, rows in ((Study, studies), (Ensemble, ensembles), (Member, members), (Run, runs))
+        for model, rows in ((Study, studies), (Ensemble, ensembles), (Member, members), (Run, runs), (Tuner, tuners))
         for i in range(0, len(rows), 500))
 
     def put(model: Any, rows: list[dict[str, Any]]) -> dict[int, int]:
@@ -91,6 +96,10 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
             mapping[row["id"]] = new_id
         return mapping
 
+    # A tuning study's Optuna studies go first (Optuna writes on its own connections); if the copy fails
+    # after them, they are deleted again.
+    dest.rollback()  # only reads so far; an SQLite snapshot older than Optuna's writes could not write after them
+    trial_ids = _copy_optuna(source, dest, [t["optuna_study"] for t in tuners])
     try:
         study_id = put(Study, studies)[study.id]
         ens_ids = put(Ensemble, [{**e, "study_id": study_id} for e in ensembles])
@@ -114,12 +123,19 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
                     chunk = []
             if chunk:
                 dest.execute(insert(model), chunk)
+        tuner_ids = put(Tuner, [{**t, "study_id": study_id, "lock_owner": None, "lock_until": None} for t in tuners])
+        names = {t["id"]: t["optuna_study"] for t in tuners}
+        for tr in tuning_runs:
+            trial = trial_ids[names[tr["tuner_id"]]].get(tr["number"]) if tr["role"] == "trial" else None
+            dest.execute(insert(TuningRun).values(**{**tr, "run_id": run_ids[tr["run_id"]],
+                                                     "tuner_id": tuner_ids[tr["tuner_id"]], "optuna_trial_id": trial}))
         dest.flush()
         src_filters = _study_filters(study.id, src_runs)
         dst_filters = _study_filters(study_id, select(Run.id).where(Run.study_id == study_id))
         report.counts["studies"] = 1
         for table, model in (("ensembles", Ensemble), ("members", Member), ("runs", Run),
-                             ("episode_returns", EpisodeReturn), ("test_points", TestPoint)):
+                             ("episode_returns", EpisodeReturn), ("test_points", TestPoint), ("tuners", Tuner),
+                             ("tuning_runs", TuningRun)):
             n_src, n_dst = _count(source, model, src_filters[table]), _count(dest, model, dst_filters[table])
             if n_src != n_dst:
                 raise QueueError(f"copy of study {name!r} checked {n_dst} {table} in the destination against "
@@ -127,11 +143,50 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
             report.counts[table] = n_dst
         if report.kept_ids and dest.get_bind().dialect.name == "postgresql":
             # Explicit ids leave the serial sequences behind: move them past the largest id.
-            for table in (m.__tablename__ for m in (Study, Ensemble, Member, Run)):
+            for table in (m.__tablename__ for m in (Study, Ensemble, Member, Run, Tuner)):
                 dest.execute(text(f"SELECT setval(pg_get_serial_sequence('{table}', 'id'), "
                                   f"(SELECT COALESCE(MAX(id), 1) FROM {table}))"))
         dest.commit()
     except BaseException:
         dest.rollback()
+        _delete_optuna(dest, list(trial_ids))
         raise
     return report
+
+
+def _copy_optuna(source: Session, dest: Session, names: list[str]) -> dict[str, dict[int, int]]:
+    """Copy the named Optuna studies with Optuna's own ``copy_study``; returns each one's trial number ->
+    trial id in the destination (ids are the destination's own)."""
+    if not names:
+        return {}
+    from wqe.study import tuning
+
+    optuna = tuning._optuna()
+    src, dst = (tuning.optuna_storage(tuning.storage_url(x)) for x in (source, dest))
+    taken = {s.study_name for s in optuna.get_all_study_summaries(dst)} & set(names)
+    if taken:
+        raise QueueError(f"the destination already holds the Optuna study {sorted(taken)[0]!r}; nothing was written")
+    out: dict[str, dict[int, int]] = {}
+    try:
+        for name in names:
+            optuna.copy_study(from_study_name=name, from_storage=src, to_storage=dst, to_study_name=name)
+            out[name] = {t.number: t._trial_id for t in optuna.load_study(study_name=name, storage=dst).get_trials(
+                deepcopy=False)}
+    except BaseException:
+        _delete_optuna(dest, list(out) + [n for n in names if n not in out][:1])
+        raise
+    return out
+
+
+def _delete_optuna(dest: Session, names: list[str]) -> None:
+    if not names:
+        return
+    from wqe.study import tuning
+
+    optuna = tuning._optuna()
+    store = tuning.optuna_storage(tuning.storage_url(dest))
+    for name in names:
+        try:
+            optuna.delete_study(study_name=name, storage=store)
+        except KeyError:
+            pass  # never created

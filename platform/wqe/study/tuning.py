@@ -12,9 +12,9 @@ How a stream goes (:func:`advance`, called by every worker between packs, so no 
   batch's pending trials as bad, so a batch spreads out) and queues each trial as a run of a one-member
   ensemble. Workers train trial runs like any other, in packs with other runs.
 - A trial whose run ended is told: done with a finite performance: COMPLETE with it (the mean of its last
-  ``metric_window`` tests, as for every run); failed (its task raised, a NaN, a worker that kept dying: the
-  queue's ``max_attempts``) or a non-finite performance (a diverged member): FAIL; stopped by the pruner:
-  PRUNED. The tuner goes on either way. A run whose worker died is retried by the queue first (it resumes
+  ``metric_window`` tests, as for every run); failed (its member diverged, its task raised or returned a
+  NaN, a worker kept dying: the queue's ``max_attempts``) or a non-finite performance: FAIL; stopped by the
+  pruner: PRUNED. The tuner goes on either way. A run whose worker died is retried by the queue first (it resumes
   from its checkpoint) and told once, when it has ended.
 - When every trial of a batch is told, the next batch is asked: a stream is a sequence of batches, so its
   trials are the same whatever the workers' timing (a pruner's decision with ``parallel > 1`` can depend on
@@ -26,10 +26,11 @@ Never asked or told twice: a stream is advanced only by whoever holds its lease 
 ``wqe_tuners``, like a run's claim), a tell skips a trial Optuna already has finished, and a trial asked by
 a worker that died before queueing its run is adopted (queued) by the next advance.
 
-Pruning happens inside the worker: after each test point a trial with a pruner reports its running
-performance (the mean of its last ``metric_window`` tests so far) at that environment step and asks
-``should_prune``; a pruned run stops there (its pack-mates go on), is stored as ``pruned`` with the steps it
-spent, and is told PRUNED.
+Inside the worker (:class:`TrialWatch`), after each test point: a trial whose member diverged (a non-finite
+TD error once training has begun) stops there and is recorded as failed, so it is told FAIL; a trial with a
+pruner reports its running performance (the mean of its last ``metric_window`` tests so far) at that
+environment step and asks ``should_prune``; a pruned run stops there (its pack-mates go on), is stored as
+``pruned`` with the steps it spent, and is told PRUNED.
 """
 
 from __future__ import annotations
@@ -339,17 +340,23 @@ def _queue_retrains(s: Session, t: Tuner, spec: StudySpec, stream_ix: int, numbe
     return spec.tuning.retrain
 
 
-class TrialPruner:
-    """A trial run's pruning inside its worker: after each test point, report the running performance to
-    Optuna at that environment step and ask whether to prune; ``stop_run`` tells the trainer to stop the run.
+class TrialWatch:
+    """A trial run's watch inside its worker, called after each of its test points.
 
-    The database being away does not stop training: a report that fails is logged and skipped."""
+    Divergence: a non-finite mean |TD error| once training has begun (after the member's observation steps)
+    stops the run as failed (``stop_error``): its member diverged, and the trial is told FAIL. Pruning (a
+    tuner with a pruner): the running performance (the mean of the last ``metric_window`` tests so far) is
+    reported to Optuna at that environment step, and ``should_prune`` may stop the run (``stop_run``). The
+    database being away does not stop training: a report that fails is logged and skipped."""
 
-    def __init__(self, url: str, optuna_study: str, trial_id: int, pruner: Any, window: int,
-                 earlier: Sequence[tuple[int, float]] = ()) -> None:
+    def __init__(self, url: str, optuna_study: str, trial_id: int | None, number: int, pruner: Any, window: int,
+                 observation_steps: int, earlier: Sequence[tuple[int, float]] = ()) -> None:
         self.url, self.optuna_study, self.trial_id, self.pruner, self.window = url, optuna_study, trial_id, pruner, window
+        self.number = number
+        self.observation_steps = observation_steps
         self.points = [_Point(step, ret) for step, ret in earlier]
         self.stop_run = False
+        self.stop_error: str | None = None
         self._trial = None
 
     def _get(self):  # noqa: ANN202
@@ -360,24 +367,32 @@ class TrialPruner:
         return self._trial
 
     def on_test(self, point: Any) -> None:
-        """Report the trial's performance so far (after step 0) and decide whether it stops here."""
+        """Check the trial for divergence, report its performance so far (after step 0) and decide whether it
+        stops here."""
         self.points.append(_Point(point.step, point.ret))
-        if point.step == 0:
+        if point.step > self.observation_steps and not all(
+                isinstance(x, (int, float)) and math.isfinite(x) for x in point.mean_abs_td):
+            self.stop_run = True
+            self.stop_error = (f"the member diverged: a non-finite TD error at step {point.step} (trial "
+                               f"{self.number} of {self.optuna_study} is told failed)")
+            log.warning("%s", self.stop_error)
+            return
+        if point.step == 0 or self.pruner is None:
             return
         value = performance(self.points, self.window)
         if not math.isfinite(value):
-            return  # a diverging member: it fails on its own, as its task says
+            return
         try:
             trial = self._get()
             trial.report(value, point.step)
             self.stop_run = bool(trial.should_prune())
         except Exception as err:  # noqa: BLE001 - pruning is an optimisation: never a reason to lose the run
-            log.warning("trial %d of %s: pruning skipped at step %d: %s", self.trial_id, self.optuna_study,
+            log.warning("trial %d of %s: pruning skipped at step %d: %s", self.number, self.optuna_study,
                         point.step, str(err).splitlines()[0] if str(err) else type(err).__name__)
             self._trial = None
             return
         if self.stop_run:
-            log.info("trial %d of %s pruned at step %d (running performance %.4g)", self.trial_id,
+            log.info("trial %d of %s pruned at step %d (running performance %.4g)", self.number,
                      self.optuna_study, point.step, value)
 
 
@@ -388,22 +403,22 @@ class _Point:
         self.step, self.ret = step, ret
 
 
-def pruners_for(session: Session, run_ids: Sequence[int], earlier: dict[int, Sequence[tuple[int, float]]]
-                ) -> dict[int, TrialPruner]:
-    """A :class:`TrialPruner` for each of ``run_ids`` that is a trial of a tuner with a pruner."""
-    rows = session.execute(select(TuningRun.run_id, TuningRun.optuna_trial_id, Tuner.tuner, Tuner.optuna_study,
-                                           Tuner.study_id).join(Tuner, Tuner.id == TuningRun.tuner_id).where(
+def watches_for(session: Session, run_ids: Sequence[int], earlier: dict[int, Sequence[tuple[int, float]]]
+                ) -> dict[int, TrialWatch]:
+    """A :class:`TrialWatch` for each of ``run_ids`` that is a tuning trial (with its tuner's pruner, if any)."""
+    rows = session.execute(select(TuningRun.run_id, TuningRun.optuna_trial_id, TuningRun.number, TuningRun.params,
+                                  Tuner.tuner,
+                                  Tuner.optuna_study, Tuner.study_id).join(Tuner, Tuner.id == TuningRun.tuner_id).where(
         TuningRun.run_id.in_(list(run_ids)), TuningRun.role == "trial")).all()
-    out: dict[int, TrialPruner] = {}
+    out: dict[int, TrialWatch] = {}
     specs: dict[int, StudySpec] = {}
-    for run_id, trial_id, tuner, name, study_id in rows:
-        if split_tuner(tuner)[1] is None or trial_id is None:
-            continue
+    for run_id, trial_id, number, params, tuner, name, study_id in rows:
         if study_id not in specs:
             specs[study_id] = validate_spec(session.get(Study, study_id).spec, "stored tuning spec")
         spec = specs[study_id]
-        out[run_id] = TrialPruner(storage_url(session), name, trial_id, make_pruner(tuner, spec), spec.metric_window,
-                                  earlier.get(run_id, ()))
+        pruner = make_pruner(tuner, spec) if split_tuner(tuner)[1] is not None and trial_id is not None else None
+        out[run_id] = TrialWatch(storage_url(session), name, trial_id, number, pruner, spec.metric_window,
+                                 int(params.get("observation_steps", 1000)), earlier.get(run_id, ()))
     return out
 
 

@@ -197,16 +197,22 @@ class Heartbeat(threading.Thread):
 
 class _RunGuard:
     """One run's writer inside a pack: a lost lease silences this run only; its pack-mates go on. A tuning
-    trial with a pruner also reports to it after each test point (``stop_run``: the pruner stopped it)."""
+    trial also reports to its watch after each test point (``stop_run``: its pruner stopped it, or its member
+    diverged: ``stop_error``)."""
 
-    def __init__(self, writer: StoreWriter, pruner: Any = None) -> None:
-        self.writer, self.pruner = writer, pruner
+    def __init__(self, writer: StoreWriter, watch: Any = None) -> None:
+        self.writer, self.watch = writer, watch
         self.lost = False
 
     @property
     def stop_run(self) -> bool:
-        """Whether the run's pruner asked to stop it (the trainer checks after each test point)."""
-        return self.pruner is not None and self.pruner.stop_run
+        """Whether the run's watch asked to stop it (the trainer checks after each test point)."""
+        return self.watch is not None and self.watch.stop_run
+
+    @property
+    def stop_error(self) -> str | None:
+        """Why the run failed, if its watch stopped it as failed (a diverged member)."""
+        return self.watch.stop_error if self.watch is not None else None
 
     def _call(self, fn: Callable[[], None]) -> None:
         if self.lost:
@@ -221,8 +227,8 @@ class _RunGuard:
 
     def on_test(self, p: Any) -> None:
         self._call(lambda: self.writer.on_test(p))
-        if self.pruner is not None and not self.lost:
-            self.pruner.on_test(p)
+        if self.watch is not None and not self.lost:
+            self.watch.on_test(p)
 
     def flush(self) -> None:
         """Write what is left (unless the lease was lost)."""
@@ -324,8 +330,8 @@ def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat:
     from wqe.rl.trainer import Checkpointing, train_runs
 
     claims, files = part.claims, part.files
-    pruners = with_retry(lambda: _pruners(session_factory, part), "loading the tuning trials")
-    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat, n_tests=tests, step=step), pruners.get(c.run_id))
+    watches = with_retry(lambda: _watches(session_factory, part), "loading the tuning trials")
+    guards = [_RunGuard(StoreWriter(session_factory, c, worker, beat, n_tests=tests, step=step), watches.get(c.run_id))
               for c, (_, tests, step) in zip(claims, part.kept)]
     resume = part.states if part.states[0] is not None else None
     part.states = []  # the trainer drops the loaded states once restored: a replay buffer can be 168 MB
@@ -346,9 +352,10 @@ def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat:
         if g.lost:
             continue
         cost = res.wall_seconds / len(claims)  # the pack's process time, shared equally by its runs
-        if res.error is not None:  # its task failed mid-run; its pack-mates trained on
-            log.error("run %d failed: %s", c.run_id, res.error)
-            with_retry(lambda c=c, e=res.error, cost=cost: _finish(session_factory, c, worker, None, e, None, cost),
+        error = res.error or (g.stop_error if res.pruned_at is not None else None)
+        if error is not None:  # its task failed mid-run (or its member diverged); its pack-mates trained on
+            log.error("run %d failed: %s", c.run_id, error)
+            with_retry(lambda c=c, e=error, cost=cost: _finish(session_factory, c, worker, None, e, None, cost),
                        "recording a failure")
         else:
             perf = res.performance if math.isfinite(res.performance) else None
@@ -422,15 +429,15 @@ def _finish(session_factory, claim, worker, perf, error, pruned_at=None, cost=No
         queue.finish(s, claim, worker, perf, error, pruned_at, cost)
 
 
-def _pruners(session_factory, part: _Part) -> dict[int, Any]:  # noqa: ANN001
-    """The pruners of the part's tuning trials (run id -> TrialPruner), each given the test returns its run's
+def _watches(session_factory, part: _Part) -> dict[int, Any]:  # noqa: ANN001
+    """The watches of the part's tuning trials (run id -> TrialWatch), each given the test returns its run's
     checkpoint already holds."""
     from wqe.study import tuning
 
     earlier = {c.run_id: [(t["step"], t["ret"]) for t in st["curves"]["tests"]]
                for c, st in zip(part.claims, part.states) if st is not None}
     with session_factory() as s:
-        return tuning.pruners_for(s, [c.run_id for c in part.claims], earlier)
+        return tuning.watches_for(s, [c.run_id for c in part.claims], earlier)
 
 
 @contextmanager
