@@ -57,7 +57,7 @@ def test_tiny_study_on_two_workers_exports_what_the_curves_say(tmp_path):
     import json
 
     runs = json.loads(status.stdout)["runs"]
-    assert runs == {"total": 8, "pending": 0, "running": 0, "done": 8, "failed": 0}
+    assert runs == {"total": 8, "pending": 0, "running": 0, "done": 8, "failed": 0, "pruned": 0}
 
     with sessions(make_engine(url))() as s:
         workers = set(s.scalars(select(Run.worker)))

@@ -63,7 +63,7 @@ def client(filled_db):
 def test_studies_and_study_detail(client):
     studies = client.get("/api/studies").json()
     assert [s["name"] for s in studies] == [NAME]
-    assert studies[0]["runs"] == {"total": 4, "pending": 0, "running": 0, "done": 4, "failed": 0}
+    assert studies[0]["runs"] == {"total": 4, "pending": 0, "running": 0, "done": 4, "failed": 0, "pruned": 0}
     d = client.get("/api/studies/" + Q).json()
     assert d["aggregations"] == ["average", "softmax_tderror"] and len(d["ensembles"]) == 1
     assert [m["role"] for m in d["ensembles"][0]["members"]] == ["good", "bad"]
@@ -349,7 +349,7 @@ def states(states_db):
 
 def test_empty_study_says_nothing_is_finished(states):
     d = states.get("/api/studies/empty").json()
-    assert d["summary"]["runs"] == {"total": 8, "pending": 8, "running": 0, "done": 0, "failed": 0}
+    assert d["summary"]["runs"] == {"total": 8, "pending": 8, "running": 0, "done": 0, "failed": 0, "pruned": 0}
     assert d["summary"]["eta_seconds"] is None and d["summary"]["started_at"] is None
     assert [(c["group"], c["aggregation"], c["total"], c["done"], c["pending"]) for c in d["cells"]] == [
         ("g1", "average", 2, 0, 2), ("g1", "softmax_tderror", 2, 0, 2), ("g2", "average", 2, 0, 2),
@@ -374,7 +374,7 @@ def test_empty_study_says_nothing_is_finished(states):
 
 def test_partial_study_says_which_cells_have_how_many_runs(states):
     d = states.get("/api/studies/partial").json()
-    assert d["summary"]["runs"] == {"total": 8, "pending": 2, "running": 1, "done": 5, "failed": 0}
+    assert d["summary"]["runs"] == {"total": 8, "pending": 2, "running": 1, "done": 5, "failed": 0, "pruned": 0}
     cells = {(c["group"], c["aggregation"]): (c["done"], c["running"], c["pending"], c["total"]) for c in d["cells"]}
     assert cells == {("g1", "average"): (2, 0, 0, 2), ("g1", "softmax_tderror"): (2, 0, 0, 2),
                      ("g2", "average"): (1, 0, 1, 2), ("g2", "softmax_tderror"): (0, 1, 1, 2)}
