@@ -574,6 +574,25 @@ def study_export(
         typer.echo(f"wrote {len(rows)} rows to {out}")
 
 
+@study_app.command("report")
+def study_report(
+    name: str = typer.Argument(..., help="study name"),
+    out: Path = typer.Option(..., help="folder to write into (created if needed)"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Write a study's tables (Markdown and CSV) and figures (SVG and PNG) into a folder, with an index."""
+    from wqe.report import write_report
+
+    _, session_factory = _store(db)
+    study = _get_study(session_factory, name)
+    with session_factory() as s:
+        try:
+            files = write_report(s, study, out)
+        except OSError as err:
+            fail(f"cannot write the report into {out}: {err.strerror or err}")
+    typer.echo(f"wrote {len(files)} files to {out} (index: {out / 'README.md'})")
+
+
 @app.command()
 def worker(
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
