@@ -288,7 +288,7 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
             T.write_csv(fh, cols, rows)
         (out / "tables" / f"{name}.md").write_text(markdown_table(cols, rows))
         written += [out / "tables" / f"{name}.csv", out / "tables" / f"{name}.md"]
-    modes, aggs = list(study.spec["modes"]), list(study.spec["aggregations"])
+    modes, aggs = list(study.spec["modes"]), T.study_aggregations(study)
     figs: list[tuple[str, list[Path]]] = []
     fdir = out / "figures"
     for mode in modes:

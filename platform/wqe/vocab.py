@@ -6,6 +6,7 @@
 - :data:`Mode`: the training modes of Section 3.2.
 - :class:`RunStatus`: a run's state in the job queue (the values stored in ``runs.status``).
 - :data:`SINGLE`: the aggregation name of a tuning study's single-member runs (its trials and retrains).
+- :data:`ENV_TD`, :func:`aggregation_labels`: the labels of weighted strategies run with env-unit TD errors.
 """
 
 from __future__ import annotations
@@ -18,8 +19,11 @@ STRATEGIES: tuple[str, ...] = get_args(Strategy)
 WEIGHTED_STRATEGIES: tuple[str, ...] = ("tderror", "softmax_tderror")
 BEST_SINGLE = "best_single"
 SINGLE = "single"
-#: A run's aggregation in studies and tables: a strategy, or the single-member baseline.
-Aggregation = Literal[Strategy, "best_single", "single"]
+#: In a study that runs the weighted strategies with TD errors in both units (``td_units = ["scaled", "env"]``),
+#: the env-unit runs are labelled ``STRATEGY@env`` (their config says ``td_units = "env"``).
+ENV_TD = "@env"
+#: A run's aggregation in studies and tables: a strategy (or its env-TD variant), or a single member's runs.
+Aggregation = Literal[Strategy, "tderror@env", "softmax_tderror@env", "best_single", "single"]
 Mode = Literal["online", "alternate"]
 MODES: tuple[str, ...] = get_args(Mode)
 
@@ -36,6 +40,23 @@ class RunStatus(str, enum.Enum):
 
     def __str__(self) -> str:
         return self.value
+
+
+def aggregation_labels(strategies: list[str], td_units: str | list[str]) -> list[str]:
+    """A study's aggregation labels: its strategies, and with ``td_units = ["scaled", "env"]`` (both) the
+    weighted ones again as ``STRATEGY@env``, each right after its scaled twin."""
+    units = [td_units] if isinstance(td_units, str) else list(td_units)
+    out = []
+    for a in strategies:
+        out.append(a)
+        if a in WEIGHTED_STRATEGIES and len(units) > 1:
+            out.append(a + ENV_TD)
+    return out
+
+
+def strategy_of(label: str) -> str:
+    """The strategy a run's aggregation label runs (``softmax_tderror@env`` -> ``softmax_tderror``)."""
+    return label[: -len(ENV_TD)] if label.endswith(ENV_TD) else label
 
 
 def check_strategy(strategy: str) -> str:

@@ -35,7 +35,7 @@ from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_differenc
 from wqe.measure import performance
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
 from wqe.study.spec import RANDOM_PREFIX
-from wqe.vocab import BEST_SINGLE
+from wqe.vocab import BEST_SINGLE, aggregation_labels
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high"]
@@ -58,6 +58,12 @@ class RunPerf:
     seed: int
     replicate: int
     performance: float
+
+
+def study_aggregations(study: Study) -> list[str]:
+    """The aggregations of a study's cells: its spec's, with ``STRATEGY@env`` after each weighted one when it
+    runs TD errors in both units."""
+    return aggregation_labels(list(study.spec["aggregations"]), study.spec.get("td_units", "scaled"))
 
 
 def run_performances(session: Session, study: Study) -> list[RunPerf]:
@@ -279,7 +285,7 @@ def study_tables(session: Session, study: Study,
                  names: tuple[str, ...] = SUMMARY_TABLES) -> dict[str, list[dict[str, Any]]]:
     """The named summary tables of a study (all of them by default); only those asked for are computed."""
     modes = list(study.spec["modes"])
-    aggs = list(study.spec["aggregations"])
+    aggs = study_aggregations(study)
     perfs = run_performances(session, study)
     out: dict[str, list[dict[str, Any]]] = {}
     if {"final", "regret", "regret_groups"} & set(names):
@@ -305,7 +311,7 @@ def table_columns(study: Study, table: str) -> list[str]:
     """The columns of one exportable table of ``study`` (regret tables have one per aggregation)."""
     from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
 
-    aggs = list(study.spec["aggregations"])
+    aggs = study_aggregations(study)
     columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS,
                "weights": WEIGHT_COLUMNS, "regret": ["mode", *aggs], "regret_groups": ["env", "group", "mode", *aggs]}
     if table not in columns:

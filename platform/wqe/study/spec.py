@@ -25,7 +25,7 @@ from wqe.envs import action_half_range, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
-from wqe.vocab import BEST_SINGLE, STRATEGIES, Mode, Strategy
+from wqe.vocab import BEST_SINGLE, ENV_TD, STRATEGIES, Mode, Strategy, aggregation_labels, strategy_of
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -165,7 +165,22 @@ class StudySpec(_Strict):
     metric_window: int = Field(20, ge=1)
     best_single: bool = False
     seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)
-    td_units: Literal["scaled", "env"] = "scaled"
+    #: TD errors for W in each member's scaled reward units (the paper) or in env units; both (a list): every
+    #: weighted aggregation runs in each, the env-unit runs labelled ``STRATEGY@env`` (a paired comparison).
+    td_units: Union[Literal["scaled", "env"], list[Literal["scaled", "env"]]] = "scaled"
+
+    @field_validator("td_units")
+    @classmethod
+    def _td_units(cls, v: Any) -> Any:
+        if isinstance(v, list) and (len(v) != len(set(v)) or not v):
+            raise ValueError("td_units: give each unit once")
+        if isinstance(v, list) and v[0] != "scaled" and len(v) > 1:
+            raise ValueError('td_units: list "scaled" first (the paper\'s), then "env"')
+        return v[0] if isinstance(v, list) and len(v) == 1 else v
+
+    def aggregation_labels(self) -> list[str]:
+        """The aggregations of the study's cells, with the env-TD variants (:func:`wqe.vocab.aggregation_labels`)."""
+        return aggregation_labels(list(self.aggregations), self.td_units)
     weight_lr: float = Field(1e-4, gt=0)
     member_epsilon: float = Field(0.0, ge=0.0, le=1.0)
     env_options: dict[str, dict[str, Any]] = Field(default_factory=dict)
@@ -328,10 +343,12 @@ class RunPlan:
 
 def run_config(spec: StudySpec, env: str, aggregation: str, mode: str, seed: int) -> dict[str, Any]:
     """The TrainConfig fields of one of the study's runs (a single member's runs: ``best_single``/``single``)."""
-    return dict(env=env, aggregation=aggregation if aggregation in STRATEGIES else "softmax_tderror",
+    strategy = strategy_of(aggregation)
+    units = "env" if aggregation.endswith(ENV_TD) else spec.td_units if isinstance(spec.td_units, str) else "scaled"
+    return dict(env=env, aggregation=strategy if strategy in STRATEGIES else "softmax_tderror",
                 mode=mode, steps=spec.steps_for(env), seed=seed, test_interval=spec.test_interval,
                 test_steps=spec.test_steps, env_modules=tuple(spec.env_modules), precision=spec.precision,
-                metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=spec.td_units,
+                metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=units,
                 member_epsilon=spec.member_epsilon, env_options=spec.env_options.get(env, {}))
 
 
@@ -372,7 +389,7 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
 
     n_main = len(ensembles)
     for ix in range(n_main):
-        for aggregation in spec.aggregations:
+        for aggregation in spec.aggregation_labels():
             for mode in spec.modes:
                 add(ix, ensembles[ix], aggregation, mode)
     if spec.best_single:

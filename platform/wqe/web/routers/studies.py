@@ -16,7 +16,7 @@ from wqe.analysis import series
 from wqe.analysis import tables as T  # noqa: N812
 from wqe.store.models import Ensemble, Run, Study, TestPoint
 from wqe.study.status import counts, coverage, study_status
-from wqe.vocab import Aggregation, Mode, Strategy
+from wqe.vocab import Aggregation, Mode
 from wqe.web import schemas as S  # noqa: N812
 from wqe.web.deps import (DB_INT, MAX_POINTS, NOT_FOUND, MaxPoints, SessionDep, StudyDep, ensemble_of,
                           not_found)
@@ -40,7 +40,7 @@ def get_study(study: StudyDep, session: SessionDep) -> S.StudyDetail:
                           .options(selectinload(Ensemble.members))).all()  # not one query per ensemble
     return S.StudyDetail(summary=summary(status), spec=study.spec, overrides=study.overrides or {},
                          envs=list(study.spec["envs"]), groups=list(dict.fromkeys(e.group_name for e in ens)),
-                         aggregations=list(study.spec["aggregations"]), modes=list(study.spec["modes"]),
+                         aggregations=T.study_aggregations(study), modes=list(study.spec["modes"]),
                          ensembles=[S.EnsembleInfo(id=e.id, env=e.env, group=e.group_name, members=member_infos(e))
                                     for e in ens],
                          cells=[S.CellCoverage(**c) for c in coverage(session, study)],
@@ -116,7 +116,7 @@ def weights(study: StudyDep, session: SessionDep,
 
 
 @router.get("/{name}/pairs", response_model=S.Pairs, responses=NOT_FOUND, tags=["analysis"])
-def pairs(study: StudyDep, session: SessionDep, a: Strategy, b: Strategy,
+def pairs(study: StudyDep, session: SessionDep, a: Aggregation, b: Aggregation,
           env: Annotated[str, Query(description="an env of the study")], mode: Mode) -> S.Pairs:
     """Aggregations a and b on the same units (the paired table's definition and row, with its points)."""
     c = T.paired_comparison(T.run_performances(session, study), env, mode, a, b, T.pair_unit(study))
