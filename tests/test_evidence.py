@@ -74,3 +74,61 @@ def test_env_units_change_nothing_where_every_reward_scale_is_one(tmp_path):
         _, paired = export_table(s, study, "paired")
         assert {(r["a"], r["b"]) for r in paired} >= {("softmax_tderror", "softmax_tderror@env"),
                                                      ("average", "softmax_tderror@env")}
+
+
+def _shipped_specs():
+    from wqe.study.spec import shipped_spec_dirs
+
+    return sorted(p for d in shipped_spec_dirs() for p in d.glob("*.toml"))
+
+
+def test_every_shipped_spec_states_its_cost():
+    specs = _shipped_specs()
+    assert len(specs) >= 10
+    for p in specs:
+        header = "".join(line for line in p.read_text().splitlines(True) if line.startswith("#"))
+        assert "cost" in header.lower(), f"{p.name}: its header comment does not say what it costs"
+        assert "COST" not in header, f"{p.name}: a cost placeholder left in"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", _shipped_specs(), ids=lambda p: p.stem)
+def test_every_shipped_spec_creates_and_trains(path, tmp_path):
+    # The full-size specs stay runnable: each is created as shipped (its tasks made, its members resolved,
+    # a tuning spec's tuners started), then one of its runs trains a few hundred steps and stores its curve.
+    from sqlalchemy import select
+
+    from wqe.store.engine import make_engine, sessions, upgrade
+    from wqe.store.models import EpisodeReturn, Run, TestPoint
+    from wqe.study import queue
+    from wqe.study.spec import check_envs, parse_spec
+    from wqe.study.worker import CheckpointSettings, train_claimed
+
+    url = f"sqlite:///{tmp_path / 'wqe.db'}"
+    engine = make_engine(url)
+    upgrade(engine)
+    factory = sessions(engine)
+    spec = parse_spec(path.read_text(), str(path))
+    check_envs(spec, str(path))
+    with factory() as s:
+        study = queue.create_study(s, path.stem, path.stem, path.read_text(), spec, {})
+        total = s.query(Run).filter(Run.study_id == study.id).count()
+        assert total >= 1
+        # A few hundred steps of its first run: shorten just that run (its config as stored otherwise).
+        first = s.scalars(select(Run).where(Run.study_id == study.id).order_by(Run.id)).first()
+        first.config = {**first.config, "steps": 300, "test_steps": 100}
+        first.steps_total = 300
+        s.commit()
+        claim = queue.claim(s, "smoke:1", [study.id])
+    assert claim.run_id == first.id
+    train_claimed(factory, [claim], "smoke:1", checkpoints=CheckpointSettings(None, 0.0))
+    with factory() as s:
+        run = s.get(Run, first.id)
+        assert run.status == "done", run.error
+        tests = s.scalars(select(TestPoint).where(TestPoint.run_id == run.id).order_by(TestPoint.idx)).all()
+        assert [t.step for t in tests] == [0, 100, 200, 300]
+        assert all(len(t.weights) == len(t.choices) >= 1 for t in tests)
+        assert sum(sum(t.choices) for t in tests) > 0
+        episodes = s.scalars(select(EpisodeReturn).where(EpisodeReturn.run_id == run.id)).all()
+        assert all(0 < e.step <= 300 for e in episodes)
+        assert run.performance is not None
