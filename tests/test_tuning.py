@@ -154,23 +154,30 @@ def test_tuning_table_recomputed_from_the_stored_curves(tuned):
             continue
         done = t["status"] == "done"
         steps = 500 if done else max(s for s, _ in tests[run])
-        streams.setdefault(key, []).append((int(t["trial"]), _perf(tests[run]) if done else None, steps))
+        assert float(t["compute_seconds"]) > 0
+        streams.setdefault(key, []).append((int(t["trial"]), _perf(tests[run]) if done else None, steps,
+                                            float(t["compute_seconds"]) / 3600))
+    # (tuner, k) -> [(best so far, env steps spent, compute hours spent)] over the seeds that have a best.
     expect: dict[tuple, list] = {}
+    stream_rows = {(r["method"], int(r["seed"]), int(r["trials"])): r for r in tuning if r["kind"] == "stream"}
     for (tuner, seed), rows in streams.items():
-        best, spent = None, 0
-        for k, (_, value, steps) in enumerate(sorted(rows), start=1):
-            spent += steps
+        best, spent, hours = None, 0, 0.0
+        for k, (_, value, steps, h) in enumerate(sorted(rows), start=1):
+            spent, hours = spent + steps, hours + h
             best = value if best is None or (value is not None and value > best) else best
+            row = stream_rows[(tuner, seed, k)]
+            assert int(row["env_steps"]) == spent and float(row["compute_hours"]) == pytest.approx(hours, rel=1e-9)
             if best is not None:
-                expect.setdefault((tuner, k), []).append((best, spent))
+                expect.setdefault((tuner, k), []).append((best, spent, hours))
     got = {(r["method"], int(r["trials"])): r for r in tuning if r["kind"] == "tuner"}
     assert set(got) == set(expect)
     for key, pts in expect.items():
-        mean, lo, hi = _ci([b for b, _ in pts])
+        mean, lo, hi = _ci([b for b, _, _ in pts])
         row = got[key]
         assert int(row["n"]) == len(pts)
         assert float(row["mean"]) == pytest.approx(mean, rel=1e-12)
-        assert float(row["env_steps"]) == pytest.approx(np.mean([s for _, s in pts]), rel=1e-12)
+        assert float(row["env_steps"]) == pytest.approx(np.mean([s for _, s, _ in pts]), rel=1e-12)
+        assert float(row["compute_hours"]) == pytest.approx(np.mean([h for _, _, h in pts]), rel=1e-9)
         if len(pts) > 1:
             assert (float(row["ci_low"]), float(row["ci_high"])) == pytest.approx((lo, hi), rel=1e-9)
     for tuner in ("tpe", "random+hyperband"):
@@ -180,9 +187,15 @@ def test_tuning_table_recomputed_from_the_stored_curves(tuned):
     ens = {r["method"]: r for r in tuning if r["kind"] == "ensemble"}
     assert set(ens) == {"average", "softmax_tderror"} and all(int(r["n"]) == 2 for r in ens.values())
     assert all(float(r["env_steps"]) == 500 for r in ens.values())
-    # At one ensemble run's environment steps a tuner has spent at least its first trial.
-    eq = [r for r in tuning if r["kind"] == "equal_steps"]
-    assert eq and all(float(r["env_steps"]) <= 500 and int(r["trials"]) >= 1 for r in eq)
+    # At one ensemble run's cost, each tuner has spent the most trials whose mean cost fits in it.
+    for kind, col, cost_of in (("equal_steps", 1, "env_steps"), ("equal_compute", 2, "compute_hours")):
+        for r in (r for r in tuning if r["kind"] == kind):
+            cost = float(ens[r["versus"]][cost_of])
+            ks = sorted(k for (t, k) in expect if t == r["method"])
+            fits = [k for k in ks if np.mean([p[col] for p in expect[(r["method"], k)]]) <= cost * (1 + 1e-9)]
+            assert int(r["trials"]) == fits[-1]
+            assert float(r["mean"]) == pytest.approx(np.mean([p[0] for p in expect[(r["method"], fits[-1])]]))
+    assert {r["kind"] for r in tuning} >= {"equal_steps", "stream", "tuner", "retrain", "ensemble"}
 
 
 def test_the_best_trial_is_retrained_on_fresh_seeds(tuned):
@@ -241,16 +254,24 @@ def test_a_trial_is_retried_after_its_worker_dies_and_told_once(tmp_path):
         # A crash after Optuna was told but before wqe recorded it: the next advance records it, told once.
         s.execute(update(TuningRun).where(TuningRun.run_id == first).values(state="running", value=None))
         s.commit()
-    assert tuning.advance(factory, [sid], "me") == 0  # finished streams are left alone
+    assert tuning.advance(factory, [sid]) == 0  # finished streams are left alone
     with factory() as s:
-        s.execute(update(Tuner).values(finished=False))
-        s.execute(text("DELETE FROM wqe_tuning_runs WHERE role = 'retrain'"))
+        s.execute(update(Tuner).values(finished=False))  # as if the crash came before the stream's end
         s.commit()
-    tuning.advance(factory, [sid], "me")
+    assert tuning.advance(factory, [sid]) == 0  # nothing new to queue: the retrains exist already
     with factory() as s:
         tr = s.get(TuningRun, first)
         assert tr.state == "complete" and tr.value == s.get(Run, first).performance
         assert len(optuna.load_study(study_name=t.optuna_study, storage=store).get_trials()) == 3
+        assert s.scalar(text("SELECT COUNT(*) FROM wqe_tuning_runs WHERE role = 'retrain'")) == 1
+        assert s.scalars(select(Tuner)).one().finished
+        # The database refuses a second run for one trial.
+        from sqlalchemy.exc import IntegrityError
+
+        s.add(TuningRun(run_id=s.scalar(select(Run.id).where(Run.group_name == "best-random")), tuner_id=t.id,
+                        role="trial", number=0, state="running", params={}))
+        with pytest.raises(IntegrityError):
+            s.commit()
 
 
 def test_a_trial_that_keeps_failing_is_told_failed_and_the_tuner_goes_on(tmp_path):
@@ -267,7 +288,7 @@ def test_a_trial_that_keeps_failing_is_told_failed_and_the_tuner_goes_on(tmp_pat
         queue.claim(s, "elsewhere:1", [sid])
         queue.reap(s, max_attempts=1, now=queue.utcnow() + queue.timedelta(seconds=queue.LEASE_SECONDS + 1))
         assert s.get(Run, first).status == "failed"
-    assert tuning.advance(factory, [sid], "me") == 1  # told FAIL, and the next trial asked
+    assert tuning.advance(factory, [sid]) == 1  # told FAIL, and the next trial asked
     with factory() as s:
         t = s.scalars(select(Tuner)).one()
         ft = optuna.load_study(study_name=t.optuna_study, storage=tuning.optuna_storage(url)).get_trials()
@@ -476,3 +497,33 @@ def test_the_dashboard_serves_the_tuning_tables_and_draws_them(tuned, tmp_path):
         page.wait_for_function("document.querySelector('#tuning-plot .xtitle').textContent.includes('compute')")
         browser.close()
     assert errors == []
+
+
+def test_pruned_trials_stop_early_are_stored_pruned_and_told_pruned(tmp_path, monkeypatch):
+    # A pruner that always prunes, in the worker and in the tuner: every trial stops at its first test after
+    # step 0, is stored as pruned with the steps it trained, and Optuna holds it PRUNED with that report.
+    from wqe.store.models import Run, TestPoint, Tuner, TuningRun
+    from wqe.study import tuning
+    from wqe.study.worker import CheckpointSettings, work
+
+    class Always(optuna.pruners.BasePruner):
+        def prune(self, study, trial):
+            return True
+
+    real = tuning.make_pruner
+    monkeypatch.setattr(tuning, "make_pruner", lambda t, spec: Always() if "+" in t else real(t, spec))
+    url = f"sqlite:///{tmp_path / 'wqe.db'}"
+    sid = new_study(url, tiny_tuning(steps=400, tuners='["random+hyperband"]', seeds=1, trials=2, parallel=1,
+                                     retrain=1), "p")
+    work(url, [sid], pack=4, checkpoints=CheckpointSettings(None, 0.0))
+    with _sessions(url)() as s:
+        t = s.scalars(select(Tuner)).one()
+        rows = s.execute(select(TuningRun, Run).join(Run, Run.id == TuningRun.run_id).order_by(TuningRun.number)).all()
+        assert [(tr.state, tr.steps, r.status, r.progress_step) for tr, r in rows] == [("pruned", 100, "pruned", 100)] * 2
+        for _, r in rows:
+            assert [p.step for p in s.scalars(select(TestPoint).where(TestPoint.run_id == r.id))] == [0, 100]
+        ft = optuna.load_study(study_name=t.optuna_study, storage=tuning.optuna_storage(url)).get_trials()
+        assert [(x.state.name, list(x.intermediate_values)) for x in ft] == [("PRUNED", [100])] * 2
+        assert t.finished and t.note.startswith("no trial completed")
+    streams = [r for r in _export(url, "p", "tuning") if r["kind"] == "stream"]
+    assert [(r["trials"], r["env_steps"]) for r in streams] == [("1", "100"), ("2", "200")]

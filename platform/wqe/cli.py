@@ -363,6 +363,16 @@ def study_run(
 
             tuning.advance(session_factory, [study.id], worker_id())
         pending = counts(s, study.id)["pending"]
+        if study.spec.get("kind") == "tuning":
+            # Trials to come count too: each unfinished stream keeps a batch in flight (and with none pending
+            # now, the workers wait for trials training elsewhere and go on).
+            from sqlalchemy import func, select
+
+            from wqe.store.models import Tuner
+
+            streams = s.scalar(select(func.count()).select_from(Tuner).where(Tuner.study_id == study.id,
+                                                                             Tuner.finished.is_(False)))
+            pending = max(pending, streams * int(study.spec["tuning"]["parallel"]))
     ray_pool = None
     if executor == "ray" and pending:
         ray_pool = _ray_pool(database_url(db), study.id, workers or None, address, gpus_per_worker, device, checkpoints)

@@ -6,8 +6,9 @@ the tables and Optuna's records can be checked against each other.
 - A trial's *value* is its performance (the mean of its last ``metric_window`` tests after step 0), defined
   for a done trial with a finite one; pruned and failed trials have none and are never "best".
 - A trial's *environment steps* are the steps it trained: ``steps`` if it ran to the end, the step of its
-  last test point if it was pruned there, the progress it recorded if it failed. Its *compute* is the worker
-  seconds it took (its pack's time shared among the pack's runs).
+  last test point if it was pruned there, the progress it recorded if it failed. Its *compute* is its
+  ``compute_seconds``: the wall time of the single-threaded worker processes that trained it, each pack's
+  time shared equally among the pack's runs.
 - A stream's best-so-far after k trials is the best value among its first k trials (by trial number), with
   the environment steps and compute those k trials spent; it is defined once the first k have all ended.
 
@@ -16,13 +17,16 @@ mean, ci_low, ci_high) has rows of these kinds:
 
 - ``stream``: one tuner seed's best-so-far after ``trials`` trials (n = 1, no CI).
 - ``tuner``: a tuner's best-so-far after ``trials`` trials, mean and 95% t-interval across the seeds that
-  got that far; env_steps and compute_hours are their means. This is the tuner's own (selection-biased)
-  score of its pick.
+  have one (n counts them: a seed whose first k trials all failed or were pruned has no best yet and is left
+  out at that k, so a tuner's failures show as a smaller n); env_steps and compute_hours are their means.
+  This is the tuner's own (selection-biased) score of its pick.
 - ``retrain``: the pick of each seed's full budget retrained on fresh seeds: per seed the mean over its
-  retrain runs, then mean and CI across seeds; env_steps and compute_hours are the tuning budget's (the
+  retrain runs that completed with a finite performance (a failed retrain is left out and shows in the
+  ``trials`` table), then mean and CI across seeds; env_steps and compute_hours are the tuning budget's (the
   retrains are the measurement, not part of the cost). The honest number for tuning.
-- ``ensemble``: an aggregation's ensembles drawn from the same space (online): per ensemble the mean over its
-  runs, then mean and CI across ensembles; env_steps and compute_hours are one run's (n members' compute).
+- ``ensemble``: an aggregation's ensembles drawn from the same space, one row per mode (``method`` is the
+  aggregation, with the mode in parentheses unless it is online): per ensemble the mean over its runs, then
+  mean and CI across ensembles; env_steps and compute_hours are one run's (n members' compute).
 - ``equal_steps`` / ``equal_compute``: for each tuner (``method``) and ensemble aggregation (``versus``), the
   tuner's best-so-far at the largest number of trials whose mean environment steps (compute) do not exceed
   one ensemble run's: the tuner at the ensemble's cost. No row where even one trial costs more.
@@ -207,9 +211,11 @@ def ensemble_rows(session: Session, study: Study) -> list[dict[str, Any]]:
     hours: dict[str, list[float]] = defaultdict(list)
     for p in run_performances(session, study):
         if p.run_id in cost and math.isfinite(p.performance):
-            by[p.aggregation][p.group].append(p.performance)
+            # One row per aggregation and mode (the method names a mode other than online).
+            method = p.aggregation if p.mode == "online" else f"{p.aggregation} ({p.mode})"
+            by[method][p.group].append(p.performance)
             if cost[p.run_id] is not None:
-                hours[p.aggregation].append(cost[p.run_id] / 3600.0)
+                hours[method].append(cost[p.run_id] / 3600.0)
     env = study.spec["envs"][0]
     steps = study.spec["steps"][env] if isinstance(study.spec["steps"], dict) else study.spec["steps"]
     return [_row(env, "ensemble", agg, [sum(v) / len(v) for v in groups.values()], 1, float(steps),

@@ -91,6 +91,9 @@ class RunResult:
     tests: list[TestRecord] = field(default_factory=list)
     performance: float = float("nan")
     wall_seconds: float = 0.0
+    #: The run's share of its packs' process time: each pack's wall time divided by its runs, summed over the
+    #: packs it trained in (a resumed run's earlier packs included).
+    compute_seconds: float = 0.0
     steps: int = 0
     error: str | None = None  # why the run stopped early (its task raised), None if it trained to the end
     pruned_at: int | None = None  # the step its callback stopped it at (a tuner's pruner), None if it did not
@@ -331,6 +334,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
         return {"format": STATE_FORMAT, "identity": identities[i], "step": step, "episodes": int(episodes[i]),
                 "ret": float(ret[i]), "obs": np.array(obs[i], copy=True),
                 "wall_seconds": prior_wall[i] + time.perf_counter() - started,
+                "compute_seconds": prior_compute[i] + (time.perf_counter() - started) / runs,
                 "curves": {"episodes": [asdict(e) for e in results[i].episodes],
                            "tests": [asdict(t) for t in results[i].tests]},
                 "ensemble": pack.run_state(i), "replay": buffer.run_state(i),
@@ -353,6 +357,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
             eps_rngs[i].bit_generator.state = st["streams"]["epsilon"]
             load_env_state(test_envs[i], st["test_env"])
             episodes[i], ret[i], obs[i], prior_wall[i] = st["episodes"], st["ret"], st["obs"], st["wall_seconds"]
+            prior_compute[i] = st.get("compute_seconds", st["wall_seconds"])  # files written before it was kept
             results[i].episodes = [EpisodeRecord(**e) for e in st["curves"]["episodes"]]
             results[i].tests = [TestRecord(**t) for t in st["curves"]["tests"]]
         load_vector_states(env, [st["env"] for st in states])
@@ -383,6 +388,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
     episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per run
     ret = np.zeros(runs)
     prior_wall = np.zeros(runs)  # training seconds before the checkpoint this call resumed from
+    prior_compute = np.zeros(runs)  # and the run's share of them
     resume = list(ckpt.resume) if ckpt.resume is not None else [None] * runs
     if len(resume) != runs:
         raise ValueError("one resume state (or None) per run")
@@ -456,6 +462,7 @@ def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: to
         res.steps = step if res.error is None and res.pruned_at is None else res.steps
         res.performance = performance(res.tests, c.metric_window) if res.error is None else float("nan")
         res.wall_seconds = prior_wall[i] + wall
+        res.compute_seconds = prior_compute[i] + wall / runs
     return results
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 from datetime import datetime, timezone
 from typing import Any, Optional
 
-from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator
+from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from wqe.vocab import RunStatus
@@ -171,3 +171,6 @@ class TuningRun(Base):
     value: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
     steps: Mapped[Optional[int]] = mapped_column(Integer, nullable=True)
     params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # A trial is queued once: the database refuses a second run for one trial number of one stream.
+    __table_args__ = (Index("uq_wqe_tuning_runs_trial", "tuner_id", "number", unique=True,
+                            sqlite_where=text("role = 'trial'"), postgresql_where=text("role = 'trial'")),)

@@ -196,6 +196,11 @@ class RayExecutor:
         return with_retry(lambda: _in_session(self._sessions, queue.pending_count, self.study_ids),
                           "counting pending runs")
 
+    def _tuning(self) -> bool:
+        from wqe.study import tuning
+
+        return with_retry(lambda: _in_session(self._sessions, tuning.in_progress, self.study_ids), "checking the tuners")
+
     def _reap(self, dead: set[str]) -> None:
         with_retry(lambda: _in_session(self._sessions, queue.reap, queue.MAX_ATTEMPTS, None, dead),
                    "reaping dead workers")
@@ -239,7 +244,7 @@ class RayExecutor:
                     if self.failures > MAX_RESTARTS * self.workers:
                         raise RayWorkersFailed(f"Ray workers died or failed {self.failures} times; "
                                                f"{self._open_runs()} runs are not finished (see the log)")
-                    if self._pending():
+                    if self._pending() or self._tuning():
                         self._start()
                 if not done and self._calls and not self._open_runs():
                     break  # every run is over: actors still waiting for room on the cluster are not needed

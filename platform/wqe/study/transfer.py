@@ -3,7 +3,9 @@
 A copy takes the study row (spec as written, resolved spec, overrides), its ensembles, members, runs (with
 their status, attempts, performance and errors), and every run's episode returns and test points (curves, W
 traces, action counts, |TD|); of a tuning study also its tuner streams, its trial and retrain records, and
-its Optuna studies (copied by Optuna's ``copy_study``, trial ids remapped by trial number). It is one transaction on the destination: it commits only after the number of
+its Optuna studies (copied first, by Optuna's ``copy_study`` on its own connections, trial ids remapped by
+trial number; deleted again if the rest of the copy fails, and a copy of a live study whose trials ended
+between the two reads is refused). It is one transaction on the destination: it commits only after the number of
 rows of each kind there equals the source's, so a failed or refused copy leaves the destination as it was.
 
 Ids are kept when none of them is taken in the destination (a fresh database), so every export, run ids
@@ -100,6 +102,22 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
     # after them, they are deleted again.
     dest.rollback()  # only reads so far; an SQLite snapshot older than Optuna's writes could not write after them
     trial_ids = _copy_optuna(source, dest, [t["optuna_study"] for t in tuners])
+    # Optuna's studies are read after wqe's rows: a trial that ended (or was queued) in between would leave
+    # the two out of step. A trial Optuna holds that wqe's rows lack may only be one still running (it is
+    # queued in the destination by its next advance).
+    known = {(tr["tuner_id"], tr["number"]) for tr in tuning_runs if tr["role"] == "trial"}
+    if tuners:
+        from wqe.study import tuning
+
+        optuna = tuning._optuna()
+        store = tuning.optuna_storage(tuning.storage_url(dest))
+        for t in tuners:
+            for ft in optuna.load_study(study_name=t["optuna_study"], storage=store).get_trials(deepcopy=False):
+                if (t["id"], ft.number) not in known and ft.state != optuna.trial.TrialState.RUNNING:
+                    _delete_optuna(dest, list(trial_ids))
+                    raise QueueError(f"study {name!r} changed while it was copied (trial {ft.number} of "
+                                     f"{t['optuna_study']!r} ended meanwhile): stop its workers, or copy it again; "
+                                     "nothing was written")
     try:
         study_id = put(Study, studies)[study.id]
         ens_ids = put(Ensemble, [{**e, "study_id": study_id} for e in ensembles])

@@ -37,11 +37,14 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import socket
+import uuid
 import warnings
 from datetime import timedelta
 from typing import Any, Callable, Sequence
 
-from sqlalchemy import select, update
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from wqe.measure import performance
@@ -160,7 +163,7 @@ def start(session: Session, study: Study, spec: StudySpec) -> None:
                                   "under another name (--name)") from None
             session.add(Tuner(study_id=study.id, tuner=tuner, seed=k, optuna_study=name, finished=False))
     session.commit()
-    advance(_factory(session), [study.id], "study-create")
+    advance(_factory(session), [study.id])
 
 
 def _factory(session: Session) -> Callable[[], Session]:
@@ -169,19 +172,37 @@ def _factory(session: Session) -> Callable[[], Session]:
     return sessionmaker(session.get_bind(), expire_on_commit=False)
 
 
-def _lock(s: Session, tuner_id: int, me: str) -> bool:
+#: Who holds a stream's lease: this process, made unique (two containers can share a hostname and a pid).
+_OWNER = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+class LeaseExpired(RuntimeError):
+    """This process's lease on a stream ran out mid-advance: another may hold it now; stop without writing."""
+
+
+def _lock(s: Session, tuner_id: int) -> bool:
     now = utcnow()
     res = s.execute(update(Tuner).where(
         Tuner.id == tuner_id, Tuner.finished.is_(False),
-        (Tuner.lock_owner.is_(None)) | (Tuner.lock_until < now) | (Tuner.lock_owner == me)).values(
-        lock_owner=me, lock_until=now + timedelta(seconds=STREAM_LEASE_S)))
+        (Tuner.lock_owner.is_(None)) | (Tuner.lock_until < now)).values(
+        lock_owner=_OWNER, lock_until=now + timedelta(seconds=STREAM_LEASE_S)))
     s.commit()
     return res.rowcount == 1
 
 
-def _unlock(s: Session, tuner_id: int, me: str) -> None:
-    s.execute(update(Tuner).where(Tuner.id == tuner_id, Tuner.lock_owner == me).values(lock_owner=None,
-                                                                                         lock_until=None))
+def _renew(s: Session, tuner_id: int) -> None:
+    """Extend the lease before each write; LeaseExpired if it ran out meanwhile (another may hold it now)."""
+    now = utcnow()
+    res = s.execute(update(Tuner).where(Tuner.id == tuner_id, Tuner.lock_owner == _OWNER, Tuner.lock_until > now)
+                    .values(lock_until=now + timedelta(seconds=STREAM_LEASE_S)))
+    s.commit()
+    if res.rowcount != 1:
+        raise LeaseExpired(f"tuner stream {tuner_id}: lease lost mid-advance")
+
+
+def _unlock(s: Session, tuner_id: int) -> None:
+    s.execute(update(Tuner).where(Tuner.id == tuner_id, Tuner.lock_owner == _OWNER).values(lock_owner=None,
+                                                                                             lock_until=None))
     s.commit()
 
 
@@ -193,9 +214,21 @@ def in_progress(session: Session, study_ids: Sequence[int] | None = None) -> boo
     return session.scalar(q) is not None
 
 
-def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | None, me: str) -> int:
+def _needs_advance(s: Session, tuner_id: int) -> bool:
+    """A cheap read first (idle workers ask every second): a stream needs advancing when a trial's run has
+    ended untold, or when no trial is in flight (a batch to ask, a budget to close, an orphan to adopt)."""
+    rows = s.execute(select(Run.status).join(TuningRun, TuningRun.run_id == Run.id).where(
+        TuningRun.tuner_id == tuner_id, TuningRun.role == "trial", TuningRun.state == "running")).scalars().all()
+    return not rows or any(st in (RunStatus.done, RunStatus.failed, RunStatus.pruned) for st in rows)
+
+
+_REPORTED: set[tuple[int, str]] = set()
+
+
+def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | None, me: str = "") -> int:
     """Tell every ended trial, ask new batches and queue retrains, for each stream nobody else is advancing;
-    returns how many runs it queued."""
+    returns how many runs it queued. A stream that cannot be advanced (its Optuna study gone, the database
+    away) is logged and left for the next call; the other streams go on."""
     with session_factory() as s:
         q = select(Tuner.id, Tuner.study_id).where(Tuner.finished.is_(False)).order_by(Tuner.id)
         if study_ids is not None:
@@ -207,17 +240,25 @@ def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | N
     created = 0
     for tuner_id, study_id in streams:
         with session_factory() as s:
-            if not _lock(s, tuner_id, me):
+            needed = _needs_advance(s, tuner_id)
+            s.rollback()
+            if not needed or not _lock(s, tuner_id):
                 continue
             try:
                 if study_id not in specs:
                     specs[study_id] = validate_spec(s.get(Study, study_id).spec, "stored tuning spec")
                 created += _advance_stream(s, tuner_id, specs[study_id])
-            except _optuna().exceptions.StorageInternalError as err:  # the database was away: next time
-                log.warning("tuner stream %d not advanced now: %s", tuner_id, str(err).splitlines()[0])
+            except LeaseExpired as err:
+                log.warning("%s; its new holder goes on", err)
+            except Exception as err:  # noqa: BLE001 - one stream's trouble must not stop the others (or the worker)
+                line = str(err).splitlines()[0] if str(err) else type(err).__name__
+                if (tuner_id, line) not in _REPORTED:
+                    _REPORTED.add((tuner_id, line))
+                    log.warning("tuner stream %d not advanced now (%s: %s); trying again later", tuner_id,
+                                type(err).__name__, line)
             finally:
                 s.rollback()
-                _unlock(s, tuner_id, me)
+                _unlock(s, tuner_id)
     return created
 
 
@@ -260,6 +301,7 @@ def _advance_stream(s: Session, tuner_id: int, spec: StudySpec) -> int:
         if told is None:
             continue
         state, value = told
+        _renew(s, t.id)
         ostudy.tell(tr.number, value if state == "complete" else None, state=states[state], skip_if_finished=True)
         tr.state, tr.value = state, value
         tr.steps = run.steps_total if run.status == RunStatus.done else int(run.progress_step or 0)
@@ -269,29 +311,47 @@ def _advance_stream(s: Session, tuner_id: int, spec: StudySpec) -> int:
     constants, varying = space_of(spec)
     dists = {k: CategoricalDistribution(v) for k, v in varying.items()}
     created = 0
-    # 2. A trial asked by a worker that died before queueing its run: queue it now.
+    # 2. A trial asked by a worker that died before queueing its run: queue it now (or, if the ask was cut off
+    #    before all its parameters were written, tell it FAIL: it never was a whole configuration).
     for ft in ostudy.get_trials(deepcopy=False, states=(TrialState.RUNNING,)):
         if ft.number not in by_number:
+            _renew(s, t.id)
+            if set(ft.params) != set(varying):
+                ostudy.tell(ft.number, state=TrialState.FAIL, skip_if_finished=True)
+                log.warning("%s: trial %d was asked only in part (a worker died); told failed", t.optuna_study,
+                            ft.number)
+                continue
             _queue_trial(s, t, spec, stream_ix, ft.number, ft._trial_id, {**constants, **ft.params})
+            by_number[ft.number] = None  # queued
             created += 1
-    in_flight = sum(1 for tr, _ in rows if tr.state == "running") + created
+    running = {tr.number for tr, _ in rows if tr.state == "running"} | \
+        {n for n, v in by_number.items() if v is None}
     asked = len(ostudy.get_trials(deepcopy=False))
-    # 3. The next batch, once the last one is all told.
-    if in_flight == 0 and asked < spec.tuning.trials:
-        for _ in range(min(spec.tuning.parallel, spec.tuning.trials - asked)):
+    # 3. The next batch once the last one is all told; or the rest of a batch whose asking was cut off (every
+    #    trial before it told), so a batch is always asked from the same history.
+    p, budget = spec.tuning.parallel, spec.tuning.trials
+    batch_start = (asked // p) * p
+    top_up = asked % p != 0 and not any(n < batch_start for n in running)
+    if asked < budget and (not running or top_up):
+        for _ in range(min(p - asked % p, budget - asked)):
+            _renew(s, t.id)
             ostudy.sampler = _sampler(t.tuner, _ask_seed(spec, stream_ix, asked), spec)
             trial = ostudy.ask(dists)
             _queue_trial(s, t, spec, stream_ix, trial.number, trial._trial_id, {**constants, **trial.params})
             asked += 1
             created += 1
         return created
-    # 4. Every trial told: retrain the best on fresh seeds, and the stream is done.
-    if in_flight == 0 and asked >= spec.tuning.trials:
+    # 4. Every trial told: retrain the best on fresh seeds, and the stream is done (one commit: never twice).
+    if not running and asked >= budget:
+        _renew(s, t.id)
         done = ostudy.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        have = s.scalar(select(func.count()).select_from(TuningRun).where(TuningRun.tuner_id == t.id,
+                                                                          TuningRun.role == "retrain"))
         if done:
             best = max(done, key=lambda ft: (ft.value, -ft.number))  # the first of equals, as Optuna's best_trial
             best_tr, best_run = by_number[best.number]
-            created += _queue_retrains(s, t, spec, stream_ix, best.number, best_tr.params, best_run.ensemble_id)
+            if not have:
+                created += _queue_retrains(s, t, spec, stream_ix, best.number, best_tr.params, best_run.ensemble_id)
             t.note = f"best trial {best.number}: {best.value:.6g}"
         else:
             t.note = "no trial completed: no best configuration to retrain"
@@ -336,7 +396,7 @@ def _queue_retrains(s: Session, t: Tuner, spec: StudySpec, stream_ix: int, numbe
         s.flush()
         s.add(TuningRun(run_id=run.id, tuner_id=t.id, role="retrain", number=number, state="retrain",
                         params=dict(params)))
-    s.commit()
+    s.flush()  # committed with the stream's end by the caller: retrains are queued once
     return spec.tuning.retrain
 
 

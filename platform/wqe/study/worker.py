@@ -351,8 +351,8 @@ def _train_claimed(session_factory, part: _Part, worker: str, device: str, beat:
     for c, g, res in zip(claims, guards, results):
         if g.lost:
             continue
-        cost = res.wall_seconds / len(claims)  # the pack's process time, shared equally by its runs
-        error = res.error or (g.stop_error if res.pruned_at is not None else None)
+        cost = res.compute_seconds  # its share of its packs' process time
+        error = res.error or g.stop_error  # a member that diverged (at the last test too) fails its trial
         if error is not None:  # its task failed mid-run (or its member diverged); its pack-mates trained on
             log.error("run %d failed: %s", c.run_id, error)
             with_retry(lambda c=c, e=error, cost=cost: _finish(session_factory, c, worker, None, e, None, cost),
@@ -528,6 +528,9 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                 # trials others are training before calling it done.
                 if with_retry(lambda: _advance(session_factory, study_ids, me), "advancing the tuners"):
                     continue
+                if with_retry(lambda: _in_session(session_factory, queue.pending_count, study_ids),
+                              "counting pending runs"):
+                    continue  # another worker's advance queued runs meanwhile
                 if with_retry(lambda: _in_session(session_factory, _tuning_in_progress, study_ids),
                               "checking the tuners"):
                     if stop is not None:
@@ -629,7 +632,9 @@ def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = 
                     log.warning("worker process %d died (exit code %s); reaping its runs", p.pid, p.exitcode)
                     with_retry(lambda: _in_session(session_factory, queue.reap), "reaping a dead worker's runs")
                     pending = with_retry(lambda: _in_session(session_factory, queue.pending_count, study_ids),
-                                         "counting pending runs")
+                                         "counting pending runs") or \
+                        with_retry(lambda: _in_session(session_factory, _tuning_in_progress, study_ids),
+                                   "checking the tuners")
                     if pending:
                         alive.append(start())
             procs = alive

@@ -63,9 +63,12 @@ def upgrade() -> None:
         sa.PrimaryKeyConstraint("run_id"),
     )
     op.create_index("ix_wqe_tuning_runs_tuner_id", "wqe_tuning_runs", ["tuner_id"])
+    op.create_index("uq_wqe_tuning_runs_trial", "wqe_tuning_runs", ["tuner_id", "number"], unique=True,
+                    sqlite_where=sa.text("role = 'trial'"), postgresql_where=sa.text("role = 'trial'"))
 
 
 def downgrade() -> None:
+    op.drop_index("uq_wqe_tuning_runs_trial", "wqe_tuning_runs")
     op.drop_index("ix_wqe_tuning_runs_tuner_id", "wqe_tuning_runs")
     op.drop_table("wqe_tuning_runs")
     op.drop_index("ix_wqe_tuners_study_id", "wqe_tuners")
