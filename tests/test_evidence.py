@@ -132,3 +132,21 @@ def test_every_shipped_spec_creates_and_trains(path, tmp_path):
         episodes = s.scalars(select(EpisodeReturn).where(EpisodeReturn.run_id == run.id)).all()
         assert all(0 < e.step <= 300 for e in episodes)
         assert run.performance is not None
+
+
+def test_inline_best_single_is_the_given_member_alone():
+    text = BOTH_UNITS.replace('td_units = ["scaled", "env"]', "best_single = true") + \
+        '[members.best_single]\nlearning_rate = 1e-3\nreward_scale = 0.1\nlabel = "the good one"\n'
+    spec = parse_spec(text)
+    plans, runs = expand(spec)
+    assert [p.group for p in plans][-1] == "best_single"
+    (m,) = plans[-1].members
+    assert (m.label, m.lr_actor, m.reward_scale, m.hidden1, m.observation_steps) == ("the good one", 1e-3, 0.1, 8, 100)
+    base = [r for r in runs if r.group == "best_single"]
+    assert len(base) == 2 and {r.mode for r in base} == {"online"}
+    with pytest.raises(SpecError, match="members.best_single"):
+        parse_spec(BOTH_UNITS.replace('td_units = ["scaled", "env"]', "best_single = true"))
+    with pytest.raises(SpecError, match="best_single = true"):
+        parse_spec(BOTH_UNITS + '[members.best_single]\nhidden1 = 8\n')
+    with pytest.raises(SpecError, match="hidden1"):
+        parse_spec(text.replace("reward_scale = 0.1\nlabel", "hidden1 = 0\nlabel"))

@@ -65,6 +65,8 @@ class InlineMembers(_Strict):
     source: Literal["inline"]
     groups: dict[str, list[dict[str, Any]]] = Field(min_length=1)
     defaults: dict[str, Any] = Field(default_factory=dict)
+    #: The study's ``best_single`` baseline: this member alone (with the defaults), e.g. the groups' good one.
+    best_single: Optional[dict[str, Any]] = None
 
 
 class RandomMembers(_Strict):
@@ -230,9 +232,13 @@ class StudySpec(_Strict):
             if most > SEED_STRIDE:
                 raise ValueError(f"random ensembles x runs = {most} needs more than the {SEED_STRIDE} seeds of "
                                  "one study seed")
-        if self.best_single and (not isinstance(self.members, PresetMembers)
-                                 or any(e not in presets.preset_envs() for e in self.envs)):
-            raise ValueError("best_single needs preset members (it is the preset's good member alone)")
+        inline_best = isinstance(self.members, InlineMembers) and self.members.best_single is not None
+        if self.best_single and not inline_best and (not isinstance(self.members, PresetMembers)
+                                                     or any(e not in presets.preset_envs() for e in self.envs)):
+            raise ValueError("best_single needs preset members (it is the preset's good member alone) or, with "
+                             "inline members, the member itself as [members.best_single]")
+        if inline_best and not self.best_single:
+            raise ValueError("members.best_single is the baseline of best_single = true: set that too")
         if self.kind == "tuning":
             if self.tuning is None:
                 raise ValueError("a tuning study needs a [tuning] table (tuners, trials, ...)")
@@ -283,6 +289,11 @@ def validate_spec(data: dict[str, Any], where: str = "study spec") -> StudySpec:
     except TypeError as err:
         raise SpecError(f"{where}: {err}") from None
     if isinstance(spec.members, InlineMembers):
+        if spec.members.best_single is not None:
+            try:
+                member_from_dict({**spec.members.defaults, **spec.members.best_single}, f"{where}: members.best_single")
+            except ConfigError as err:
+                raise SpecError(str(err)) from None
         for gname, rows in spec.members.groups.items():
             if not rows:
                 raise SpecError(f"{where}: field 'members.groups.{gname}': a group needs at least one member")
@@ -394,7 +405,11 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
                 add(ix, ensembles[ix], aggregation, mode)
     if spec.best_single:
         for env in spec.envs:
-            ensembles.append(EnsemblePlan(env, BEST_SINGLE, presets.group(env, BEST_SINGLE)))
+            if isinstance(m, InlineMembers):
+                baseline = [MemberConfig(**{**m.defaults, **m.best_single})]
+            else:
+                baseline = presets.group(env, BEST_SINGLE)
+            ensembles.append(EnsemblePlan(env, BEST_SINGLE, baseline))
             # One member acts the same in both modes: one set of runs serves every mode's baseline.
             add(len(ensembles) - 1, ensembles[-1], BEST_SINGLE, "online")
     return ensembles, runs
