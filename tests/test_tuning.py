@@ -527,3 +527,26 @@ def test_pruned_trials_stop_early_are_stored_pruned_and_told_pruned(tmp_path, mo
         assert t.finished and t.note.startswith("no trial completed")
     streams = [r for r in _export(url, "p", "tuning") if r["kind"] == "stream"]
     assert [(r["trials"], r["env_steps"]) for r in streams] == [("1", "100"), ("2", "200")]
+
+
+def test_a_tuning_study_on_postgresql_beside_optuna(pg_url):
+    # The same machinery on PostgreSQL: wqe's and Optuna's tables in one database, 2 workers, records agree.
+    from wqe.store.models import Run, Tuner, TuningRun
+    from wqe.study.tuning import optuna_storage
+    from wqe.study.worker import CheckpointSettings, run_pool
+
+    sid = new_study(pg_url, tiny_tuning(steps=300, tuners='["tpe+successive_halving"]', seeds=2, trials=2, retrain=1),
+                    "pg")
+    run_pool(pg_url, [sid], workers=2, pack=4, checkpoints=CheckpointSettings(None, 0.0))
+    with _sessions(pg_url)() as s:
+        tuners = s.scalars(select(Tuner).where(Tuner.study_id == sid)).all()
+        assert len(tuners) == 2 and all(t.finished for t in tuners)
+        for t in tuners:
+            ours = {tr.number: tr for tr in s.scalars(select(TuningRun).where(TuningRun.tuner_id == t.id,
+                                                                               TuningRun.role == "trial"))}
+            theirs = optuna.load_study(study_name=t.optuna_study, storage=optuna_storage(pg_url)).trials
+            assert sorted(ours) == [ft.number for ft in theirs] == [0, 1]
+            assert all(ours[ft.number].state == {"COMPLETE": "complete", "PRUNED": "pruned", "FAIL": "failed"}[
+                ft.state.name] for ft in theirs)
+        assert not s.scalars(select(Run).where(Run.study_id == sid, Run.status.in_(["pending", "running"]))).all()
+    assert [r["kind"] for r in _export(pg_url, "pg", "tuning")].count("retrain") == 1
