@@ -150,3 +150,20 @@ def test_inline_best_single_is_the_given_member_alone():
         parse_spec(BOTH_UNITS + '[members.best_single]\nhidden1 = 8\n')
     with pytest.raises(SpecError, match="hidden1"):
         parse_spec(text.replace("reward_scale = 0.1\nlabel", "hidden1 = 0\nlabel"))
+
+
+def test_robust_pools_random_ensembles_per_env_hand_computed():
+    # Random ensembles are one sample: normalised over all of an env's runs (min 0, max 40), not per ensemble
+    # (where each of its two runs would become 0 or 1).
+    from wqe.analysis.tables import RunPerf, robust_table
+
+    a, b = [10.0, 20.0, 30.0], [0.0, 15.0, 40.0]
+    perfs = [RunPerf(i, "e", f"random-{k}", agg, "online", k, 0, v) for i, (k, agg, v) in enumerate(
+        [(k, "softmax_tderror", a[k]) for k in range(3)] + [(k, "average", b[k]) for k in range(3)])]
+    pooled = {r["aggregation"]: r for r in robust_table(perfs, ["online"], ["softmax_tderror", "average"], True)}
+    assert pooled["softmax_tderror"]["iqm"] == pytest.approx(0.5)  # [0.25, 0.5, 0.75]; 25% of 3 trims none
+    assert pooled["average"]["iqm"] == pytest.approx((0 + 0.375 + 1) / 3)
+    # P(a run of softmax_tderror beats one of average): 10 > 0; 20 > 0, 15; 30 > 0, 15 -> 5 of 9.
+    assert pooled["softmax_tderror"]["p_improve_vs_average"] == pytest.approx(5 / 9)
+    per_group = {r["aggregation"]: r for r in robust_table(perfs, ["online"], ["softmax_tderror", "average"])}
+    assert per_group["softmax_tderror"]["iqm"] == pytest.approx(2 / 3)  # [1, 1, 0]: each pair is 0 or 1

@@ -11,7 +11,8 @@ Column names are stable (they are the CSV exports' headers):
   an aggregation).
 - ``paired``: env, mode, a, b, unit, n, mean_a, mean_b, mean_diff, ci_low, ci_high: differences a - b over
   matched units (:func:`paired_comparison`, which the dashboard's paired chart also shows).
-- ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average.
+- ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average (strata: env x group;
+  random-ensemble studies: env, every random ensemble pooled).
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
 - ``weights``: run_id, env, group, aggregation, mode, seed, step, member, algo, weight, choices, mean_abs_td.
 - ``tuning`` and ``trials``: a tuning study's tuning curves and trials (:mod:`wqe.analysis.tuning`; empty for
@@ -209,21 +210,29 @@ def paired_table(perfs: list[RunPerf], aggregations: list[str],
     return rows
 
 
-def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str]) -> list[dict[str, Any]]:
-    """IQM with a stratified-bootstrap CI (strata: env x group) and P(improvement over average)."""
+def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str],
+                 pool_random: bool = False) -> list[dict[str, Any]]:
+    """IQM with a stratified-bootstrap CI (strata: env x group) and P(improvement over average).
+
+    ``pool_random``: random ensembles are draws from one distribution, so their strata are the envs (every
+    ``random-*`` group of an env pooled, as the ``random`` rows of the final table); per ensemble, a stratum
+    would hold one run per aggregation and normalise every score to 0 or 1."""
+    def key(p: RunPerf) -> tuple[str, str]:
+        return (p.env, RANDOM_POOL) if pool_random and p.group.startswith(RANDOM_PREFIX) else (p.env, p.group)
+
+    perfs = [p for p in perfs if p.aggregation in aggregations]
     rows = []
     for mode in modes:
-        strata_keys = sorted({(p.env, p.group) for p in perfs if p.mode == mode and p.aggregation != BEST_SINGLE})
+        strata_keys = sorted({key(p) for p in perfs if p.mode == mode and p.aggregation != BEST_SINGLE})
 
         def strata(agg: str) -> list[list[float]]:
             # Scores are normalised per stratum to [0, 1] by the min and max over every run in it, as rliable
             # normalises per task, so envs with different reward scales mix fairly.
             out = []
-            for key in strata_keys:
-                allv = [p.performance for p in perfs if p.mode == mode and (p.env, p.group) == key]
+            for k in strata_keys:
+                allv = [p.performance for p in perfs if p.mode == mode and key(p) == k]
                 lo, hi = min(allv), max(allv)
-                vals = [p.performance for p in perfs if p.mode == mode and p.aggregation == agg
-                        and (p.env, p.group) == key]
+                vals = [p.performance for p in perfs if p.mode == mode and p.aggregation == agg and key(p) == k]
                 out.append([(v - lo) / (hi - lo) if hi > lo else 0.5 for v in vals])
             return out
 
@@ -300,7 +309,7 @@ def study_tables(session: Session, study: Study,
     if "paired" in names:
         out["paired"] = paired_table(perfs, aggs, pair_unit(study))
     if "robust" in names:  # the bootstrap: the costly one
-        out["robust"] = robust_table(perfs, modes, aggs)
+        out["robust"] = robust_table(perfs, modes, aggs, pool_random=pair_unit(study) == "ensemble")
     return {k: out[k] for k in names}
 
 
