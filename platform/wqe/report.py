@@ -279,7 +279,8 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
     (out / "tables").mkdir(exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
     written: list[Path] = []
-    names = list(T.SUMMARY_TABLES) + (["tuning", "trials"] if tuning.is_tuning(study) else [])
+    names = list(T.SUMMARY_TABLES) + (["regret_env", "regret_groups_env"] if T.has_env_td(study) else []) + \
+        (["tuning", "trials"] if tuning.is_tuning(study) else [])
     tabs: dict[str, tuple[list[str], list[dict[str, Any]]]] = {}
     for name in names:
         cols, rows = T.export_table(session, study, name)
@@ -332,10 +333,11 @@ def _index(session: Session, study: Study, out: Path, tabs: dict[str, tuple[list
              "", "Tables: `tables/NAME.csv` (columns in docs/studies.md) and `tables/NAME.md`. Figures: "
              "`figures/NAME.svg` and `.png` (matplotlib, Agg backend).", ""]
     captions = {"regret": "Average relative regret (Eq. 11, Table 2)", "final": "Final performance (95% CI)",
+                "regret_env": "Average relative regret, weighted aggregations with TD errors in env units",
                 "paired": "Paired differences", "robust": "IQM and probability of improvement",
                 "regret_groups": "Regret per env and group", "tuning": "Tuning curves and comparisons",
                 "trials": "Tuning trials"}
-    for name in ("regret", "final", "paired", "robust", "regret_groups", "tuning"):
+    for name in ("regret", "regret_env", "final", "paired", "robust", "regret_groups", "tuning"):
         if name in tabs:
             lines += [f"## {captions[name]}", "", markdown_table(*tabs[name]), ""]
     if "trials" in tabs:

@@ -117,8 +117,11 @@ const wqe = (() => {
     const detail = await api(base);
     document.getElementById("title").textContent = `Study ${detail.summary.name}`;
     document.getElementById("description").textContent = detail.summary.description;
-    for (const t of ["regret", "regret_groups", "final", "paired", "robust", "curves", "weights", "tuning", "trials"])
+    for (const t of ["regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "robust", "curves",
+      "weights", "tuning", "trials"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;
+    // A study running both TD units also has Table 2 with the weighted aggregations in env units.
+    document.getElementById("env-td-links").hidden = !detail.aggregations.some((a) => a.endsWith("@env"));
     document.getElementById("runs-csv").href = `${base}/runs.csv`;
     const state = { detail, running: true };
     const cells = () => state.detail.cells;
@@ -200,8 +203,10 @@ const wqe = (() => {
       const t = await api(`${base}/tables`);
       const all = tally(cells());
       const none = all.done === 0 ? noRunsYet(all) : null;
-      // Regret (Table 2) counts a cell once every aggregation has finished runs in it.
-      const complete = (r) => detail.aggregations.every((a) => r[a] !== null && r[a] !== undefined);
+      // Regret (Table 2) counts a cell once every aggregation has finished runs in it (Eq. 11 compares the
+      // spec's aggregations: its columns, not the env-unit TD variants).
+      const regretAggs = t.columns.regret.slice(1);
+      const complete = (r) => regretAggs.every((a) => r[a] !== null && r[a] !== undefined);
       const regretNote = none
         ? `${none} Regret needs every aggregation's finished runs in an env × group cell.`
         : !t.regret_groups.some(complete)
@@ -226,7 +231,8 @@ const wqe = (() => {
       const box = $("regret-groups-plots");
       const rows = t.regret_groups;
       // analysis.tables.regret_groups_table: a row is all numbers, or all null while the cell misses an aggregation.
-      const complete = (r) => detail.aggregations.every((a) => r[a] !== null && r[a] !== undefined);
+      const regretAggs = t.columns.regret_groups.slice(3);
+      const complete = (r) => regretAggs.every((a) => r[a] !== null && r[a] !== undefined);
       const msg = none ? `${none} Each row needs finished runs of every aggregation in its env × group.`
         : !rows.some(complete) ? "No env × group cell has finished runs of every aggregation yet." : null;
       const gaps = rows.filter((r) => !complete(r)).map((r) => `${r.env} · ${r.group} · ${r.mode}`);
@@ -241,8 +247,8 @@ const wqe = (() => {
         const rs = rows.filter((r) => r.mode === mode);
         if (note(div, rs.some(complete) ? null
           : `${mode}: no env × group cell has finished runs of every aggregation yet.`, true)) continue;
-        const z = rs.map((r) => detail.aggregations.map((a) => r[a]));
-        plot(div, [{ type: "heatmap", x: detail.aggregations.map(esc), y: rs.map((r) => esc(`${r.env} · ${r.group}`)),
+        const z = rs.map((r) => regretAggs.map((a) => r[a]));
+        plot(div, [{ type: "heatmap", x: regretAggs.map(esc), y: rs.map((r) => esc(`${r.env} · ${r.group}`)),
           z, zmin: 0, zmax: 1, colorscale: [[0, "#1a9850"], [0.5, "#fee08b"], [1, "#d73027"]],
           text: z.map((zr) => zr.map((v) => v === null ? "" : fmt(v, 2))), texttemplate: "%{text}",
           hovertemplate: "%{y} · %{x}: %{z:.3f}<extra></extra>", colorbar: { title: { text: "regret" } } }],

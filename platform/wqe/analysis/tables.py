@@ -5,7 +5,9 @@ Column names are stable (they are the CSV exports' headers):
   best-single baseline has aggregation ``best_single``; its one set of runs is listed under every mode of
   the study, since a single member acts the same in both modes. Random-ensemble studies add rows with group
   ``random``: every run of every random ensemble pooled (the paper's Swimmer numbers).
-- ``regret``: mode, then one column per aggregation (Eq. 11 summed over envs and groups), one row per mode.
+- ``regret``: mode, then one column per aggregation of the spec (Eq. 11 summed over envs and groups), one row
+  per mode. ``regret_env`` / ``regret_groups_env`` (studies with ``td_units = ["scaled", "env"]``, else empty):
+  the same with the weighted aggregations in their env-unit variants, Eq. 11 normalised over that set.
 - ``regret_groups``: env, group, mode, then one column per aggregation: Eq. 11 within that one (env, group)
   cell, so each ``regret`` row is the sum of its mode's ``regret_groups`` rows (empty where a cell is missing
   an aggregation).
@@ -36,7 +38,7 @@ from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_differenc
 from wqe.measure import performance
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
 from wqe.study.spec import RANDOM_PREFIX
-from wqe.vocab import BEST_SINGLE, aggregation_labels
+from wqe.vocab import BEST_SINGLE, ENV_TD, WEIGHTED_STRATEGIES, aggregation_labels
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high"]
@@ -59,6 +61,18 @@ class RunPerf:
     seed: int
     replicate: int
     performance: float
+
+
+def regret_aggregations(study: Study, env_td: bool = False) -> list[str]:
+    """The aggregations Eq. 11 compares: the spec's (the paper's set); ``env_td``: the same set with each
+    weighted one in its env-unit TD variant (``STRATEGY@env``), for a study that runs both units."""
+    plain = list(study.spec["aggregations"])
+    return [a + ENV_TD if env_td and a in WEIGHTED_STRATEGIES else a for a in plain]
+
+
+def has_env_td(study: Study) -> bool:
+    """Whether the study runs its weighted aggregations in both TD units."""
+    return len(study_aggregations(study)) > len(study.spec["aggregations"])
 
 
 def study_aggregations(study: Study) -> list[str]:
@@ -297,15 +311,21 @@ def study_tables(session: Session, study: Study,
     aggs = study_aggregations(study)
     perfs = run_performances(session, study)
     out: dict[str, list[dict[str, Any]]] = {}
-    if {"final", "regret", "regret_groups"} & set(names):
+    if {"final", "regret", "regret_groups", "regret_env", "regret_groups_env"} & set(names):
         final = final_table(perfs, modes)
         if pair_unit(study) == "ensemble":  # a random-ensemble study
             final = final + pooled_random_rows(perfs, modes)
         out["final"] = final
-        if "regret" in names:
-            out["regret"] = regret_table(final, modes, aggs)
-        if "regret_groups" in names:
-            out["regret_groups"] = regret_groups_table(final, modes, aggs)
+        # Eq. 11 normalises over the aggregations compared: the spec's set (Table 2's), and, with both TD units,
+        # the same set with the weighted ones in env units; never all at once.
+        for suffix, env_td in (("", False), ("_env", True)):
+            if env_td and not has_env_td(study):
+                out["regret_env"], out["regret_groups_env"] = [], []
+                continue
+            if "regret" + suffix in names:
+                out["regret" + suffix] = regret_table(final, modes, regret_aggregations(study, env_td))
+            if "regret_groups" + suffix in names:
+                out["regret_groups" + suffix] = regret_groups_table(final, modes, regret_aggregations(study, env_td))
     if "paired" in names:
         out["paired"] = paired_table(perfs, aggs, pair_unit(study))
     if "robust" in names:  # the bootstrap: the costly one
@@ -313,16 +333,19 @@ def study_tables(session: Session, study: Study,
     return {k: out[k] for k in names}
 
 
-EXPORTS = ("regret", "regret_groups", "final", "paired", "robust", "curves", "weights", "tuning", "trials")
+EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "robust", "curves",
+           "weights", "tuning", "trials")
 
 
 def table_columns(study: Study, table: str) -> list[str]:
     """The columns of one exportable table of ``study`` (regret tables have one per aggregation)."""
     from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
 
-    aggs = study_aggregations(study)
-    columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS,
-               "weights": WEIGHT_COLUMNS, "regret": ["mode", *aggs], "regret_groups": ["env", "group", "mode", *aggs]}
+    plain, env = regret_aggregations(study), regret_aggregations(study, True)
+    columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS,
+               "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
+               "regret": ["mode", *plain], "regret_groups": ["env", "group", "mode", *plain],
+               "regret_env": ["mode", *env], "regret_groups_env": ["env", "group", "mode", *env]}
     if table not in columns:
         raise KeyError(f"unknown table {table!r}: choose one of {', '.join(EXPORTS)}")
     return list(columns[table])
