@@ -357,22 +357,15 @@ def study_run(
     checkpoints = _checkpoints(db, checkpoint_dir, checkpoint_every)
     with session_factory() as s:
         queue.reap(s)
-        if study.spec.get("kind") == "tuning":  # trials that ended while no worker ran: tell them, ask more
-            from wqe.study import tuning
-            from wqe.study.queue import worker_id
-
-            tuning.advance(session_factory, [study.id], worker_id())
         pending = counts(s, study.id)["pending"]
         if study.spec.get("kind") == "tuning":
+            from wqe.study import tuning
+
+            tuning.advance(session_factory, [study.id])  # trials that ended while no worker ran: tell, ask more
             # Trials to come count too: each unfinished stream keeps a batch in flight (and with none pending
             # now, the workers wait for trials training elsewhere and go on).
-            from sqlalchemy import func, select
-
-            from wqe.store.models import Tuner
-
-            streams = s.scalar(select(func.count()).select_from(Tuner).where(Tuner.study_id == study.id,
-                                                                             Tuner.finished.is_(False)))
-            pending = max(pending, streams * int(study.spec["tuning"]["parallel"]))
+            pending = max(counts(s, study.id)["pending"],
+                          tuning.open_streams(s, [study.id]) * int(study.spec["tuning"]["parallel"]))
     ray_pool = None
     if executor == "ray" and pending:
         ray_pool = _ray_pool(database_url(db), study.id, workers or None, address, gpus_per_worker, device, checkpoints)

@@ -42,13 +42,14 @@ import socket
 import uuid
 import warnings
 from datetime import timedelta
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from wqe.measure import performance
 from wqe.study.queue import QueueError
+from wqe.store.engine import sessions
 from wqe.store.models import Ensemble, Member, Run, Study, TestPoint, Tuner, TuningRun, utcnow
 from wqe.study.spec import (RETRAIN_SEEDS, SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, StudySpec, run_config,
                             validate_spec)
@@ -163,13 +164,7 @@ def start(session: Session, study: Study, spec: StudySpec) -> None:
                                   "under another name (--name)") from None
             session.add(Tuner(study_id=study.id, tuner=tuner, seed=k, optuna_study=name, finished=False))
     session.commit()
-    advance(_factory(session), [study.id])
-
-
-def _factory(session: Session) -> Callable[[], Session]:
-    from sqlalchemy.orm import sessionmaker
-
-    return sessionmaker(session.get_bind(), expire_on_commit=False)
+    advance(sessions(session.get_bind()), [study.id])
 
 
 #: Who holds a stream's lease: this process, made unique (two containers can share a hostname and a pid).
@@ -206,12 +201,20 @@ def _unlock(s: Session, tuner_id: int) -> None:
     s.commit()
 
 
+def _open(study_ids: Sequence[int] | None, *columns: Any):  # noqa: ANN202
+    """The streams (of ``study_ids``, or of every study) that are not finished."""
+    q = select(*columns).where(Tuner.finished.is_(False))
+    return q if study_ids is None else q.where(Tuner.study_id.in_(list(study_ids)))
+
+
 def in_progress(session: Session, study_ids: Sequence[int] | None = None) -> bool:
     """Whether some tuning stream (of ``study_ids``, or of any study) may still queue runs."""
-    q = select(Tuner.id).where(Tuner.finished.is_(False)).limit(1)
-    if study_ids is not None:
-        q = q.where(Tuner.study_id.in_(list(study_ids)))
-    return session.scalar(q) is not None
+    return session.scalar(_open(study_ids, Tuner.id).limit(1)) is not None
+
+
+def open_streams(session: Session, study_ids: Sequence[int] | None = None) -> int:
+    """How many tuning streams (of ``study_ids``, or of any study) are not finished."""
+    return int(session.scalar(_open(study_ids, func.count(Tuner.id))))
 
 
 def _needs_advance(s: Session, tuner_id: int) -> bool:
@@ -225,15 +228,12 @@ def _needs_advance(s: Session, tuner_id: int) -> bool:
 _REPORTED: set[tuple[int, str]] = set()
 
 
-def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | None, me: str = "") -> int:
+def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | None) -> int:
     """Tell every ended trial, ask new batches and queue retrains, for each stream nobody else is advancing;
     returns how many runs it queued. A stream that cannot be advanced (its Optuna study gone, the database
     away) is logged and left for the next call; the other streams go on."""
     with session_factory() as s:
-        q = select(Tuner.id, Tuner.study_id).where(Tuner.finished.is_(False)).order_by(Tuner.id)
-        if study_ids is not None:
-            q = q.where(Tuner.study_id.in_(list(study_ids)))
-        streams = s.execute(q).all()
+        streams = s.execute(_open(study_ids, Tuner.id, Tuner.study_id).order_by(Tuner.id)).all()
     if not streams:
         return 0
     specs: dict[int, StudySpec] = {}
@@ -456,11 +456,9 @@ class TrialWatch:
                      self.optuna_study, point.step, value)
 
 
-class _Point:
-    __slots__ = ("step", "ret")
-
-    def __init__(self, step: int, ret: float) -> None:
-        self.step, self.ret = step, ret
+class _Point(NamedTuple):
+    step: int
+    ret: float
 
 
 def watches_for(session: Session, run_ids: Sequence[int], earlier: dict[int, Sequence[tuple[int, float]]]

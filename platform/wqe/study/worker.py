@@ -526,7 +526,7 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
                     continue
                 # A tuning study queues its next trials as earlier ones end: tell them, ask, and wait for the
                 # trials others are training before calling it done.
-                if with_retry(lambda: _advance(session_factory, study_ids, me), "advancing the tuners"):
+                if with_retry(lambda: _advance(session_factory, study_ids), "advancing the tuners"):
                     continue
                 if with_retry(lambda: _in_session(session_factory, queue.pending_count, study_ids),
                               "counting pending runs"):
@@ -548,7 +548,7 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
             train_claimed(session_factory, claims, me, device, checkpoints, stop)
             n += len(claims)
             claims = []
-            with_retry(lambda: _advance(session_factory, study_ids, me), "advancing the tuners")
+            with_retry(lambda: _advance(session_factory, study_ids), "advancing the tuners")
     except KeyboardInterrupt:
         if claims:  # runs already finished stay finished: release only touches runs still running as ours
             log.info("%s interrupted: giving runs %s back to the queue", me, [c.run_id for c in claims])
@@ -558,10 +558,10 @@ def work(url: str | None, study_ids: list[int] | None = None, forever: bool = Fa
         raise
 
 
-def _advance(session_factory, study_ids: list[int] | None, me: str) -> int:  # noqa: ANN001
+def _advance(session_factory, study_ids: list[int] | None) -> int:  # noqa: ANN001
     from wqe.study import tuning
 
-    return tuning.advance(session_factory, study_ids, me)
+    return tuning.advance(session_factory, study_ids)
 
 
 def _tuning_in_progress(session, study_ids: list[int] | None) -> bool:  # noqa: ANN001
