@@ -178,3 +178,78 @@ def test_robust_pools_random_ensembles_per_env_hand_computed():
     assert pooled["softmax_tderror"]["p_improve_vs_average"] == pytest.approx(5 / 9)
     per_group = {r["aggregation"]: r for r in robust_table(perfs, ["online"], ["softmax_tderror", "average"])}
     assert per_group["softmax_tderror"]["iqm"] == pytest.approx(2 / 3)  # [1, 1, 0]: each pair is 0 or 1
+
+
+CREDIT_SPEC = """
+description = "credit"
+envs = ["pendulum"]
+aggregations = ["average", "softmax_tderror"]
+modes = ["online"]
+runs = 2
+steps = 200
+test_interval = 1
+metric_window = 2
+
+[members]
+source = "inline"
+defaults = { hidden1 = 8, hidden2 = 8 }
+[members.groups]
+three = [{ reward_scale = 0.1, role = "good" }, { reward_scale = 0.01, role = "bad" }, { reward_scale = 1.0, role = "bad" }]
+one-scale = [{ reward_scale = 0.1, role = "good" }, { reward_scale = 0.1, role = "bad" }]
+"""
+# (group, aggregation, replicate) -> the tests after step 0: (return, final-or-not W, choices)
+CREDIT_POINTS = {
+    ("three", "softmax_tderror", 0): [(10.0, [0.5, 0.3, 0.2], [2, 1, 1]), (20.0, [0.6, 0.3, 0.1], [3, 1, 0])],
+    ("three", "softmax_tderror", 1): [(30.0, [0.4, 0.4, 0.2], [1, 2, 1]), (40.0, [0.4, 0.5, 0.1], [1, 2, 1])],
+    ("three", "average", 0): [(12.0, [1 / 3] * 3, [4, 0, 0]), (12.0, [1 / 3] * 3, [4, 0, 0])],
+    ("three", "average", 1): [(30.0, [1 / 3] * 3, [4, 0, 0]), (30.0, [1 / 3] * 3, [4, 0, 0])],
+    ("one-scale", "softmax_tderror", 0): [(0.0, [0.7, 0.3], [3, 1]), (0.0, [0.7, 0.3], [3, 1])],
+    ("one-scale", "softmax_tderror", 1): [(0.0, [0.9, 0.1], [4, 0]), (0.0, [0.5, 0.5], [2, 2])],
+    ("one-scale", "average", 0): [(1.0, [0.5, 0.5], [2, 2]), (1.0, [0.5, 0.5], [2, 2])],
+    ("one-scale", "average", 1): [(1.0, [0.5, 0.5], [2, 2]), (1.0, [0.5, 0.5], [2, 2])],
+}
+
+
+def test_credit_and_paired_groups_hand_computed(tmp_path):
+    # W's credit to the good member and to the smallest reward scale, from the last test's W and the window's
+    # action choices; and paired differences within each group. Every number below is worked by hand.
+    from sqlalchemy import select
+
+    from wqe.analysis.tables import export_table
+    from wqe.store.engine import make_engine, sessions
+    from wqe.store.models import Run, Study, TestPoint
+
+    url = f"sqlite:///{tmp_path / 'wqe.db'}"
+    new_study(url, CREDIT_SPEC, "credit")
+    with sessions(make_engine(url))() as s:
+        study = s.scalar(select(Study))
+        for run in s.scalars(select(Run).where(Run.study_id == study.id)):
+            n = 3 if run.group_name == "three" else 2
+            # the step-0 test is outside the window: its choices would change every share if counted
+            s.add(TestPoint(run_id=run.id, idx=0, step=0, episode=0, ret=-99.0, weights=[1 / n] * n,
+                            choices=[100] * n, mean_abs_td=[0.0] * n))
+            for i, (ret, w, ch) in enumerate(CREDIT_POINTS[(run.group_name, run.aggregation, run.replicate)]):
+                s.add(TestPoint(run_id=run.id, idx=i + 1, step=100 * (i + 1), episode=i + 1, ret=ret, weights=w,
+                                choices=ch, mean_abs_td=[0.0] * n))
+            run.status = "done"
+        s.commit()
+        _, credit = export_table(s, study, "credit")
+        _, pairs = export_table(s, study, "paired_groups")
+    assert [(r["group"], r["aggregation"]) for r in credit] == [("one-scale", "softmax_tderror"),
+                                                                 ("three", "softmax_tderror")]  # average has no W
+    one, three = credit
+    assert (three["n"], three["members"], three["good"], three["uniform_good"]) == (2, 3, 1, pytest.approx(1 / 3))
+    assert three["w_good"] == pytest.approx(0.5)  # final W: 0.6 and 0.4
+    assert three["w_good_ci_high"] - 0.5 == pytest.approx(12.7062 * 0.1, rel=1e-4)  # t(0.975, 1) x sd/sqrt(2)
+    assert three["choice_good"] == pytest.approx((5 / 8 + 2 / 8) / 2)
+    assert three["min_scale"] == pytest.approx(0.01)
+    assert three["w_min_scale"] == pytest.approx(0.4)  # the bad rs0.01 member: 0.3 and 0.5
+    assert three["choice_min_scale"] == pytest.approx((2 / 8 + 4 / 8) / 2)
+    assert one["w_good"] == pytest.approx(0.6) and one["choice_good"] == pytest.approx((6 / 8 + 6 / 8) / 2)
+    assert one["w_min_scale"] != one["w_min_scale"]  # NaN: every member has the smallest scale
+    by = {(r["group"], r["a"], r["b"]): r for r in pairs}
+    assert set(by) == {("three", "average", "softmax_tderror"), ("one-scale", "average", "softmax_tderror")}
+    t = by[("three", "average", "softmax_tderror")]
+    assert (t["n"], t["mean_a"], t["mean_b"], t["mean_diff"]) == (2, 21.0, 25.0, -4.0)  # 12 - 15, 30 - 35
+    assert t["ci_high"] - t["mean_diff"] == pytest.approx(12.7062 * 1.0, rel=1e-4)
+    assert by[("one-scale", "average", "softmax_tderror")]["mean_diff"] == pytest.approx(1.0)

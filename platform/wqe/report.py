@@ -33,7 +33,7 @@ from wqe.analysis import series
 from wqe.analysis import tables as T  # noqa: N812
 from wqe.store.models import Ensemble, Study
 from wqe.study.status import study_status
-from wqe.vocab import BEST_SINGLE, WEIGHTED_STRATEGIES
+from wqe.vocab import BEST_SINGLE, WEIGHTED_STRATEGIES, strategy_of
 
 FORMATS = ("svg", "png")
 #: Random-ensemble studies: Fig. 5 for this many of their ensembles.
@@ -280,6 +280,8 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
     (out / "figures").mkdir(exist_ok=True)
     written: list[Path] = []
     names = list(T.SUMMARY_TABLES) + (["regret_env", "regret_groups_env"] if T.has_env_td(study) else []) + \
+        (["paired_groups"] if T.pair_unit(study) == "run" else []) + \
+        (["credit"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in T.study_aggregations(study)) else []) + \
         (["tuning", "trials"] if tuning.is_tuning(study) else [])
     tabs: dict[str, tuple[list[str], list[dict[str, Any]]]] = {}
     for name in names:
@@ -336,10 +338,14 @@ def _index(session: Session, study: Study, out: Path, tabs: dict[str, tuple[list
                 "regret_env": "Average relative regret, weighted aggregations with TD errors in env units",
                 "paired": "Paired differences", "robust": "IQM and probability of improvement",
                 "regret_groups": "Regret per env and group", "tuning": "Tuning curves and comparisons",
-                "trials": "Tuning trials"}
-    for name in ("regret", "regret_env", "final", "paired", "robust", "regret_groups", "tuning"):
+                "trials": "Tuning trials",
+                "credit": "Where W puts the credit: final W and test-action shares of the good members and of the "
+                          "smallest reward scale"}
+    for name in ("regret", "regret_env", "final", "paired", "robust", "regret_groups", "credit", "tuning"):
         if name in tabs:
             lines += [f"## {captions[name]}", "", markdown_table(*tabs[name]), ""]
+    if "paired_groups" in tabs:
+        lines += ["Paired differences within each group: [tables/paired_groups.md](tables/paired_groups.md).", ""]
     if "trials" in tabs:
         lines += ["Trials with their hyperparameters: [tables/trials.csv](tables/trials.csv).", ""]
     lines += ["## Figures", ""]

@@ -117,8 +117,8 @@ const wqe = (() => {
     const detail = await api(base);
     document.getElementById("title").textContent = `Study ${detail.summary.name}`;
     document.getElementById("description").textContent = detail.summary.description;
-    for (const t of ["regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "robust", "curves",
-      "weights", "tuning", "trials"])
+    for (const t of ["regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups", "robust",
+      "credit", "curves", "weights", "tuning", "trials"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;
     // A study running both TD units also has Table 2 with the weighted aggregations in env units.
     document.getElementById("env-td-links").hidden = !detail.aggregations.some((a) => a.endsWith("@env"));

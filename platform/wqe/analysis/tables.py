@@ -13,6 +13,12 @@ Column names are stable (they are the CSV exports' headers):
   an aggregation).
 - ``paired``: env, mode, a, b, unit, n, mean_a, mean_b, mean_diff, ci_low, ci_high: differences a - b over
   matched units (:func:`paired_comparison`, which the dashboard's paired chart also shows).
+- ``paired_groups``: env, group, mode, a, b, unit, n, mean_a, mean_b, mean_diff, ci_low, ci_high: ``paired``
+  within each group (matched runs of one fixed group; not for random-ensemble studies, whose groups hold one
+  ensemble each).
+- ``credit``: env, group, aggregation, mode, n, members, good, uniform_good, w_good, w_good_ci_low,
+  w_good_ci_high, choice_good, min_scale, w_min_scale, w_min_scale_ci_low, w_min_scale_ci_high, choice_min_scale:
+  where the weighted aggregations put their credit (:func:`credit_table`).
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average (strata: env x group;
   random-ensemble studies: env, every random ensemble pooled).
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
@@ -38,9 +44,14 @@ from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_differenc
 from wqe.measure import performance
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
 from wqe.study.spec import RANDOM_PREFIX
-from wqe.vocab import BEST_SINGLE, ENV_TD, WEIGHTED_STRATEGIES, aggregation_labels
+from wqe.vocab import BEST_SINGLE, ENV_TD, WEIGHTED_STRATEGIES, aggregation_labels, strategy_of
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
+PAIRED_GROUP_COLUMNS = ["env", "group", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low",
+                        "ci_high"]
+CREDIT_COLUMNS = ["env", "group", "aggregation", "mode", "n", "members", "good", "uniform_good", "w_good", "w_good_ci_low",
+                  "w_good_ci_high", "choice_good", "min_scale", "w_min_scale", "w_min_scale_ci_low",
+                  "w_min_scale_ci_high", "choice_min_scale"]
 PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high"]
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
@@ -224,6 +235,73 @@ def paired_table(perfs: list[RunPerf], aggregations: list[str],
     return rows
 
 
+def paired_groups_table(perfs: list[RunPerf], aggregations: list[str]) -> list[dict[str, Any]]:
+    """:func:`paired_table` within each (env, group): matched runs (same group, same seed) of one fixed group."""
+    rows = []
+    for group in sorted({p.group for p in perfs if p.aggregation != BEST_SINGLE and not p.group.startswith(RANDOM_PREFIX)}):
+        for r in paired_table([p for p in perfs if p.group == group], aggregations, "run"):
+            rows.append({"env": r["env"], "group": group, **{k: v for k, v in r.items() if k != "env"}})
+    return sorted(rows, key=lambda r: (r["env"], r["group"], r["mode"]))
+
+
+def credit_table(session: Session, study: Study) -> list[dict[str, Any]]:
+    """Where W puts the credit, per (env, group, aggregation, mode) of the weighted aggregations.
+
+    Per done run, from its last test point: ``w_good``, the final W (Eq. 8) summed over the members whose role
+    is good; ``w_min_scale``, the same over the members with the group's smallest reward scale (empty when all
+    members share it, where it is 1 by definition). ``choice_good`` / ``choice_min_scale``: the fraction of the
+    greedy test actions (Eq. 9's argmax member) those members chose over the performance window (the last
+    ``metric_window`` tests after step 0). Means and 95% t-intervals over runs; ``uniform_good`` is the good
+    members' share under a uniform W (n_good / n), the no-learning reference. The two shares tell "W finds the
+    good member" from "W finds the smallest reward scale" where the two differ (a bad member with the smallest
+    scale).
+    """
+    window = int(study.spec.get("metric_window", 20))
+    runs = [r for r in _runs(session, study).values()
+            if r.status == "done" and strategy_of(r.aggregation) in WEIGHTED_STRATEGIES]
+    members: dict[int, list[dict[str, Any]]] = defaultdict(list)
+    for m in session.scalars(select(Member).where(Member.ensemble_id.in_({r.ensemble_id for r in runs}))
+                             .order_by(Member.ensemble_id, Member.position)):
+        members[m.ensemble_id].append(m.config)
+    points: dict[int, list[TestPoint]] = defaultdict(list)
+    for tp in session.scalars(select(TestPoint).where(TestPoint.run_id.in_([r.id for r in runs])).order_by(
+            TestPoint.run_id, TestPoint.idx)):
+        points[tp.run_id].append(tp)
+    cells: dict[tuple[str, str, str, str], list[tuple[float, float, float, float]]] = defaultdict(list)
+    shape: dict[tuple[str, str, str, str], tuple[int, int, float, bool]] = {}
+    for r in runs:
+        cfgs, pts = members[r.ensemble_id], points[r.id]
+        if not cfgs or not pts:
+            continue
+        good = [i for i, c in enumerate(cfgs) if c.get("role") == "good"]
+        scales = [float(c.get("reward_scale", 1.0)) for c in cfgs]
+        low = [i for i, sc in enumerate(scales) if sc == min(scales)]
+        key = (r.env, r.group_name, r.aggregation, r.mode)
+        shape[key] = (len(cfgs), len(good), min(scales), len(low) < len(cfgs))
+        last = pts[-1].weights
+        tail = [p for p in pts if p.step > 0][-window:]
+        total = sum(sum(p.choices) for p in tail)
+
+        def chose(idx: list[int]) -> float:
+            return sum(p.choices[i] for p in tail for i in idx) / total if total else float("nan")
+
+        cells[key].append((sum(last[i] for i in good), chose(good), sum(last[i] for i in low), chose(low)))
+    rows = []
+    for key, vals in sorted(cells.items()):
+        n_members, n_good, min_scale, distinct = shape[key]
+        wg, wl = mean_ci([v[0] for v in vals]), mean_ci([v[2] for v in vals])
+        nan = float("nan")
+        rows.append(dict(zip(("env", "group", "aggregation", "mode"), key), n=len(vals), members=n_members,
+                         good=n_good, uniform_good=n_good / n_members,
+                         w_good=wg.mean if n_good else nan, w_good_ci_low=wg.ci_low if n_good else nan,
+                         w_good_ci_high=wg.ci_high if n_good else nan,
+                         choice_good=sum(v[1] for v in vals) / len(vals) if n_good else nan, min_scale=min_scale,
+                         w_min_scale=wl.mean if distinct else nan, w_min_scale_ci_low=wl.ci_low if distinct else nan,
+                         w_min_scale_ci_high=wl.ci_high if distinct else nan,
+                         choice_min_scale=sum(v[3] for v in vals) / len(vals) if distinct else nan))
+    return rows
+
+
 def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str],
                  pool_random: bool = False) -> list[dict[str, Any]]:
     """IQM with a stratified-bootstrap CI (strata: env x group) and P(improvement over average).
@@ -328,13 +406,15 @@ def study_tables(session: Session, study: Study,
                 out["regret_groups" + suffix] = regret_groups_table(final, modes, regret_aggregations(study, env_td))
     if "paired" in names:
         out["paired"] = paired_table(perfs, aggs, pair_unit(study))
+    if "paired_groups" in names:
+        out["paired_groups"] = paired_groups_table(perfs, aggs) if pair_unit(study) == "run" else []
     if "robust" in names:  # the bootstrap: the costly one
         out["robust"] = robust_table(perfs, modes, aggs, pool_random=pair_unit(study) == "ensemble")
     return {k: out[k] for k in names}
 
 
-EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "robust", "curves",
-           "weights", "tuning", "trials")
+EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups", "robust",
+           "credit", "curves", "weights", "tuning", "trials")
 
 
 def table_columns(study: Study, table: str) -> list[str]:
@@ -343,6 +423,7 @@ def table_columns(study: Study, table: str) -> list[str]:
 
     plain, env = regret_aggregations(study), regret_aggregations(study, True)
     columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS,
+               "paired_groups": PAIRED_GROUP_COLUMNS, "credit": CREDIT_COLUMNS,
                "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
                "regret": ["mode", *plain], "regret_groups": ["env", "group", "mode", *plain],
                "regret_env": ["mode", *env], "regret_groups_env": ["env", "group", "mode", *env]}
@@ -364,6 +445,8 @@ def export_table(session: Session, study: Study, table: str) -> tuple[list[str],
         return columns, list(curve_rows(session, study))
     if table == "weights":
         return columns, list(weight_rows(session, study))
+    if table == "credit":
+        return columns, credit_table(session, study)
     return columns, study_tables(session, study, (table,))[table]
 
 
