@@ -12,8 +12,9 @@ Figures (each file ``NAME.svg`` and ``NAME.png``):
 - ``fig4-curves-ENV-MODE``: learning curves, mean test return with 95% CI bands per aggregation, one panel
   per group (paper Fig. 4).
 - ``fig5-weights-ENV-GROUP``: W per member and the fraction of test steps each member's action was chosen,
-  for the first ensemble of the group under the study's first weighted aggregation in its first mode (paper
-  Fig. 5); for random studies the first six ensembles only.
+  for the first ensemble of the group under Softmax TDError (else the study's first weighted aggregation) in
+  its first mode (paper Fig. 5); for random studies the first six ensembles only. ``...-env-td``: the same with
+  TD errors in env units, for studies that run both units.
 - ``paired-MODE``: Softmax TDError minus each other aggregation on matched units, mean and 95% CI per env.
 - ``iqm-MODE``: IQM with its stratified-bootstrap 95% CI per aggregation, P(improvement over average) noted.
 - ``tuning`` (tuning studies): best so far against environment steps per tuner, with the retrained picks
@@ -33,7 +34,7 @@ from wqe.analysis import series
 from wqe.analysis import tables as T  # noqa: N812
 from wqe.store.models import Ensemble, Study
 from wqe.study.status import study_status
-from wqe.vocab import BEST_SINGLE, WEIGHTED_STRATEGIES, strategy_of
+from wqe.vocab import BEST_SINGLE, ENV_TD, WEIGHTED_STRATEGIES, strategy_of
 
 FORMATS = ("svg", "png")
 #: Random-ensemble studies: Fig. 5 for this many of their ensembles.
@@ -174,7 +175,8 @@ def fig_weights(session: Session, study: Study, ensemble: Ensemble, aggregation:
         from wqe.rl.config import MemberConfig
 
         name = m.config.get("label") or MemberConfig(**m.config).short()
-        label = f"{k}: {m.config.get('role') + ' ' if m.config.get('role') else ''}{name}"[:48]
+        role = m.config.get("role") or ""
+        label = f"{k}: {role + ' ' if role and not name.startswith(role) else ''}{name}"[:48]
         style = "-" if m.config.get("role") != "bad" else ":"
         a.plot(w.step, [x if x is not None else math.nan for x in w.weights[k]], style, color=COLORS[k % len(COLORS)],
                lw=1.5 if m.config.get("role") == "good" else 1, label=label)
@@ -186,7 +188,8 @@ def fig_weights(session: Session, study: Study, ensemble: Ensemble, aggregation:
         ax.set_xlabel("training steps")
     a.legend(fontsize=6)
     fig.suptitle(f"{ensemble.env} · {ensemble.group_name} · {aggregation} · {mode} (mean over {w.runs} runs)", y=1.04)
-    return _save(fig, out, f"fig5-weights-{_slug(ensemble.env)}-{_slug(ensemble.group_name)}")
+    suffix = "-env-td" if aggregation.endswith(ENV_TD) else ""
+    return _save(fig, out, f"fig5-weights-{_slug(ensemble.env)}-{_slug(ensemble.group_name)}{suffix}")
 
 
 def fig_paired(paired: list[dict[str, Any]], mode: str, out: Path, ref: str = "softmax_tderror") -> list[Path]:
@@ -299,7 +302,10 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
     for env in study.spec["envs"]:
         for mode in modes:
             figs.append((f"Learning curves, {env}, {mode} (Fig. 4)", fig_curves(session, study, env, mode, fdir)))
-    weighted = next((a for a in aggs if a in WEIGHTED_STRATEGIES), None)
+    # The full model (Softmax TDError) where the study has it, else its first weighted aggregation; with both TD
+    # units, its env-unit variant too (same seeds), so the two W traces can be set side by side.
+    weighted = "softmax_tderror" if "softmax_tderror" in aggs else next((a for a in aggs if a in WEIGHTED_STRATEGIES),
+                                                                         None)
     if weighted:
         for env in study.spec["envs"]:
             ens = session.scalars(select(Ensemble).where(Ensemble.study_id == study.id, Ensemble.env == env,
@@ -309,8 +315,9 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
                 if not e.group_name.startswith(("tune-", "best-")):
                     seen.setdefault(e.group_name, e)
             for e in list(seen.values())[:WEIGHT_FIGURES_PER_ENV if T.pair_unit(study) == "ensemble" else None]:
-                figs.append((f"W and action choices, {env} {e.group_name}, {weighted} {modes[0]} (Fig. 5)",
-                             fig_weights(session, study, e, weighted, modes[0], fdir)))
+                for agg in [weighted] + ([weighted + ENV_TD] if weighted + ENV_TD in aggs else []):
+                    figs.append((f"W and action choices, {env} {e.group_name}, {agg} {modes[0]} (Fig. 5)",
+                                 fig_weights(session, study, e, agg, modes[0], fdir)))
     for mode in modes:
         figs.append((f"Paired differences, {mode}", fig_paired(tabs["paired"][1], mode, fdir)))
         figs.append((f"IQM, {mode}", fig_iqm(tabs["robust"][1], mode, fdir)))
