@@ -41,8 +41,9 @@ def test_report_without_network_or_display(trained, tmp_path, monkeypatch):
     for fig in ("fig3-final-online", "fig3-final-alternate", "fig4-curves-pendulum-online",
                 "fig5-weights-pendulum-pair", "paired-online", "iqm-alternate"):
         assert {f"figures/{fig}.svg", f"figures/{fig}.png"} <= names
-    for table in ("final", "regret", "regret_groups", "paired", "robust"):
+    for table in ("final", "regret", "regret_groups", "paired", "robust", "paired_groups", "credit"):
         assert {f"tables/{table}.csv", f"tables/{table}.md"} <= names
+    assert not any(n.startswith("tables/regret_env") or n.endswith("-env-td.svg") for n in names)  # one TD unit
     for p in files:
         assert p.stat().st_size > 0
         if p.suffix == ".png":
