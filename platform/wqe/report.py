@@ -282,9 +282,10 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
     (out / "tables").mkdir(exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
     written: list[Path] = []
+    modes, aggs = list(study.spec["modes"]), T.study_aggregations(study)
     names = list(T.SUMMARY_TABLES) + (["regret_env", "regret_groups_env"] if T.has_env_td(study) else []) + \
         (["paired_groups"] if T.pair_unit(study) == "run" else []) + \
-        (["credit"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in T.study_aggregations(study)) else []) + \
+        (["credit"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in aggs) else []) + \
         (["tuning", "trials"] if tuning.is_tuning(study) else [])
     tabs: dict[str, tuple[list[str], list[dict[str, Any]]]] = {}
     for name in names:
@@ -294,7 +295,6 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
             T.write_csv(fh, cols, rows)
         (out / "tables" / f"{name}.md").write_text(markdown_table(cols, rows))
         written += [out / "tables" / f"{name}.csv", out / "tables" / f"{name}.md"]
-    modes, aggs = list(study.spec["modes"]), T.study_aggregations(study)
     figs: list[tuple[str, list[Path]]] = []
     fdir = out / "figures"
     for mode in modes:

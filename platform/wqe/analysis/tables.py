@@ -275,9 +275,10 @@ def credit_table(session: Session, study: Study) -> list[dict[str, Any]]:
             continue
         good = [i for i, c in enumerate(cfgs) if c.get("role") == "good"]
         scales = [float(c.get("reward_scale", 1.0)) for c in cfgs]
-        low = [i for i, sc in enumerate(scales) if sc == min(scales)]
+        smallest = min(scales)
+        low = [i for i, sc in enumerate(scales) if sc == smallest]
         key = (r.env, r.group_name, r.aggregation, r.mode)
-        shape[key] = (len(cfgs), len(good), min(scales), len(low) < len(cfgs))
+        shape[key] = (len(cfgs), len(good), smallest, len(low) < len(cfgs))
         last = pts[-1].weights
         tail = [p for p in pts if p.step > 0][-window:]
         total = sum(sum(p.choices) for p in tail)
