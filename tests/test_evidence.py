@@ -178,6 +178,10 @@ def test_robust_pools_random_ensembles_per_env_hand_computed():
     assert pooled["softmax_tderror"]["p_improve_vs_average"] == pytest.approx(5 / 9)
     per_group = {r["aggregation"]: r for r in robust_table(perfs, ["online"], ["softmax_tderror", "average"])}
     assert per_group["softmax_tderror"]["iqm"] == pytest.approx(2 / 3)  # [1, 1, 0]: each pair is 0 or 1
+    from wqe.analysis.tables import paired_groups_table
+
+    # one ensemble per random group: nothing to pair within a group (the study's pairing is by ensemble)
+    assert paired_groups_table(perfs, ["softmax_tderror", "average"]) == []
 
 
 CREDIT_SPEC = """

@@ -41,7 +41,7 @@ from sqlalchemy.orm import Session
 
 from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_difference, probability_of_improvement,
                                 relative_regret, stratified_bootstrap_ci)
-from wqe.measure import performance
+from wqe.measure import performance, performance_window
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
 from wqe.study.spec import RANDOM_PREFIX
 from wqe.vocab import BEST_SINGLE, ENV_TD, WEIGHTED_STRATEGIES, aggregation_labels, strategy_of
@@ -250,8 +250,8 @@ def credit_table(session: Session, study: Study) -> list[dict[str, Any]]:
     Per done run, from its last test point: ``w_good``, the final W (Eq. 8) summed over the members whose role
     is good; ``w_min_scale``, the same over the members with the group's smallest reward scale (empty when all
     members share it, where it is 1 by definition). ``choice_good`` / ``choice_min_scale``: the fraction of the
-    greedy test actions (Eq. 9's argmax member) those members chose over the performance window (the last
-    ``metric_window`` tests after step 0). Means and 95% t-intervals over runs; ``uniform_good`` is the good
+    greedy test actions (Eq. 9's argmax member) those members chose over the performance window
+    (:func:`wqe.measure.performance_window`). Means and 95% t-intervals over runs; ``uniform_good`` is the good
     members' share under a uniform W (n_good / n), the no-learning reference. The two shares tell "W finds the
     good member" from "W finds the smallest reward scale" where the two differ (a bad member with the smallest
     scale).
@@ -280,7 +280,7 @@ def credit_table(session: Session, study: Study) -> list[dict[str, Any]]:
         key = (r.env, r.group_name, r.aggregation, r.mode)
         shape[key] = (len(cfgs), len(good), smallest, len(low) < len(cfgs))
         last = pts[-1].weights
-        tail = [p for p in pts if p.step > 0][-window:]
+        tail = performance_window(pts, window)  # the tests the run's performance averages
         total = sum(sum(p.choices) for p in tail)
 
         def chose(idx: list[int]) -> float:
@@ -408,7 +408,7 @@ def study_tables(session: Session, study: Study,
     if "paired" in names:
         out["paired"] = paired_table(perfs, aggs, pair_unit(study))
     if "paired_groups" in names:
-        out["paired_groups"] = paired_groups_table(perfs, aggs) if pair_unit(study) == "run" else []
+        out["paired_groups"] = paired_groups_table(perfs, aggs)  # [] for random studies: no fixed groups
     if "robust" in names:  # the bootstrap: the costly one
         out["robust"] = robust_table(perfs, modes, aggs, pool_random=pair_unit(study) == "ensemble")
     return {k: out[k] for k in names}
