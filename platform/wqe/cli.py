@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
 import sys
 from pathlib import Path
 from typing import Any, Literal, Optional
@@ -16,23 +15,14 @@ from wqe.vocab import Mode, Strategy
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="wqe: Online Weighted Q-Ensembles of DDPG members, and studies of them.")
 
-LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s [%(process)d]: %(message)s"
-
-
 @app.callback()
 def _configure(log_level: Literal["debug", "info", "warning", "error"] = typer.Option(
         "warning", "--log-level", envvar="WQE_LOG_LEVEL", case_sensitive=False,
         help="what the package logs to stderr (info: claims, retries, reaped runs, lost leases)")) -> None:
     """Set up logging once for every command (worker processes inherit WQE_LOG_LEVEL)."""
-    import os
+    from wqe.logs import export_level
 
-    os.environ["WQE_LOG_LEVEL"] = log_level.lower()  # spawned worker processes read it
-    configure_logging(log_level)
-
-
-def configure_logging(level: str) -> None:
-    """The package's log lines go to stderr in one format; the live tables and progress bars stay on stdout."""
-    logging.basicConfig(level=getattr(logging, level.upper()), format=LOG_FORMAT, stream=sys.stderr, force=True)
+    export_level(log_level)
 
 
 def _field(name: str, **kw: Any) -> Any:

@@ -34,7 +34,7 @@ from wqe.analysis import series
 from wqe.analysis import tables as T  # noqa: N812
 from wqe.store.models import Ensemble, Study
 from wqe.study.status import study_status
-from wqe.vocab import BEST_SINGLE, ENV_TD, WEIGHTED_STRATEGIES, strategy_of
+from wqe.vocab import BEST_SINGLE, ENV_TD, TUNING_PREFIXES, WEIGHTED_STRATEGIES, strategy_of
 
 FORMATS = ("svg", "png")
 #: Random-ensemble studies: Fig. 5 for this many of their ensembles.
@@ -312,7 +312,7 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
                                                          Ensemble.group_name != BEST_SINGLE).order_by(Ensemble.id)).all()
             seen: dict[str, Ensemble] = {}
             for e in ens:
-                if not e.group_name.startswith(("tune-", "best-")):
+                if not e.group_name.startswith(TUNING_PREFIXES):
                     seen.setdefault(e.group_name, e)
             for e in list(seen.values())[:WEIGHT_FIGURES_PER_ENV if T.pair_unit(study) == "ensemble" else None]:
                 for agg in [weighted] + ([weighted + ENV_TD] if weighted + ENV_TD in aggs else []):

@@ -7,6 +7,8 @@
 - :class:`RunStatus`: a run's state in the job queue (the values stored in ``runs.status``).
 - :data:`SINGLE`: the aggregation name of a tuning study's single-member runs (its trials and retrains).
 - :data:`ENV_TD`, :func:`aggregation_labels`: the labels of weighted strategies run with env-unit TD errors.
+- :data:`RANDOM_PREFIX`, :data:`TRIAL_PREFIX`, :data:`BEST_PREFIX`: group-name prefixes; :data:`TRIAL`,
+  :data:`RETRAIN`: the roles of a tuning study's runs.
 """
 
 from __future__ import annotations
@@ -26,6 +28,13 @@ ENV_TD = "@env"
 Aggregation = Literal[Strategy, "tderror@env", "softmax_tderror@env", "best_single", "single"]
 Mode = Literal["online", "alternate"]
 MODES: tuple[str, ...] = get_args(Mode)
+#: Group names: a random study's drawn ensembles are ``random-K``; a tuning study's trials are in group
+#: ``tune-TUNER`` and the retrains of each stream's pick in ``best-TUNER``.
+RANDOM_PREFIX = "random-"
+TRIAL_PREFIX, BEST_PREFIX = "tune-", "best-"
+TUNING_PREFIXES: tuple[str, ...] = (TRIAL_PREFIX, BEST_PREFIX)
+#: A tuning run's role (``tuning_runs.role``): a trial Optuna asked for, or a retrain of a stream's best trial.
+TRIAL, RETRAIN = "trial", "retrain"
 
 
 class RunStatus(str, enum.Enum):

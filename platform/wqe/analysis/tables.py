@@ -43,8 +43,7 @@ from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_differenc
                                 relative_regret, stratified_bootstrap_ci)
 from wqe.measure import performance, performance_window
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
-from wqe.study.spec import RANDOM_PREFIX
-from wqe.vocab import BEST_SINGLE, ENV_TD, WEIGHTED_STRATEGIES, aggregation_labels, strategy_of
+from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, WEIGHTED_STRATEGIES, aggregation_labels, strategy_of
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_GROUP_COLUMNS = ["env", "group", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low",

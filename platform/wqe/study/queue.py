@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from wqe.rl.config import PER_RUN_FIELDS
 from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint, utcnow
+from wqe.study.errors import QueueError
 from wqe.study.spec import StudySpec, expand
 from wqe.vocab import RunStatus
 
@@ -29,10 +30,6 @@ MAX_ATTEMPTS = int(os.environ.get("WQE_MAX_ATTEMPTS", "3"))
 #: Conditional-update rounds a claim tries before it gives up for now (only lost races use more than one).
 CLAIM_ROUNDS = 20
 log = logging.getLogger(__name__)
-
-
-class QueueError(RuntimeError):
-    """A queue operation cannot proceed; the message is one line."""
 
 
 def worker_id() -> str:

@@ -84,13 +84,10 @@ class RayWorker:
     def work(self, url: str, study_ids: list[int] | None, device: str, pack: int,
              checkpoints: CheckpointSettings | None) -> int:
         """The worker loop until the queue is empty (or :meth:`stop`); returns the runs it ended."""
+        from wqe.logs import configure_from_env
         from wqe.study.worker import work
 
-        level = os.environ.get("WQE_LOG_LEVEL")
-        if level:
-            from wqe.cli import configure_logging
-
-            configure_logging(level)
+        configure_from_env()
         try:
             return work(url, study_ids, device=device, pack=pack, checkpoints=checkpoints, stop=self._stop)
         except KeyboardInterrupt:

@@ -25,7 +25,7 @@ from wqe.envs import action_half_range, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
-from wqe.vocab import BEST_SINGLE, ENV_TD, STRATEGIES, Mode, Strategy, aggregation_labels, strategy_of
+from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, STRATEGIES, Mode, Strategy, aggregation_labels, strategy_of
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -39,7 +39,6 @@ SEED_STRIDE = 100_000
 TRIAL_SEEDS, SEED_BLOCK, TUNING_STREAMS = 20_000, 1_000, 40
 RETRAIN_SEEDS = TRIAL_SEEDS + TUNING_STREAMS * SEED_BLOCK
 #: Random ensembles are the groups random-00, random-01, ... of their study.
-RANDOM_PREFIX = "random-"
 
 
 class SpecError(ValueError):

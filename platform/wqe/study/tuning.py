@@ -48,21 +48,16 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from wqe.measure import performance
-from wqe.study.queue import QueueError
+from wqe.study.errors import LeaseLost, TuningError
 from wqe.store.engine import sessions
 from wqe.store.models import Ensemble, Member, Run, Study, TestPoint, Tuner, TuningRun, utcnow
 from wqe.study.spec import (RETRAIN_SEEDS, SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, StudySpec, run_config,
                             validate_spec)
-from wqe.vocab import SINGLE, RunStatus
+from wqe.vocab import BEST_PREFIX, SINGLE, TRIAL_PREFIX, RunStatus
 
 #: Seconds a stream's lease lasts: one advance takes well under a second; a holder that died lets go after it.
 STREAM_LEASE_S = 60.0
-TRIAL_PREFIX, BEST_PREFIX = "tune-", "best-"
 log = logging.getLogger(__name__)
-
-
-class TuningError(QueueError):
-    """A tuning study cannot proceed as asked; the message is one line."""
 
 
 def _optuna():  # noqa: ANN202
@@ -171,10 +166,6 @@ def start(session: Session, study: Study, spec: StudySpec) -> None:
 _OWNER = f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
 
 
-class LeaseExpired(RuntimeError):
-    """This process's lease on a stream ran out mid-advance: another may hold it now; stop without writing."""
-
-
 def _lock(s: Session, tuner_id: int) -> bool:
     now = utcnow()
     res = s.execute(update(Tuner).where(
@@ -186,13 +177,13 @@ def _lock(s: Session, tuner_id: int) -> bool:
 
 
 def _renew(s: Session, tuner_id: int) -> None:
-    """Extend the lease before each write; LeaseExpired if it ran out meanwhile (another may hold it now)."""
+    """Extend the lease before each write; LeaseLost if it ran out meanwhile (another may hold it now)."""
     now = utcnow()
     res = s.execute(update(Tuner).where(Tuner.id == tuner_id, Tuner.lock_owner == _OWNER, Tuner.lock_until > now)
                     .values(lock_until=now + timedelta(seconds=STREAM_LEASE_S)))
     s.commit()
     if res.rowcount != 1:
-        raise LeaseExpired(f"tuner stream {tuner_id}: lease lost mid-advance")
+        raise LeaseLost(f"tuner stream {tuner_id}: lease lost mid-advance")
 
 
 def _unlock(s: Session, tuner_id: int) -> None:
@@ -248,7 +239,7 @@ def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | N
                 if study_id not in specs:
                     specs[study_id] = validate_spec(s.get(Study, study_id).spec, "stored tuning spec")
                 created += _advance_stream(s, tuner_id, specs[study_id])
-            except LeaseExpired as err:
+            except LeaseLost as err:
                 log.warning("%s; its new holder goes on", err)
             except Exception as err:  # noqa: BLE001 - one stream's trouble must not stop the others (or the worker)
                 line = str(err).splitlines()[0] if str(err) else type(err).__name__

@@ -34,7 +34,9 @@ from wqe.rl.checkpoint import RunCheckpoint
 from wqe.rl.config import ConfigError, MemberConfig, TrainConfig, describe_validation_error
 from wqe.store.engine import check_schema, database_url, make_engine, sessions
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
+from wqe.logs import configure_from_env
 from wqe.study import queue
+from wqe.study.errors import LeaseLost
 
 FLUSH_SECONDS = 2.0
 #: A worker process stopped by Ctrl-C exits with this code (the shell's 128 + SIGINT).
@@ -97,10 +99,6 @@ def checkpoint_settings(url: str | None, folder: str | None = None, every_s: flo
         raise ConfigError(f"the checkpoint interval must be 0 (off) or more seconds, got {every_s}")
     folder = folder or os.environ.get("WQE_CHECKPOINT_DIR") or default_checkpoint_folder(url)
     return CheckpointSettings(folder if every_s > 0 else None, float(every_s))
-
-
-class LeaseLost(RuntimeError):
-    """Another worker owns this run now (our lease expired); stop without writing."""
 
 
 def _finite(values: list[float]) -> list[float | None]:
@@ -582,11 +580,7 @@ def _in_session(session_factory, fn: Callable[..., T], *args: Any) -> T:
 
 def _worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1,
                  checkpoints: CheckpointSettings | None = None) -> None:
-    level = os.environ.get("WQE_LOG_LEVEL")
-    if level:  # a spawned process starts with no logging set up: use the parent's level and format
-        from wqe.cli import configure_logging
-
-        configure_logging(level)
+    configure_from_env()  # a spawned process starts with no logging set up
     try:
         work(url, study_ids, device=device, pack=pack, checkpoints=checkpoints)
     except KeyboardInterrupt:
