@@ -35,7 +35,7 @@ def tiny_spec(runs: int, steps: int) -> str:
 def new_study(url: str, spec_text: str, name: str = "s") -> int:
     """Migrate the database at ``url``, store a study from ``spec_text`` under ``name``; returns its id."""
     from wqe.store.engine import make_engine, sessions, upgrade
-    from wqe.study.queue import create_study
+    from wqe.study.create import create_study
     from wqe.study.spec import parse_spec
 
     engine = make_engine(url)

@@ -112,6 +112,7 @@ def test_every_shipped_spec_creates_and_trains(path, tmp_path):
     from wqe.store.engine import make_engine, sessions, upgrade
     from wqe.store.models import EpisodeReturn, Run, TestPoint
     from wqe.study import queue
+    from wqe.study.create import create_study
     from wqe.study.spec import check_envs, parse_spec
     from wqe.study.worker import CheckpointSettings, train_claimed
 
@@ -122,7 +123,7 @@ def test_every_shipped_spec_creates_and_trains(path, tmp_path):
     spec = parse_spec(path.read_text(), str(path))
     check_envs(spec, str(path))
     with factory() as s:
-        study = queue.create_study(s, path.stem, path.stem, path.read_text(), spec, {})
+        study = create_study(s, path.stem, path.stem, path.read_text(), spec, {})
         total = s.query(Run).filter(Run.study_id == study.id).count()
         assert total >= 1
         # A few hundred steps of its first run: shorten just that run (its config as stored otherwise).
@@ -131,6 +132,7 @@ def test_every_shipped_spec_creates_and_trains(path, tmp_path):
         first.steps_total = 300
         s.commit()
         claim = queue.claim(s, "smoke:1", [study.id])
+        s.commit()
     assert claim.run_id == first.id
     train_claimed(factory, [claim], "smoke:1", checkpoints=CheckpointSettings(None, 0.0))
     with factory() as s:

@@ -71,6 +71,7 @@ def test_postgres_claims_skip_locked_rows(pg_url):
         q = select(Run.id).where(Run.status == "pending").order_by(Run.id).limit(1).with_for_update(skip_locked=True)
         held = a.scalar(q)
         c = queue.claim(b, "b:1", [sid])
+        b.commit()  # the caller owns the transaction
         assert c is not None and c.run_id != held
         a.rollback()
     with S() as s:
@@ -126,6 +127,7 @@ def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
         s.execute(Run.__table__.update().values(status="pending"))  # as if reaped
         s.commit()
         new = queue.claim(s, "fresh:2")
+        s.commit()
     w = StoreWriter(S, old, "zombie:1")
     w.on_episode(EpisodeRecord(1, 100, -5.0))
     with pytest.raises(LeaseLost):

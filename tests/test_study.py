@@ -289,6 +289,7 @@ def test_claim_pack_takes_compatible_runs_of_one_ensemble_once(tmp_path):
     with Session() as s:
         for size in (5, 5, 5, 5):
             taken.append([c.run_id for c in claim_pack(s, f"w{len(taken)}", None, size)])
+            s.commit()  # the caller owns the transaction
     assert [len(t) for t in taken] == [5, 5, 1, 1]  # the odd run comes alone, after the 11 that pack together
     flat = [i for t in taken for i in t]
     assert len(set(flat)) == 12 and taken[3] == [odd.id]

@@ -82,7 +82,8 @@ def _export(url, study_name, table):
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     """The tiny tuning study, trained once by 2 worker processes in packs."""
-    from wqe.study.worker import CheckpointSettings, run_pool
+    from wqe.study.pool import run_pool
+    from wqe.study.worker import CheckpointSettings
 
     url = f"sqlite:///{tmp_path_factory.mktemp('tuning') / 'wqe.db'}"
     sid = new_study(url, tiny_tuning(), "tiny")
@@ -241,6 +242,7 @@ def test_a_trial_is_retried_after_its_worker_dies_and_told_once(tmp_path):
         s.execute(update(Run).where(Run.id != first).values(status="done", performance=-1.0))  # park the ensembles
         s.commit()
         c = queue.claim(s, ghost, [sid])
+        s.commit()  # the caller owns the transaction
     assert c.run_id == first
     # Retried: the next worker reaps the dead one's trial and trains it.
     work(url, [sid], checkpoints=CheckpointSettings(None, 0.0))
@@ -286,7 +288,8 @@ def test_a_trial_that_keeps_failing_is_told_failed_and_the_tuner_goes_on(tmp_pat
         s.execute(update(Run).where(Run.id != first).values(status="done", performance=-1.0))
         s.commit()
         queue.claim(s, "elsewhere:1", [sid])
-        queue.reap(s, max_attempts=1, now=queue.utcnow() + queue.timedelta(seconds=queue.LEASE_SECONDS + 1))
+        queue.reap(s, max_attempts=1, now=queue.utcnow() + timedelta(seconds=queue.LEASE_SECONDS + 1))
+        s.commit()  # the caller owns the transaction
         assert s.get(Run, first).status == "failed"
     assert tuning.advance(factory, [sid]) == 1  # told FAIL, and the next trial asked
     with factory() as s:
@@ -533,7 +536,8 @@ def test_a_tuning_study_on_postgresql_beside_optuna(pg_url):
     # The same machinery on PostgreSQL: wqe's and Optuna's tables in one database, 2 workers, records agree.
     from wqe.store.models import Run, Tuner, TuningRun
     from wqe.study.tuning import optuna_storage
-    from wqe.study.worker import CheckpointSettings, run_pool
+    from wqe.study.pool import run_pool
+    from wqe.study.worker import CheckpointSettings
 
     sid = new_study(pg_url, tiny_tuning(steps=300, tuners='["tpe+successive_halving"]', seeds=2, trials=2, retrain=1),
                     "pg")

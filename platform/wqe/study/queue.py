@@ -1,9 +1,10 @@
-"""The job queue in the store: create a study's runs, claim them atomically, lease, reap, count.
+"""The job queue in the store: claim runs atomically, lease, resume, finish, release, reap, count.
 
 A claim is a conditional UPDATE (``... WHERE id = :id AND status = 'pending'``) that exactly one worker can
 win, on any database. A claim is a lease: the worker renews ``lease_expires`` while it trains; the reaper puts
 runs whose lease expired (or whose local worker process is dead) back in the queue, up to ``max_attempts``,
-after which the run fails with the reason.
+after which the run fails with the reason. No function here commits: the caller's transaction
+(:func:`wqe.study.txn.transaction`) does, so a claim and what the caller records with it commit together.
 """
 
 from __future__ import annotations
@@ -12,66 +13,24 @@ import logging
 import os
 import socket
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from wqe.rl.config import PER_RUN_FIELDS
-from wqe.store.models import Ensemble, EpisodeReturn, Member, Run, Study, TestPoint, utcnow
+from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.errors import QueueError
-from wqe.study.spec import StudySpec, expand
+from wqe.study.lease import LEASE_SECONDS, RUN_LEASE
 from wqe.vocab import RunStatus
 
-#: Seconds a claim stays valid without renewal (``WQE_LEASE_SECONDS`` overrides; workers renew every quarter).
-LEASE_SECONDS = float(os.environ.get("WQE_LEASE_SECONDS", "120"))
+__all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "claim", "claim_pack", "finish", "get_study",
+           "packable", "pending_count", "reap", "release", "renew", "resume_at"]
 MAX_ATTEMPTS = int(os.environ.get("WQE_MAX_ATTEMPTS", "3"))
 #: Conditional-update rounds a claim tries before it gives up for now (only lost races use more than one).
 CLAIM_ROUNDS = 20
 log = logging.getLogger(__name__)
-
-
-def worker_id() -> str:
-    """This process's identity in the queue: ``host:pid``."""
-    return f"{socket.gethostname()}:{os.getpid()}"
-
-
-def create_study(session: Session, name: str, spec_name: str, spec_text: str, spec: StudySpec,
-                 overrides: dict[str, Any]) -> Study:
-    """Store a study with every ensemble, member and run; fails if the name is taken."""
-    if not name or "/" in name or any(ord(c) < 32 for c in name) or len(name) > 200:
-        raise QueueError(f"bad study name {name!r}: 1-200 characters, no '/' and no control characters")
-    if session.scalar(select(Study.id).where(Study.name == name)) is not None:
-        raise QueueError(f"study {name!r} already exists (use --name to create another copy)")
-    if spec.kind == "tuning":
-        from wqe.study import tuning
-
-        session.commit()  # Optuna's storage writes on its own connection: no transaction of ours may be open
-        tuning.check_free(session, name, spec)
-    plans, runs = expand(spec)
-    study = Study(name=name, spec_name=spec_name, spec_text=spec_text, spec=spec.model_dump(mode="json"),
-                  overrides=overrides)
-    session.add(study)
-    session.flush()
-    ens_rows = []
-    for plan in plans:
-        ens = Ensemble(study_id=study.id, env=plan.env, group_name=plan.group,
-                       members=[Member(position=i, config=m.model_dump(mode="json")) for i, m in enumerate(plan.members)])
-        session.add(ens)
-        ens_rows.append(ens)
-    session.flush()
-    session.add_all(Run(study_id=study.id, ensemble_id=ens_rows[r.ensemble].id, env=r.env, group_name=r.group,
-                        aggregation=r.aggregation, mode=r.mode, seed=r.seed, replicate=r.replicate,
-                        config=r.config, steps_total=r.config["steps"]) for r in runs)
-    if spec.kind == "tuning":
-        from wqe.study import tuning
-
-        session.commit()
-        tuning.start(session, study, spec)
-        return study
-    session.commit()
-    return study
 
 
 def get_study(session: Session, name: str) -> Study:
@@ -89,6 +48,16 @@ class Claim:
 
     run_id: int
     attempt: int
+
+
+def _attempt(c: Claim) -> tuple:
+    """Besides the owner, what makes the run still ours: the same attempt, still running."""
+    return (Run.attempts == c.attempt, Run.status == RunStatus.running)
+
+
+def _holds(c: Claim, worker: str) -> tuple:
+    """The conditions under which ``worker`` still holds claim ``c``."""
+    return (Run.id == c.run_id, Run.worker == worker, *_attempt(c))
 
 
 def packable(a: dict[str, Any], b: dict[str, Any]) -> bool:
@@ -131,7 +100,7 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
     PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent workers pick different rows without
     waiting. SQLite: the transaction starts with ``BEGIN IMMEDIATE`` (one writer at a time, briefly). Both
     then update each row conditionally, which stays correct on any other database too. Returns [] when
-    nothing is pending.
+    nothing is pending. The caller commits (the claim holds SQLite's write lock until then).
     """
     dialect = session.get_bind().dialect.name
     for _ in range(CLAIM_ROUNDS):
@@ -168,10 +137,9 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
         now = utcnow()
         won = []
         for run_id in ids:
-            res = session.execute(update(Run).where(Run.id == run_id, Run.status == RunStatus.pending).values(
-                status=RunStatus.running, worker=worker, attempts=Run.attempts + 1, started_at=now,
-                lease_expires=now + timedelta(seconds=LEASE_SECONDS), progress_step=0, error=None))
-            if res.rowcount == 1:
+            if RUN_LEASE.grant(session, run_id, worker, Run.status == RunStatus.pending, now=now,
+                               status=RunStatus.running, attempts=Run.attempts + 1, started_at=now, progress_step=0,
+                               error=None):
                 won.append(run_id)
         if won:
             break
@@ -179,7 +147,6 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
     else:
         return []
     attempts = dict(session.execute(select(Run.id, Run.attempts).where(Run.id.in_(won))).all())
-    session.commit()
     # What an earlier attempt stored stays until the worker knows where the run resumes (:func:`resume_at`).
     return [Claim(run_id, int(attempts[run_id])) for run_id in won]
 
@@ -191,10 +158,8 @@ def resume_at(session: Session, c: Claim, worker: str, episodes: int = 0, tests:
     resumed run's points are replaced, never duplicated. True if so; None if the store does not hold all the
     points the checkpoint covers (a checkpoint ahead of the database: then every point is dropped and the run
     must start clean); False (nothing changed) if the run is not ours."""
-    res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                            Run.status == RunStatus.running).values(progress_step=step))
+    res = session.execute(update(Run).where(*_holds(c, worker)).values(progress_step=step))
     if res.rowcount != 1:
-        session.rollback()
         return False
     held = (session.scalar(select(func.count()).select_from(EpisodeReturn).where(
                 EpisodeReturn.run_id == c.run_id, EpisodeReturn.episode <= episodes)),
@@ -206,18 +171,13 @@ def resume_at(session: Session, c: Claim, worker: str, episodes: int = 0, tests:
         session.execute(update(Run).where(Run.id == c.run_id).values(progress_step=0))
     session.execute(delete(EpisodeReturn).where(EpisodeReturn.run_id == c.run_id, EpisodeReturn.episode > episodes))
     session.execute(delete(TestPoint).where(TestPoint.run_id == c.run_id, TestPoint.idx >= tests))
-    session.commit()
     return True if whole else None
 
 
 def renew(session: Session, c: Claim, worker: str, progress_step: int | None = None) -> bool:
     """Extend the lease (and record progress); False if this worker no longer owns the run."""
-    values: dict[str, Any] = {"lease_expires": utcnow() + timedelta(seconds=LEASE_SECONDS)}
-    if progress_step is not None:
-        values["progress_step"] = progress_step
-    res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                            Run.status == RunStatus.running).values(**values))
-    return res.rowcount == 1
+    values: dict[str, Any] = {} if progress_step is None else {"progress_step": progress_step}
+    return RUN_LEASE.renew(session, c.run_id, worker, *_attempt(c), **values)
 
 
 def finish(session: Session, c: Claim, worker: str, performance: float | None, error: str | None = None,
@@ -228,20 +188,15 @@ def finish(session: Session, c: Claim, worker: str, performance: float | None, e
     extra: dict[str, Any] = {"progress_step": pruned_at} if pruned_at is not None else {}
     if compute_seconds is not None:
         extra["compute_seconds"] = compute_seconds
-    res = session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                            Run.status == RunStatus.running).values(
-        status=status, performance=performance, error=error, finished_at=utcnow(), lease_expires=None, **extra))
-    session.commit()
-    return res.rowcount == 1
+    return RUN_LEASE.end(session, c.run_id, worker, *_attempt(c), keep_owner=True, status=status,
+                         performance=performance, error=error, finished_at=utcnow(), **extra)
 
 
 def release(session: Session, c: Claim, worker: str) -> None:
     """Give a run back to the queue unfinished (Ctrl-C): it resumes from its checkpoint (or restarts clean),
     the attempt not counted."""
-    session.execute(update(Run).where(Run.id == c.run_id, Run.worker == worker, Run.attempts == c.attempt,
-                                      Run.status == RunStatus.running).values(
-        status=RunStatus.pending, worker=None, lease_expires=None, attempts=Run.attempts - 1, progress_step=0))
-    session.commit()
+    RUN_LEASE.end(session, c.run_id, worker, *_attempt(c), status=RunStatus.pending, attempts=Run.attempts - 1,
+                  progress_step=0)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -279,7 +234,7 @@ def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | Non
             log.info("run %d back in the queue: %s (worker %s)", run.id, reason, run.worker)
             run.status, run.worker, run.lease_expires, run.progress_step = RunStatus.pending, None, None, 0
         count += 1
-    session.commit()
+    session.flush()
     return count
 
 

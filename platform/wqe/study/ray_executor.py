@@ -26,8 +26,11 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
-from wqe.study import queue
-from wqe.study.worker import CheckpointSettings, _in_session, checkpoint_settings, with_retry
+from wqe.study import queue, remaining
+from wqe.study.executors import Executor
+from wqe.study.lease import owner_id
+from wqe.study.txn import transaction
+from wqe.study.worker import CheckpointSettings, checkpoint_settings
 
 #: Dead or failed workers the driver replaces, per worker asked for, before it gives up.
 MAX_RESTARTS = 3
@@ -79,7 +82,7 @@ class RayWorker:
         """This actor's worker id in the queue (``host:pid``) and its Ray node."""
         import ray
 
-        return queue.worker_id(), ray.get_runtime_context().get_node_id()
+        return owner_id(), ray.get_runtime_context().get_node_id()
 
     def work(self, url: str, study_ids: list[int] | None, device: str, pack: int,
              checkpoints: CheckpointSettings | None) -> int:
@@ -98,8 +101,10 @@ class RayWorker:
         self._stop.set()
 
 
-class RayExecutor:
+class RayExecutor(Executor):
     """A study's workers as Ray actors: start them, watch them, replace the dead, stop them."""
+
+    where = " on Ray"
 
     def __init__(self, url: str, study_ids: list[int] | None, workers: int | None = None, address: str | None = None,
                  gpus_per_worker: float = 0.0, cpus_per_worker: float = 1.0, device: str = "cpu", pack: int = 1,
@@ -173,34 +178,13 @@ class RayExecutor:
 
     def _open_runs(self) -> int:
         """Runs of the study not yet over (pending, or running anywhere), plus one while a tuner may queue more."""
-        from sqlalchemy import func, select
+        return transaction(self._sessions, remaining.open_runs, self.study_ids, what="counting open runs")
 
-        from wqe.store.models import Run
-        from wqe.vocab import RunStatus
-
-        from wqe.study import tuning
-
-        def count(s) -> int:  # noqa: ANN001
-            q = select(func.count()).select_from(Run).where(Run.status.in_([RunStatus.pending, RunStatus.running]))
-            if self.study_ids is not None:
-                q = q.where(Run.study_id.in_(self.study_ids))
-            # A tuning stream still to queue runs counts as open: its next trials come when the last are told.
-            return int(s.scalar(q)) + int(tuning.in_progress(s, self.study_ids))
-
-        return with_retry(lambda: _in_session(self._sessions, count), "counting open runs")
-
-    def _pending(self) -> int:
-        return with_retry(lambda: _in_session(self._sessions, queue.pending_count, self.study_ids),
-                          "counting pending runs")
-
-    def _tuning(self) -> bool:
-        from wqe.study import tuning
-
-        return with_retry(lambda: _in_session(self._sessions, tuning.in_progress, self.study_ids), "checking the tuners")
+    def _work_left(self) -> bool:
+        return transaction(self._sessions, remaining.work_left, self.study_ids, what="counting pending runs")
 
     def _reap(self, dead: set[str]) -> None:
-        with_retry(lambda: _in_session(self._sessions, queue.reap, queue.MAX_ATTEMPTS, None, dead),
-                   "reaping dead workers")
+        transaction(self._sessions, queue.reap, queue.MAX_ATTEMPTS, None, dead, what="reaping dead workers")
 
     def _bury(self, actor: Any, where: Any) -> None:
         # Kill it first (a worker Ray calls unavailable may still be alive), then hand its runs back.
@@ -241,7 +225,7 @@ class RayExecutor:
                     if self.failures > MAX_RESTARTS * self.workers:
                         raise RayWorkersFailed(f"Ray workers died or failed {self.failures} times; "
                                                f"{self._open_runs()} runs are not finished (see the log)")
-                    if self._pending() or self._tuning():
+                    if self._work_left():
                         self._start()
                 if not done and self._calls and not self._open_runs():
                     break  # every run is over: actors still waiting for room on the cluster are not needed

@@ -1,0 +1,5 @@
+"""``python -m wqe.cli``: the ``platform`` command."""
+
+from wqe.cli import main
+
+main()

@@ -1,0 +1,248 @@
+"""``platform study ...`` and ``platform db ...``: each command parses, calls the study layer, prints."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Literal, Optional
+
+import typer
+
+from wqe.cli.common import (CKPT_DIR_HELP, CKPT_EVERY_HELP, DB_HELP, PACK_HELP, checkpoint_options, fail,
+                            find_study, open_store, worker_count)
+from wqe.cli.render import live_table, print_status, status_dict
+
+study_app = typer.Typer(no_args_is_help=True, help="Create, run, inspect and export hyperparameter studies.")
+db_app = typer.Typer(no_args_is_help=True, help="Database schema management.")
+
+
+@db_app.command("upgrade")
+def db_upgrade(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """Create or migrate the database schema to this version (the one schema owner)."""
+    from wqe.store.engine import current_revision
+
+    engine, _ = open_store(db, migrate=True)
+    typer.echo(f"schema at revision {current_revision(engine)}")
+
+
+@study_app.command("create")
+def study_create(
+    spec: str = typer.Argument(..., help="spec name (studies/NAME.toml) or path to a .toml file"),
+    name: Optional[str] = typer.Option(None, help="store the study under this name (default: the spec's)"),
+    steps: Optional[int] = typer.Option(None, min=1, help="override steps per run (every env)"),
+    runs: Optional[int] = typer.Option(None, min=1, help="override runs per cell (every env)"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Expand a study spec into ensembles and runs and store them (sampling random ensembles)."""
+    from wqe.study.create import create_study, load_spec
+    from wqe.study.errors import QueueError
+    from wqe.study.spec import SpecError
+    from wqe.study.status import counts
+
+    try:
+        path, text, parsed = load_spec(spec, steps=steps, runs=runs)
+    except SpecError as err:
+        fail(str(err))
+    overrides = {k: v for k, v in (("steps", steps), ("runs", runs), ("name", name)) if v is not None}
+    _, session_factory = open_store(db, migrate=True)
+    with session_factory() as s:
+        try:
+            study = create_study(s, name or path.stem, path.stem, text, parsed, overrides)
+        except QueueError as err:
+            fail(str(err))
+        c = counts(s, study.id)
+    typer.echo(f"created study {study.name!r}: {c['total']} runs")
+
+
+@study_app.command("run")
+def study_run(
+    name: str = typer.Argument(..., help="study name"),
+    workers: int = typer.Option(0, min=0, help="worker processes (default and cap: the machine's cores)"),
+    oversubscribe: bool = typer.Option(False, help="allow more worker processes than cores (e.g. GPU workers "
+                                       "that wait on the device)"),
+    device: str = typer.Option("cpu", help="cpu or cuda for the workers"),
+    pack: int = typer.Option(8, min=1, help=PACK_HELP + "; at most pending runs / workers"),
+    checkpoint_every: Optional[float] = typer.Option(None, min=0, help=CKPT_EVERY_HELP),
+    checkpoint_dir: Optional[str] = typer.Option(None, help=CKPT_DIR_HELP),
+    executor: Literal["local", "ray"] = typer.Option("local", help="local: worker processes on this machine; "
+                                                     "ray: Ray actors on a Ray cluster (the ray extra)"),
+    address: Optional[str] = typer.Option(None, help="Ray cluster to join (auto, ray://host:10001); default: "
+                                          "start a local one (--executor ray)"),
+    gpus_per_worker: float = typer.Option(0.0, min=0, help="GPUs (a fraction shares one) each Ray worker asks "
+                                          "for; above 0 the workers train on cuda (--executor ray)"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Train a study's unfinished runs with a pool of workers (local processes or Ray actors), showing live
+    progress."""
+    from wqe.store.engine import database_url
+    from wqe.study.launch import local_executor, prepare_run
+    from wqe.study.remaining import pack_size
+
+    _, session_factory = open_store(db, migrate=True)
+    study = find_study(session_factory, name)
+    checkpoints = checkpoint_options(db, checkpoint_dir, checkpoint_every)
+    expected = prepare_run(session_factory, study)
+    pool = None
+    if executor == "ray" and expected:
+        pool = _ray(database_url(db), study.id, workers or None, address, gpus_per_worker, device, checkpoints)
+    n_workers = pool.workers if pool is not None else worker_count(workers, oversubscribe)
+    pack = pack_size(pack, expected, n_workers)
+    if expected == 0:
+        typer.echo(f"study {study.name!r} has no pending runs")
+        print_status(session_factory, study)
+        return
+    if pool is None:
+        pool = local_executor(database_url(db), [study.id], n_workers, device, pack, checkpoints)
+    pool.pack = pack
+    _run_live(session_factory, study, pool)
+    typer.echo("")
+    print_status(session_factory, study)
+
+
+def _run_live(session_factory, study, pool) -> None:  # noqa: ANN001
+    """Run the executor under the live table; Ctrl-C stops it (exit code 130), a failed Ray pool is one line."""
+    from rich.live import Live
+
+    def render():  # noqa: ANN202
+        return live_table(session_factory, study, pool.workers, pool.where, pool.pack)
+
+    try:
+        with Live(render(), refresh_per_second=2, transient=False) as live:
+            try:
+                pool.run(on_tick=lambda: live.update(render()))
+            except RuntimeError as err:  # RayWorkersFailed, or the database gone for good
+                if pool.where == "":
+                    raise
+                fail(str(err).splitlines()[0])
+    except KeyboardInterrupt:
+        typer.echo("\nstopped: unfinished runs went back to the queue; run this command again to resume")
+        raise typer.Exit(130)
+    finally:
+        pool.close()
+
+
+def _ray(url: str, study_id: int, workers: Optional[int], address: Optional[str], gpus: float, device: str,
+         checkpoints):  # noqa: ANN001, ANN202
+    """The study's workers as Ray actors, or a one-line error (no Ray, a cluster that does not answer)."""
+    from wqe.study.launch import ray_executor
+
+    try:
+        from wqe.study.ray_executor import RayMissing
+    except ImportError as err:  # pragma: no cover
+        fail(str(err))
+    try:
+        return ray_executor(url, [study_id], workers, address, gpus, device, checkpoints)
+    except RayMissing as err:
+        fail(str(err))
+    except (ConnectionError, ValueError, RuntimeError) as err:
+        fail(f"cannot use the Ray cluster {address or '(local)'}: {str(err).splitlines()[0] if str(err) else err}")
+
+
+@study_app.command("list")
+def study_list(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> None:
+    """List the studies in the database with their progress."""
+    from sqlalchemy import select
+
+    from wqe.store.models import Study
+    from wqe.study.status import counts
+
+    _, session_factory = open_store(db)
+    with session_factory() as s:
+        studies = s.scalars(select(Study).order_by(Study.id)).all()
+        if not studies:
+            typer.echo("no studies")
+        for st in studies:
+            c = counts(s, st.id)
+            typer.echo(f"{st.name:<30} spec {st.spec_name:<20} {c['done']}/{c['total']} done, "
+                       f"{c['running']} running, {c['failed']} failed")
+
+
+@study_app.command("status")
+def study_status(
+    name: str = typer.Argument(..., help="study name"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Show a study's progress and its failed runs."""
+    _, session_factory = open_store(db)
+    study = find_study(session_factory, name)
+    if as_json:
+        typer.echo(json.dumps(status_dict(session_factory, study), indent=1))
+    else:
+        print_status(session_factory, study)
+
+
+@study_app.command("copy")
+def study_copy(
+    name: str = typer.Argument(..., help="study name"),
+    source: str = typer.Option(..., "--from", help="database URL the study is in"),
+    dest: str = typer.Option(..., "--to", help="database URL to copy it into (its schema is created if needed)"),
+) -> None:
+    """Copy a study (spec, runs, members, curves, W traces, states) to another database, checked row by row."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from wqe.study.errors import QueueError
+    from wqe.study.transfer import copy_study
+
+    _, src = open_store(source)
+    _, dst = open_store(dest, migrate=True)
+    with src() as a, dst() as b:
+        try:
+            report = copy_study(a, b, name)
+        except QueueError as err:
+            fail(str(err))
+        except SQLAlchemyError as err:  # the destination's transaction was rolled back: nothing was written
+            why = str(getattr(err, "orig", None) or err).splitlines()[0]
+            fail(f"copy of study {name!r} failed, nothing was written: {why}")
+    c = report.counts
+    typer.echo(f"copied study {name!r}: {c['runs']} runs, {c['ensembles']} ensembles, {c['members']} members, "
+               f"{c['episode_returns']} episode returns, {c['test_points']} test points; counts match"
+               + ("" if report.kept_ids else "; ids were taken there, so rows got new ids")
+               + (f"; {report.requeued} running runs copied as pending" if report.requeued else ""))
+
+
+@study_app.command("export")
+def study_export(
+    name: str = typer.Argument(..., help="study name"),
+    table: str = typer.Option(..., help="one of the export tables (docs/studies.md): regret, regret_groups, "
+                              "final, paired, robust, curves, weights, tuning, trials (tuning studies)"),
+    out: str = typer.Option(..., help="CSV file to write, or - for stdout"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Export a study table as CSV (column names in docs/studies.md)."""
+    from wqe.analysis import tables as T  # noqa: N812
+
+    if table not in T.EXPORTS:
+        fail(f"unknown table {table!r}: choose one of {', '.join(T.EXPORTS)}")
+    _, session_factory = open_store(db)
+    study = find_study(session_factory, name)
+    with session_factory() as s:
+        columns, rows = T.export_table(s, study, table)
+    fh = sys.stdout if out == "-" else open(out, "w", newline="")
+    try:
+        T.write_csv(fh, columns, rows)
+    finally:
+        if fh is not sys.stdout:
+            fh.close()
+    if out != "-":
+        typer.echo(f"wrote {len(rows)} rows to {out}")
+
+
+@study_app.command("report")
+def study_report(
+    name: str = typer.Argument(..., help="study name"),
+    out: Path = typer.Option(..., help="folder to write into (created if needed)"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Write a study's tables (Markdown and CSV) and figures (SVG and PNG) into a folder, with an index."""
+    from wqe.report import write_report
+
+    _, session_factory = open_store(db)
+    study = find_study(session_factory, name)
+    with session_factory() as s:
+        try:
+            files = write_report(s, study, out)
+        except OSError as err:
+            fail(f"cannot write the report into {out}: {err.strerror or err}")
+    typer.echo(f"wrote {len(files)} files to {out} (index: {out / 'README.md'})")

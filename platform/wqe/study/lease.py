@@ -1,0 +1,72 @@
+"""Leases: the one way a process holds a row of the store (a run it trains, a tuner stream it advances).
+
+A lease is a conditional UPDATE that exactly one process can win, on any database: the row gets the owner's id
+and an expiry time; the owner renews it while it works; whoever finds it expired may take the row over (the
+reaper for runs, the next advance for streams). Every write a holder makes is conditional on still holding
+it, so a holder whose lease ran out stops without writing. These functions never commit: the caller's
+transaction (:func:`wqe.study.txn.transaction`) does.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import ColumnElement, update
+from sqlalchemy.orm import InstrumentedAttribute, Session
+
+from wqe.store.models import Run, Tuner, utcnow
+
+#: Seconds a run's claim stays valid without renewal (``WQE_LEASE_SECONDS``; its heartbeat renews every quarter).
+LEASE_SECONDS = float(os.environ.get("WQE_LEASE_SECONDS", "120"))
+#: Seconds a tuner stream's lease lasts: one advance takes well under a second; a holder that died lets go after it.
+STREAM_LEASE_S = 60.0
+
+
+def owner_id() -> str:
+    """This process's identity as a lease holder: ``host:pid`` (the reaper tells a dead local worker by it)."""
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@dataclass(frozen=True)
+class Lease:
+    """Which columns of which table hold a lease (its owner and its expiry), and how long one lasts."""
+
+    table: Any
+    owner: InstrumentedAttribute
+    expires: InstrumentedAttribute
+    seconds: float
+
+    def _update(self, row_id: int, *where: ColumnElement[bool]):  # noqa: ANN202
+        return update(self.table).where(self.table.id == row_id, *where)
+
+    def grant(self, session: Session, row_id: int, owner: str, *where: ColumnElement[bool],
+              now: datetime | None = None, **values: Any) -> bool:
+        """Give the row to ``owner`` if ``where`` holds (e.g. it is pending, or its lease is free); True if won."""
+        now = now or utcnow()
+        values = {self.owner.key: owner, self.expires.key: now + timedelta(seconds=self.seconds), **values}
+        res = session.execute(self._update(row_id, *where).values(**values))
+        return res.rowcount == 1
+
+    def renew(self, session: Session, row_id: int, owner: str, *where: ColumnElement[bool], **values: Any) -> bool:
+        """Extend ``owner``'s lease (and write ``values``) if it still holds the row; False if it does not."""
+        values = {self.expires.key: utcnow() + timedelta(seconds=self.seconds), **values}
+        res = session.execute(self._update(row_id, self.owner == owner, *where).values(**values))
+        return res.rowcount == 1
+
+    def end(self, session: Session, row_id: int, owner: str, *where: ColumnElement[bool], keep_owner: bool = False,
+            **values: Any) -> bool:
+        """End ``owner``'s lease (writing ``values``; the owner stays recorded with ``keep_owner``); False if it
+        did not hold the row."""
+        cleared = {self.expires.key: None} if keep_owner else {self.owner.key: None, self.expires.key: None}
+        res = session.execute(self._update(row_id, self.owner == owner, *where).values(**cleared, **values))
+        return res.rowcount == 1
+
+
+#: A run's lease: ``runs.worker`` until ``runs.lease_expires`` (granted by a claim).
+RUN_LEASE = Lease(Run, Run.worker, Run.lease_expires, LEASE_SECONDS)
+#: A tuner stream's lease: ``wqe_tuners.lock_owner`` until ``lock_until`` (taken by whoever advances it).
+STREAM_LEASE = Lease(Tuner, Tuner.lock_owner, Tuner.lock_until, STREAM_LEASE_S)

@@ -1,0 +1,122 @@
+"""The local executor: worker processes on this machine, spawned, watched, replaced and stopped."""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing as mp
+import os
+import signal
+import sys
+import time
+from typing import Callable
+
+from wqe.logs import configure_from_env
+from wqe.store.engine import make_engine, sessions
+from wqe.study import queue, remaining
+from wqe.study.executors import Executor
+from wqe.study.lease import LEASE_SECONDS
+from wqe.study.txn import transaction
+from wqe.study.worker import CheckpointSettings, work
+
+#: A worker process stopped by Ctrl-C exits with this code (the shell's 128 + SIGINT).
+INTERRUPTED = 130
+#: Seconds the pool waits for interrupted workers to checkpoint and give their runs back, twice.
+STOP_GRACE_S = 30.0
+log = logging.getLogger(__name__)
+
+
+def worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1,
+                checkpoints: CheckpointSettings | None = None) -> None:
+    """The body of a spawned worker process; exits with :data:`INTERRUPTED` if it was stopped."""
+    configure_from_env()  # a spawned process starts with no logging set up
+    try:
+        work(url, study_ids, device=device, pack=pack, checkpoints=checkpoints)
+    except KeyboardInterrupt:
+        sys.exit(INTERRUPTED)  # its runs went back to the queue; tell the pool it was stopped, not done
+
+
+class LocalPool(Executor):
+    """``workers`` worker processes on this machine (spawned, one torch thread each)."""
+
+    def __init__(self, url: str, study_ids: list[int] | None, workers: int, device: str = "cpu", pack: int = 1,
+                 checkpoints: CheckpointSettings | None = None) -> None:
+        self.url, self.study_ids, self.workers, self.device, self.pack = url, study_ids, workers, device, pack
+        self.checkpoints = checkpoints
+        self.sessions = sessions(make_engine(url))
+        self.ctx = mp.get_context("spawn")
+        self.procs: list[mp.Process] = []
+
+    def start(self) -> mp.Process:
+        """Spawn one more worker process."""
+        p = self.ctx.Process(target=worker_main, args=(self.url, self.study_ids, self.device, self.pack,
+                                                       self.checkpoints), daemon=False)
+        p.start()
+        self.procs.append(p)
+        return p
+
+    def run(self, on_tick: Callable[[], None] | None = None, tick_s: float = 1.0) -> int:
+        """Start the workers and wait for the queue to drain (see :func:`run_pool`)."""
+        for _ in range(self.workers):
+            self.start()
+        last_reap = time.monotonic()
+        try:
+            while self.procs:
+                time.sleep(tick_s)
+                if on_tick:
+                    on_tick()
+                if time.monotonic() - last_reap > LEASE_SECONDS / 2:
+                    transaction(self.sessions, queue.reap, what="reaping expired leases")
+                    last_reap = time.monotonic()
+                if self.watch():
+                    log.info("a worker was interrupted: stopping the pool")
+                    raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            self.stop()
+            raise
+        finally:
+            for p in self.procs:
+                if p.is_alive():
+                    p.terminate()
+            if on_tick:
+                on_tick()
+        return 0
+
+    def watch(self) -> bool:
+        """Drop the workers that ended, reap and replace the dead while work is left; True if one was stopped
+        by Ctrl-C (on a busy machine the pool must never mistake its interrupted workers for a drained queue)."""
+        procs, self.procs, interrupted = self.procs, [], False
+        for p in procs:
+            if p.is_alive():
+                self.procs.append(p)
+            elif p.exitcode == INTERRUPTED:
+                interrupted = True
+            elif p.exitcode not in (0, None):
+                log.warning("worker process %d died (exit code %s); reaping its runs", p.pid, p.exitcode)
+                transaction(self.sessions, queue.reap, what="reaping a dead worker's runs")
+                if transaction(self.sessions, remaining.work_left, self.study_ids, what="counting pending runs"):
+                    self.start()
+        return interrupted
+
+    def stop(self) -> None:
+        """The workers saw the same Ctrl-C: each saves its runs' checkpoints and gives them back (a pack of big
+        replay buffers takes seconds); a second SIGINT would cut that short, so it waits for them first."""
+        deadline = time.monotonic() + STOP_GRACE_S
+        for p in self.procs:
+            p.join(timeout=max(0.0, deadline - time.monotonic()))
+        for p in self.procs:  # one that did not (it was not in the terminal's process group): ask it to
+            if p.is_alive():
+                os.kill(p.pid, signal.SIGINT)
+        for p in self.procs:
+            p.join(timeout=STOP_GRACE_S)
+
+
+def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = "cpu",
+             on_tick: Callable[[], None] | None = None, tick_s: float = 1.0, pack: int = 1,
+             checkpoints: CheckpointSettings | None = None) -> None:
+    """Start ``workers`` local worker processes on the studies and wait for the queue to drain.
+
+    ``on_tick`` is called about every ``tick_s`` seconds (the live progress display). A worker that dies is
+    reaped at once (its run goes back to the queue) and replaced while work remains. A worker stopped by
+    Ctrl-C stops the pool (KeyboardInterrupt), even if this process did not see the signal itself.
+    """
+    LocalPool(url, study_ids, workers, device, pack, checkpoints).run(on_tick, tick_s)
