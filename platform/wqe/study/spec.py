@@ -5,11 +5,9 @@ members sampled from Table 1), the aggregations, the training modes, runs per ce
 interval, the metric window, and whether to add the best-single baseline. ``runs`` and ``steps`` are a number
 or a table per env (``steps = {pendulum = 200000, halfcheetah = 1200000}``).
 
-Seeds: replicate ``r`` of every cell of a preset or inline group trains with seed ``seed * 100000 + r``, so
-cells that are compared on the same ensemble also share initial weights and random streams (common random
-numbers), which makes the paired comparison between aggregations sharper. Random ensembles are independent
-draws, so each gets its own seeds: replicate ``r`` of ensemble ``k`` trains with ``seed * 100000 + k * runs +
-r``; the aggregations and modes of one ensemble still share them (the paired design).
+Seeds: every formula is in :mod:`wqe.study.seeds`. Replicate ``r`` of every cell of a preset or inline group
+trains with seed ``seed * 100000 + r`` (common random numbers: the paired comparison between aggregations is
+sharper); random ensembles are independent draws, each with its own seeds (``seed * 100000 + k * runs + r``).
 """
 
 from __future__ import annotations
@@ -25,6 +23,7 @@ from wqe.envs import action_half_range, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
+from wqe.study.seeds import SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, TUNING_STREAMS, run_seed
 from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, STRATEGIES, Mode, Strategy, aggregation_labels, strategy_of
 
 if sys.version_info >= (3, 11):
@@ -32,12 +31,6 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-SEED_STRIDE = 100_000
-#: Seeds of a tuning study within its block of SEED_STRIDE: the random ensembles' runs take the first
-#: TRIAL_SEEDS; tuner stream k's trials take TRIAL_SEEDS + k * SEED_BLOCK + trial number; retrain r of stream k's
-#: best trial takes RETRAIN_SEEDS + k * SEED_BLOCK + r: never a seed any trial or ensemble run used.
-TRIAL_SEEDS, SEED_BLOCK, TUNING_STREAMS = 20_000, 1_000, 40
-RETRAIN_SEEDS = TRIAL_SEEDS + TUNING_STREAMS * SEED_BLOCK
 #: Random ensembles are the groups random-00, random-01, ... of their study.
 
 
@@ -391,9 +384,9 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
     def add(ix: int, plan: EnsemblePlan, aggregation: str, mode: str) -> None:
         n_runs = spec.runs_for(plan.env)
         # Random ensembles are independent draws: each its own seeds. Preset and inline groups share them.
-        offset = (ix - first_of_env[plan.env]) * n_runs if random and plan.group != BEST_SINGLE else 0
+        draw = ix - first_of_env[plan.env] if random and plan.group != BEST_SINGLE else 0
         for r in range(n_runs):
-            seed = spec.seed * SEED_STRIDE + offset + r
+            seed = run_seed(spec.seed, r, draw, n_runs)
             cfg = run_config(spec, plan.env, aggregation, mode, seed)
             runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
 

@@ -51,8 +51,8 @@ from wqe.measure import performance
 from wqe.study.errors import LeaseLost, TuningError
 from wqe.store.engine import sessions
 from wqe.store.models import Ensemble, Member, Run, Study, TestPoint, Tuner, TuningRun, utcnow
-from wqe.study.spec import (RETRAIN_SEEDS, SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, StudySpec, run_config,
-                            validate_spec)
+from wqe.study import seeds
+from wqe.study.spec import StudySpec, run_config, validate_spec
 from wqe.vocab import BEST_PREFIX, SINGLE, TRIAL_PREFIX, RunStatus
 
 #: Seconds a stream's lease lasts: one advance takes well under a second; a holder that died lets go after it.
@@ -126,12 +126,6 @@ def make_pruner(tuner: str, spec: StudySpec):  # noqa: ANN201
     if kind == "successive_halving":
         return optuna.pruners.SuccessiveHalvingPruner(min_resource=low, reduction_factor=t.reduction_factor)
     return optuna.pruners.NopPruner()
-
-
-def _ask_seed(spec: StudySpec, stream_ix: int, number: int) -> int:
-    # A sampler is made again for every ask (asks happen in whichever worker advances), seeded by the stream
-    # and the trial number: a fixed seed would repeat its first draw at every ask.
-    return (spec.seed * SEED_STRIDE + TRIAL_SEEDS + stream_ix * SEED_BLOCK + number) * 7919 + 1
 
 
 def check_free(session: Session, name: str, spec: StudySpec) -> None:
@@ -326,7 +320,7 @@ def _advance_stream(s: Session, tuner_id: int, spec: StudySpec) -> int:
     if asked < budget and (not running or top_up):
         for _ in range(min(p - asked % p, budget - asked)):
             _renew(s, t.id)
-            ostudy.sampler = _sampler(t.tuner, _ask_seed(spec, stream_ix, asked), spec)
+            ostudy.sampler = _sampler(t.tuner, seeds.ask_seed(spec.seed, stream_ix, asked), spec)
             trial = ostudy.ask(dists)
             _queue_trial(s, t, spec, stream_ix, trial.number, trial._trial_id, {**constants, **trial.params})
             asked += 1
@@ -363,7 +357,7 @@ def _queue_trial(s: Session, t: Tuner, spec: StudySpec, stream_ix: int, number: 
                    members=[Member(position=0, config=member.model_dump(mode="json"))])
     s.add(ens)
     s.flush()
-    seed = spec.seed * SEED_STRIDE + TRIAL_SEEDS + stream_ix * SEED_BLOCK + number
+    seed = seeds.trial_seed(spec.seed, stream_ix, number)
     cfg = run_config(spec, env, SINGLE, "online", seed)
     run = Run(study_id=t.study_id, ensemble_id=ens.id, env=env, group_name=ens.group_name, aggregation=SINGLE,
               mode="online", seed=seed, replicate=number, config=cfg, steps_total=cfg["steps"])
@@ -379,7 +373,7 @@ def _queue_retrains(s: Session, t: Tuner, spec: StudySpec, stream_ix: int, numbe
                     ensemble_id: int) -> int:
     env = spec.envs[0]
     for r in range(spec.tuning.retrain):
-        seed = spec.seed * SEED_STRIDE + RETRAIN_SEEDS + stream_ix * SEED_BLOCK + r
+        seed = seeds.retrain_seed(spec.seed, stream_ix, r)
         cfg = run_config(spec, env, SINGLE, "online", seed)
         run = Run(study_id=t.study_id, ensemble_id=ensemble_id, env=env, group_name=BEST_PREFIX + t.tuner,
                   aggregation=SINGLE, mode="online", seed=seed, replicate=r, config=cfg, steps_total=cfg["steps"])
