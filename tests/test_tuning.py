@@ -503,7 +503,7 @@ def test_pruned_trials_stop_early_are_stored_pruned_and_told_pruned(tmp_path, mo
     # A pruner that always prunes, in the worker and in the tuner: every trial stops at its first test after
     # step 0, is stored as pruned with the steps it trained, and Optuna holds it PRUNED with that report.
     from wqe.store.models import Run, TestPoint, Tuner, TuningRun
-    from wqe.study import tuning
+    from wqe.study.tuning import adapter as tuning
     from wqe.study.worker import CheckpointSettings, work
 
     class Always(optuna.pruners.BasePruner):

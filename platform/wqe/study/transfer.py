@@ -107,15 +107,14 @@ def copy_study(source: Session, dest: Session, name: str) -> CopyReport:
     # queued in the destination by its next advance).
     known = {(tr["tuner_id"], tr["number"]) for tr in tuning_runs if tr["role"] == "trial"}
     if tuners:
-        from wqe.study import tuning
+        from wqe.study.tuning import adapter
 
-        optuna = tuning._optuna()
-        store = tuning.optuna_storage(tuning.storage_url(dest))
+        url = adapter.storage_url(dest)
         for t in tuners:
-            for ft in optuna.load_study(study_name=t["optuna_study"], storage=store).get_trials(deepcopy=False):
-                if (t["id"], ft.number) not in known and ft.state != optuna.trial.TrialState.RUNNING:
+            for number in adapter.ended_trials(url, t["optuna_study"]):
+                if (t["id"], number) not in known:
                     _delete_optuna(dest, list(trial_ids))
-                    raise QueueError(f"study {name!r} changed while it was copied (trial {ft.number} of "
+                    raise QueueError(f"study {name!r} changed while it was copied (trial {number} of "
                                      f"{t['optuna_study']!r} ended meanwhile): stop its workers, or copy it again; "
                                      "nothing was written")
     try:
@@ -177,19 +176,16 @@ def _copy_optuna(source: Session, dest: Session, names: list[str]) -> dict[str, 
     trial id in the destination (ids are the destination's own)."""
     if not names:
         return {}
-    from wqe.study import tuning
+    from wqe.study.tuning import adapter
 
-    optuna = tuning._optuna()
-    src, dst = (tuning.optuna_storage(tuning.storage_url(x)) for x in (source, dest))
-    taken = {s.study_name for s in optuna.get_all_study_summaries(dst)} & set(names)
+    src, dst = (adapter.storage_url(x) for x in (source, dest))
+    taken = adapter.study_names(dst) & set(names)
     if taken:
         raise QueueError(f"the destination already holds the Optuna study {sorted(taken)[0]!r}; nothing was written")
     out: dict[str, dict[int, int]] = {}
     try:
         for name in names:
-            optuna.copy_study(from_study_name=name, from_storage=src, to_storage=dst, to_study_name=name)
-            out[name] = {t.number: t._trial_id for t in optuna.load_study(study_name=name, storage=dst).get_trials(
-                deepcopy=False)}
+            out[name] = adapter.copy_stream(name, src, dst)
     except BaseException:
         _delete_optuna(dest, list(out) + [n for n in names if n not in out][:1])
         raise
@@ -199,12 +195,8 @@ def _copy_optuna(source: Session, dest: Session, names: list[str]) -> dict[str, 
 def _delete_optuna(dest: Session, names: list[str]) -> None:
     if not names:
         return
-    from wqe.study import tuning
+    from wqe.study.tuning import adapter
 
-    optuna = tuning._optuna()
-    store = tuning.optuna_storage(tuning.storage_url(dest))
+    url = adapter.storage_url(dest)
     for name in names:
-        try:
-            optuna.delete_study(study_name=name, storage=store)
-        except KeyError:
-            pass  # never created
+        adapter.delete_stream(url, name)  # nothing if never created
