@@ -40,7 +40,7 @@ The modules, by concern:
 """
 
 from wqe.study.tuning.adapter import make_pruner, optuna_storage, split_tuner, storage_url
-from wqe.study.tuning.lease import STREAM_LEASE_S
+from wqe.study.lease import STREAM_LEASE_S
 from wqe.study.tuning.streams import (advance, check_free, in_progress, open_streams, space_of,
                                       start, stream_name)
 from wqe.study.tuning.watch import TrialWatch, test_returns, watches_for

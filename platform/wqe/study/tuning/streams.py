@@ -26,9 +26,10 @@ import wqe.study.tuning.adapter as adapter
 import wqe.study.tuning.lease as lease
 from wqe.rl.config import MemberConfig
 from wqe.store.engine import sessions
-from wqe.store.models import Ensemble, Member, Run, Study, Tuner, TuningRun
+from wqe.store.models import Run, Study, Tuner, TuningRun
 from wqe.study import seeds
 from wqe.study.errors import LeaseLost, TuningError
+from wqe.study.rows import ensemble_row, run_row
 from wqe.study.sampling import search_space
 from wqe.study.spec import StudySpec, run_config, validate_spec
 from wqe.vocab import BEST_PREFIX, RETRAIN, SINGLE, TRIAL, TRIAL_PREFIX, RunStatus
@@ -277,14 +278,12 @@ def _queue_trial(s: Session, st: _Stream, spec: StudySpec, trial: adapter.AskedT
     t, env = st.tuner, spec.envs[0]
     member = MemberConfig(**params)
     member = member.model_copy(update={"label": f"{t.tuner} seed {t.seed} trial {trial.number}: {member.short()}"})
-    ens = Ensemble(study_id=t.study_id, env=env, group_name=TRIAL_PREFIX + t.tuner,
-                   members=[Member(position=0, config=member.model_dump(mode="json"))])
+    ens = ensemble_row(t.study_id, env, TRIAL_PREFIX + t.tuner, [member.model_dump(mode="json")])
     s.add(ens)
     s.flush()
     seed = seeds.trial_seed(spec.seed, st.ix, trial.number)
-    cfg = run_config(spec, env, SINGLE, "online", seed)
-    run = Run(study_id=t.study_id, ensemble_id=ens.id, env=env, group_name=ens.group_name, aggregation=SINGLE,
-              mode="online", seed=seed, replicate=trial.number, config=cfg, steps_total=cfg["steps"])
+    run = run_row(t.study_id, ens.id, env, ens.group_name, SINGLE, "online", seed, trial.number,
+                  run_config(spec, env, SINGLE, "online", seed))
     s.add(run)
     s.flush()
     s.add(TuningRun(run_id=run.id, tuner_id=t.id, role=TRIAL, number=trial.number, optuna_trial_id=trial.trial_id,
@@ -299,9 +298,8 @@ def _queue_retrains(s: Session, st: _Stream, spec: StudySpec, number: int, param
     t, env = st.tuner, spec.envs[0]
     for r in range(spec.tuning.retrain):
         seed = seeds.retrain_seed(spec.seed, st.ix, r)
-        cfg = run_config(spec, env, SINGLE, "online", seed)
-        run = Run(study_id=t.study_id, ensemble_id=ensemble_id, env=env, group_name=BEST_PREFIX + t.tuner,
-                  aggregation=SINGLE, mode="online", seed=seed, replicate=r, config=cfg, steps_total=cfg["steps"])
+        run = run_row(t.study_id, ensemble_id, env, BEST_PREFIX + t.tuner, SINGLE, "online", seed, r,
+                      run_config(spec, env, SINGLE, "online", seed))
         s.add(run)
         s.flush()
         s.add(TuningRun(run_id=run.id, tuner_id=t.id, role=RETRAIN, number=number, state=RETRAIN,
