@@ -16,6 +16,7 @@ from sqlalchemy import Integer, func, select
 from sqlalchemy.orm import Session
 
 from wqe.store.models import Run, Study, Tuner, TuningRun
+from wqe.stored_spec import ENSEMBLES, StoredSpec
 from wqe.vocab import RunStatus
 
 
@@ -63,7 +64,7 @@ class StudyStatus:
     eta_seconds: float | None
     failed: list[FailedRun] = field(default_factory=list)
     tuners: list[TunerProgress] = field(default_factory=list)
-    kind: str = "ensembles"  # the spec's kind: ensembles | tuning
+    kind: str = ENSEMBLES  # the spec's kind: ensembles | tuning
 
 
 def _tally(rows: list[tuple[str, int]]) -> dict[str, int]:
@@ -93,7 +94,8 @@ def coverage(session: Session, study: Study) -> list[dict[str, Any]]:
 
 def tuner_progress(session: Session, study: Study) -> list[TunerProgress]:
     """Each tuner's progress (empty for a study that is not a tuning study)."""
-    if study.spec.get("kind") != "tuning":
+    spec = StoredSpec.of(study)
+    if not spec.is_tuning or spec.tuning is None:
         return []
     out = []
     streams = session.execute(select(Tuner.tuner, func.count(), func.sum(func.cast(Tuner.finished, Integer)))
@@ -101,10 +103,10 @@ def tuner_progress(session: Session, study: Study) -> list[TunerProgress]:
     told = session.execute(select(Tuner.tuner, TuningRun.role, TuningRun.state, func.count()).join(
         TuningRun, TuningRun.tuner_id == Tuner.id).where(Tuner.study_id == study.id).group_by(
         Tuner.tuner, TuningRun.role, TuningRun.state)).all()
-    order = list(study.spec["tuning"]["tuners"])
+    order = list(spec.tuning.tuners)
     for tuner, n, finished in sorted(streams, key=lambda r: order.index(r[0]) if r[0] in order else len(order)):
         by = {(role, state): int(c) for t, role, state, c in told if t == tuner}
-        out.append(TunerProgress(tuner, int(n), int(finished or 0), int(study.spec["tuning"]["trials"]),
+        out.append(TunerProgress(tuner, int(n), int(finished or 0), spec.tuning.trials,
                                  sum(c for (role, _), c in by.items() if role == "trial"),
                                  by.get(("trial", "complete"), 0), by.get(("trial", "pruned"), 0),
                                  by.get(("trial", "failed"), 0), by.get(("retrain", "retrain"), 0)))
@@ -136,9 +138,10 @@ def study_status(session: Session, study: Study, now: datetime | None = None, fa
     failed = [FailedRun(r.id, r.env, r.group_name, r.aggregation, r.mode, r.seed, r.error)
               for r in session.scalars(select(Run).where(Run.study_id == study.id, Run.status == RunStatus.failed)
                                        .order_by(Run.id).limit(failed_limit))]
-    return StudyStatus(name=study.name, spec=study.spec_name, description=study.spec.get("description", ""),
+    spec = StoredSpec.of(study)
+    return StudyStatus(name=study.name, spec=study.spec_name, description=spec.description,
                        created_at=study.created_at.isoformat(),
                        started_at=started.isoformat() if started else None, runs=c, steps_done=steps_done,
                        steps_total=steps_total, steps_per_second=rate if running else None, eta_seconds=eta,
                        failed=failed, tuners=tuner_progress(session, study),
-                       kind=study.spec.get("kind", "ensembles"))
+                       kind=spec.kind)
