@@ -49,7 +49,7 @@ def test_env_units_change_nothing_where_every_reward_scale_is_one(tmp_path):
     # the scaled runs bit for bit; with two scales W learns from other numbers, and the tables hold both.
     from sqlalchemy import select
 
-    from wqe.analysis.tables import export_table
+    from wqe.analysis.exports import export_table
     from wqe.store.engine import make_engine, sessions
     from wqe.store.models import Run, TestPoint
     from wqe.study.queue import get_study
@@ -219,7 +219,7 @@ def test_credit_and_paired_groups_hand_computed(tmp_path):
     # action choices; and paired differences within each group. Every number below is worked by hand.
     from sqlalchemy import select
 
-    from wqe.analysis.tables import export_table
+    from wqe.analysis.exports import export_table
     from wqe.store.engine import make_engine, sessions
     from wqe.store.models import Run, Study, TestPoint
 

@@ -156,7 +156,7 @@ def test_the_dashboard_and_the_exports_show_each_members_algorithm(tmp_path):
     from fastapi.testclient import TestClient
 
     from helpers import new_study
-    from wqe.analysis.tables import export_table
+    from wqe.analysis.exports import export_table
     from wqe.store.engine import make_engine, sessions
     from wqe.store.models import Study
     from wqe.study.worker import work

@@ -23,7 +23,7 @@ def trained(tmp_path_factory):
 
 def test_report_without_network_or_display(trained, tmp_path, monkeypatch):
     # matplotlib's Agg backend renders in-process: a report never opens a socket or needs a display.
-    from wqe.analysis.tables import export_table
+    from wqe.analysis.exports import export_table
     from wqe.report import markdown_table, write_report
     from wqe.store.engine import make_engine, sessions
     from wqe.study.queue import get_study

@@ -5,7 +5,7 @@ import sys
 
 from sqlalchemy import func, select
 
-from wqe.analysis import tables as T  # noqa: N812
+from wqe.analysis import exports as T  # noqa: N812
 from wqe.store.engine import make_engine, sessions
 from wqe.store.models import EpisodeReturn, Run, Study, TestPoint
 from wqe.study import worker

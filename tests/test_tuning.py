@@ -68,7 +68,7 @@ def _sessions(url):
 
 
 def _export(url, study_name, table):
-    from wqe.analysis.tables import export_table, write_csv
+    from wqe.analysis.exports import export_table, write_csv
     from wqe.study.queue import get_study
 
     with _sessions(url)() as s:

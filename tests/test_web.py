@@ -17,7 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from wqe.analysis import tables as T
+from wqe.analysis import exports as T
 from wqe.analysis.series import downsample
 from wqe.store.engine import make_engine, sessions
 from wqe.store.models import Run, Study, TestPoint

@@ -549,7 +549,7 @@ def study_export(
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
     """Export a study table as CSV (column names in docs/studies.md)."""
-    from wqe.analysis import tables as T  # noqa: N812
+    from wqe.analysis import exports as T  # noqa: N812
 
     if table not in T.EXPORTS:
         fail(f"unknown table {table!r}: choose one of {', '.join(T.EXPORTS)}")

@@ -1,9 +1,11 @@
 """``platform study report``: a study's tables and figures as files a researcher pastes into a paper.
 
 Tables are written as CSV (the export columns, docs/studies.md) and as Markdown; figures as SVG and PNG,
-drawn with matplotlib's Agg backend, which renders in-process with the fonts matplotlib ships: no browser,
-display or network, so a report is made the same way on a fresh machine, a cluster node or in CI. Every
-number comes from :mod:`wqe.analysis` (this module draws and formats; it computes no statistic).
+drawn with matplotlib's Agg backend (:mod:`wqe.figures`), which renders in-process with the fonts matplotlib
+ships: no browser, display or network, so a report is made the same way on a fresh machine, a cluster node or
+in CI. The study is loaded once (:func:`load_report`: its status and its records, :mod:`wqe.analysis.runs`);
+every table is then computed from those records (:func:`wqe.analysis.exports.export_rows`) and every figure
+drawn from them. This module formats and writes; it computes no statistic.
 
 Figures (each file ``NAME.svg`` and ``NAME.png``):
 
@@ -24,33 +26,27 @@ Figures (each file ``NAME.svg`` and ``NAME.png``):
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from wqe.analysis import series
-from wqe.analysis import tables as T  # noqa: N812
-from wqe.store.models import Ensemble, Study
-from wqe.study.status import study_status
+import wqe
+from wqe import figures
+from wqe.analysis.exports import Table, export_rows, write_csv
+from wqe.analysis.runs import EnsembleRecord, StudyRecords, load_study
+from wqe.analysis.tables import SUMMARY_TABLES, pair_unit
+from wqe.store.models import Study
+from wqe.study.status import StudyStatus, study_status
 from wqe.vocab import BEST_SINGLE, ENV_TD, TUNING_PREFIXES, WEIGHTED_STRATEGIES, strategy_of
 
-FORMATS = ("svg", "png")
 #: Random-ensemble studies: Fig. 5 for this many of their ensembles.
 WEIGHT_FIGURES_PER_ENV = 6
-COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
-
-
-def _plt():  # noqa: ANN202
-    import matplotlib
-
-    matplotlib.use("Agg")  # in-process rendering: no display, browser or network
-    import matplotlib.pyplot as plt
-
-    plt.rcParams.update({"figure.dpi": 110, "savefig.bbox": "tight", "font.size": 9,
-                         "svg.hashsalt": "wqe", "svg.fonttype": "none"})
-    return plt
+#: The full model of the paper, whose W traces Fig. 5 shows where a study runs it.
+FULL_MODEL = "softmax_tderror"
+Figures = list[tuple[str, list[Path]]]  # (caption, the figure's files)
 
 
 def _num(v: Any) -> str:
@@ -74,283 +70,122 @@ def markdown_table(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> st
     return "\n".join(lines) + "\n"
 
 
-def _save(fig: Any, out: Path, name: str) -> list[Path]:
-    paths = []
-    for ext in FORMATS:
-        p = out / f"{name}.{ext}"
-        fig.savefig(p, metadata={"Date": None} if ext == "svg" else None)
-        paths.append(p)
-    _plt().close(fig)
-    return paths
+
+@dataclass(frozen=True)
+class ReportInput:
+    """Everything a report is made from, loaded once: the study's name and origin, its status and records."""
+
+    name: str
+    spec_name: str
+    created_at: datetime
+    status: StudyStatus
+    data: StudyRecords
 
 
-def _err(rows: list[dict[str, Any]]) -> list[list[float]]:
-    lo = [r["mean"] - r["ci_low"] if math.isfinite(r["ci_low"]) else 0.0 for r in rows]
-    hi = [r["ci_high"] - r["mean"] if math.isfinite(r["ci_high"]) else 0.0 for r in rows]
-    return [lo, hi]
-
-
-def fig_final(final: list[dict[str, Any]], mode: str, aggregations: list[str], out: Path) -> list[Path]:
-    """Fig. 3: bars of mean final performance with 95% CIs, a panel per env, groups along x."""
-    plt = _plt()
-    rows = [r for r in final if r["mode"] == mode and math.isfinite(r["mean"])]
-    envs = sorted({r["env"] for r in rows})
-    if not envs:
-        return []
-    fig, axes = plt.subplots(1, len(envs), figsize=(max(4.5, 3.2 * len(envs)) * 1.3, 3.4), squeeze=False)
-    for ax, env in zip(axes[0], envs):
-        mine = [r for r in rows if r["env"] == env]
-        groups = sorted({r["group"] for r in mine if r["aggregation"] != BEST_SINGLE})
-        width = 0.8 / max(1, len(aggregations))
-        for j, agg in enumerate(aggregations):
-            pts = [next((r for r in mine if r["group"] == g and r["aggregation"] == agg), None) for g in groups]
-            xs = [i + (j - (len(aggregations) - 1) / 2) * width for i, p in enumerate(pts) if p]
-            ps = [p for p in pts if p]
-            if ps:
-                ax.bar(xs, [p["mean"] for p in ps], width, yerr=_err(ps), capsize=2, color=COLORS[j % len(COLORS)],
-                       label=agg)
-        best = next((r for r in mine if r["aggregation"] == BEST_SINGLE), None)
-        if best:
-            ax.axhline(best["mean"], color="k", lw=1, ls="--", label="best single")
-            if math.isfinite(best["ci_low"]):
-                ax.axhspan(best["ci_low"], best["ci_high"], color="k", alpha=0.08)
-        ax.set_xticks(range(len(groups)), groups, rotation=30 if len(groups) > 3 else 0, ha="right" if len(groups) > 3 else "center")
-        ax.set_title(env)
-        ax.set_ylabel("final performance (mean, 95% CI)")
-    axes[0][-1].legend(fontsize=7, loc="best")
-    fig.suptitle(f"Final performance, {mode} mode", y=1.03)
-    return _save(fig, out, f"fig3-final-{mode}")
-
-
-def fig_curves(session: Session, study: Study, env: str, mode: str, out: Path) -> list[Path]:
-    """Fig. 4: mean test return with 95% CI bands per aggregation, a panel per group."""
-    plt = _plt()
-    cells = [c for c in series.cell_curves(session, study, env=env, mode=mode, max_points=200) if c.curve.runs]
-    cells += [c for c in series.cell_curves(session, study, env=env, aggregation=BEST_SINGLE, max_points=200)
-              if c.curve.runs and mode != "online"]
-    groups = sorted({c.group for c in cells if c.group != BEST_SINGLE})
-    if not groups:
-        return []
-    if len(groups) > 8:  # random studies: one panel of every ensemble's runs pooled would hide the cells
-        groups = groups[:8]
-    aggs = list(dict.fromkeys(c.aggregation for c in cells if c.aggregation != BEST_SINGLE))
-    cols = min(4, len(groups))
-    rows_n = -(-len(groups) // cols)
-    fig, axes = plt.subplots(rows_n, cols, figsize=(3.3 * cols, 2.6 * rows_n), squeeze=False, sharex=True)
-    best = [c for c in cells if c.aggregation == BEST_SINGLE]
-    for ax, g in zip(axes.flat, groups):
-        for j, agg in enumerate(aggs):
-            c = next((c for c in cells if c.group == g and c.aggregation == agg), None)
-            if c is None:
-                continue
-            m = [e.mean for e in c.curve.estimates]
-            lo = [e.ci_low if math.isfinite(e.ci_low) else e.mean for e in c.curve.estimates]
-            hi = [e.ci_high if math.isfinite(e.ci_high) else e.mean for e in c.curve.estimates]
-            ax.fill_between(c.curve.step, lo, hi, color=COLORS[j % len(COLORS)], alpha=0.2, lw=0)
-            ax.plot(c.curve.step, m, color=COLORS[j % len(COLORS)], lw=1.2, label=f"{agg} (n={c.curve.runs})")
-        for c in best[:1]:
-            ax.plot(c.curve.step, [e.mean for e in c.curve.estimates], color="k", lw=1, ls="--", label="best single")
-        ax.set_title(g, fontsize=8)
-        ax.legend(fontsize=6)
-    for ax in list(axes.flat)[len(groups):]:
-        ax.axis("off")
-    for ax in axes[-1]:
-        ax.set_xlabel("training steps")
-    for ax in axes[:, 0]:
-        ax.set_ylabel("test return")
-    fig.suptitle(f"Learning curves, {env}, {mode} mode (mean, 95% CI)", y=1.02)
-    return _save(fig, out, f"fig4-curves-{_slug(env)}-{mode}")
-
-
-def fig_weights(session: Session, study: Study, ensemble: Ensemble, aggregation: str, mode: str,
-                out: Path) -> list[Path]:
-    """Fig. 5: W per member and its action-choice fraction over training, one ensemble."""
-    plt = _plt()
-    w = series.ensemble_weights(session, ensemble, aggregation, mode, max_points=200)
-    if not w.runs:
-        return []
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3))
-    members = sorted(ensemble.members, key=lambda m: m.position)
-    for k, m in enumerate(members):
-        from wqe.rl.config import MemberConfig
-
-        name = m.config.get("label") or MemberConfig(**m.config).short()
-        role = m.config.get("role") or ""
-        label = f"{k}: {role + ' ' if role and not name.startswith(role) else ''}{name}"[:48]
-        style = "-" if m.config.get("role") != "bad" else ":"
-        a.plot(w.step, [x if x is not None else math.nan for x in w.weights[k]], style, color=COLORS[k % len(COLORS)],
-               lw=1.5 if m.config.get("role") == "good" else 1, label=label)
-        b.plot(w.step, [x if x is not None else math.nan for x in w.choice_fraction[k]], style,
-               color=COLORS[k % len(COLORS)], lw=1.5 if m.config.get("role") == "good" else 1)
-    a.set_title("critic weight W (Eq. 10)")
-    b.set_title("fraction of test steps its action was chosen")
-    for ax in (a, b):
-        ax.set_xlabel("training steps")
-    a.legend(fontsize=6)
-    fig.suptitle(f"{ensemble.env} · {ensemble.group_name} · {aggregation} · {mode} (mean over {w.runs} runs)", y=1.04)
-    suffix = "-env-td" if aggregation.endswith(ENV_TD) else ""
-    return _save(fig, out, f"fig5-weights-{_slug(ensemble.env)}-{_slug(ensemble.group_name)}{suffix}")
-
-
-def fig_paired(paired: list[dict[str, Any]], mode: str, out: Path, ref: str = "softmax_tderror") -> list[Path]:
-    """Forest plot: ``ref`` minus each other aggregation, mean difference and 95% CI, per env."""
-    plt = _plt()
-    rows = []
-    for r in paired:
-        if r["mode"] != mode or ref not in (r["a"], r["b"]):
-            continue
-        sign = 1.0 if r["a"] == ref else -1.0
-        other = r["b"] if r["a"] == ref else r["a"]
-        lo, hi = sorted((sign * r["ci_low"], sign * r["ci_high"]))
-        rows.append((f"{r['env']}: {ref} − {other}", sign * r["mean_diff"], lo, hi, r["n"]))
-    if not rows:
-        return []
-    fig, ax = plt.subplots(figsize=(6.5, 0.45 * len(rows) + 1))
-    for i, (label, m, lo, hi, n) in enumerate(rows):
-        ax.errorbar([m], [i], xerr=[[m - lo if math.isfinite(lo) else 0], [hi - m if math.isfinite(hi) else 0]],
-                    fmt="o", color=COLORS[0], capsize=3)
-        ax.text(m, i + 0.3, f"n={n}", fontsize=6, ha="center")
-    ax.axvline(0, color="k", lw=0.8)
-    ax.set_yticks(range(len(rows)), [r[0] for r in rows])
-    ax.invert_yaxis()
-    ax.set_xlabel("paired difference in final performance (mean, 95% CI)")
-    ax.set_title(f"Paired differences, {mode} mode")
-    return _save(fig, out, f"paired-{mode}")
-
-
-def fig_iqm(robust: list[dict[str, Any]], mode: str, out: Path) -> list[Path]:
-    """IQM of normalised scores with its stratified-bootstrap 95% CI per aggregation."""
-    plt = _plt()
-    rows = [r for r in robust if r["mode"] == mode and math.isfinite(r["iqm"])]
-    if not rows:
-        return []
-    fig, ax = plt.subplots(figsize=(6, 0.45 * len(rows) + 1))
-    for i, r in enumerate(rows):
-        lo = r["iqm"] - r["iqm_ci_low"] if math.isfinite(r["iqm_ci_low"]) else 0
-        hi = r["iqm_ci_high"] - r["iqm"] if math.isfinite(r["iqm_ci_high"]) else 0
-        ax.errorbar([r["iqm"]], [i], xerr=[[lo], [hi]], fmt="s", color=COLORS[i % len(COLORS)], capsize=3)
-        if math.isfinite(r["p_improve_vs_average"]):
-            ax.text(r["iqm"], i + 0.3, f"P(> average) = {r['p_improve_vs_average']:.2f}", fontsize=6, ha="center")
-    ax.set_yticks(range(len(rows)), [r["aggregation"] for r in rows])
-    ax.invert_yaxis()
-    ax.set_xlabel("IQM of scores normalised per env × group (95% stratified-bootstrap CI)")
-    ax.set_title(f"Robust aggregate, {mode} mode")
-    return _save(fig, out, f"iqm-{mode}")
-
-
-def fig_tuning(rows: list[dict[str, Any]], out: Path) -> list[Path]:
-    """Tuning studies: best so far against environment steps per tuner, retrained picks, ensembles."""
-    plt = _plt()
-    tuners = list(dict.fromkeys(r["method"] for r in rows if r["kind"] == "tuner"))
-    if not tuners:
-        return []
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for i, t in enumerate(tuners):
-        pts = [r for r in rows if r["kind"] == "tuner" and r["method"] == t]
-        xs, m = [r["env_steps"] for r in pts], [r["mean"] for r in pts]
-        lo = [r["ci_low"] if math.isfinite(r["ci_low"]) else r["mean"] for r in pts]
-        hi = [r["ci_high"] if math.isfinite(r["ci_high"]) else r["mean"] for r in pts]
-        ax.fill_between(xs, lo, hi, color=COLORS[i % len(COLORS)], alpha=0.15, lw=0)
-        ax.plot(xs, m, "o-", ms=3, color=COLORS[i % len(COLORS)], label=f"{t}: best so far")
-        for r in rows:
-            if r["kind"] == "retrain" and r["method"] == t and r["n"]:
-                ax.errorbar([r["env_steps"]], [r["mean"]], yerr=_err([r]), fmt="D", color=COLORS[i % len(COLORS)],
-                            capsize=3, label=f"{t}: pick retrained (n={r['n']})")
-    for j, r in enumerate(r for r in rows if r["kind"] == "ensemble"):
-        color = COLORS[(len(tuners) + j) % len(COLORS)]
-        if math.isfinite(r["ci_low"]):
-            ax.axhspan(r["ci_low"], r["ci_high"], color=color, alpha=0.1)
-        ax.errorbar([r["env_steps"]], [r["mean"]], yerr=_err([r]), fmt="s", color=color, capsize=3,
-                    label=f"ensemble {r['method']} (n={r['n']})")
-    ax.set_xlabel("environment steps spent")
-    ax.set_ylabel("performance (mean, 95% CI over seeds)")
-    ax.legend(fontsize=6)
-    ax.set_title("Tuning one member vs an ensemble of random members")
-    return _save(fig, out, "tuning")
-
-
-def _slug(s: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in s)
+def load_report(session: Session, study: Study) -> ReportInput:
+    """Load what the report of ``study`` is made from: its status and every run, point, ensemble and trial."""
+    return ReportInput(study.name, study.spec_name, study.created_at, study_status(session, study),
+                       load_study(session, study))
 
 
 def write_report(session: Session, study: Study, out: Path) -> list[Path]:
     """Write the study's tables (CSV and Markdown) and figures (SVG and PNG) into ``out`` with an index
     ``README.md``; returns every file written."""
-    from wqe.analysis import tuning
+    return write_loaded_report(load_report(session, study), out)
 
+
+def report_tables(data: StudyRecords) -> dict[str, Table]:
+    """The tables a report holds: the summary tables, and those the study's design has (env-unit regret,
+    pairs within groups, credit, tuning)."""
+    spec, aggs = data.spec, data.spec.aggregation_labels()
+    names = list(SUMMARY_TABLES) + (["regret_env", "regret_groups_env"] if spec.has_env_td else []) + \
+        (["paired_groups"] if pair_unit(spec) == "run" else []) + \
+        (["credit"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in aggs) else []) + \
+        (["tuning", "trials"] if spec.is_tuning else [])
+    return {name: export_rows(data, name) for name in names}
+
+
+def weight_ensembles(data: StudyRecords, env: str) -> list[EnsembleRecord]:
+    """The ensembles of ``env`` that get a Fig. 5: the first of each group (the first few of a random study),
+    not the baseline nor a tuning study's single members."""
+    first: dict[str, EnsembleRecord] = {}
+    for e in data.ensembles.values():  # in id order
+        if e.env == env and e.group != BEST_SINGLE and not e.group.startswith(TUNING_PREFIXES):
+            first.setdefault(e.group, e)
+    return list(first.values())[:WEIGHT_FIGURES_PER_ENV if pair_unit(data.spec) == "ensemble" else None]
+
+
+def report_figures(data: StudyRecords, tabs: dict[str, Table], fdir: Path) -> Figures:
+    """Draw every figure of the report into ``fdir`` from the records and the computed tables."""
+    modes, aggs = list(data.spec.modes), data.spec.aggregation_labels()
+    figs: Figures = []
+    for mode in modes:
+        figs.append((f"Final performance, {mode} (Fig. 3)", figures.fig_final(tabs["final"][1], mode, aggs, fdir)))
+    for env in data.spec.envs:
+        for mode in modes:
+            figs.append((f"Learning curves, {env}, {mode} (Fig. 4)", figures.fig_curves(data, env, mode, fdir)))
+    # The full model (Softmax TDError) where the study has it, else its first weighted aggregation; with both TD
+    # units, its env-unit variant too (same seeds), so the two W traces can be set side by side.
+    weighted: Optional[str] = FULL_MODEL if FULL_MODEL in aggs else next(
+        (a for a in aggs if a in WEIGHTED_STRATEGIES), None)
+    if weighted:
+        for env in data.spec.envs:
+            for e in weight_ensembles(data, env):
+                for agg in [weighted] + ([weighted + ENV_TD] if weighted + ENV_TD in aggs else []):
+                    figs.append((f"W and action choices, {env} {e.group}, {agg} {modes[0]} (Fig. 5)",
+                                 figures.fig_weights(data, e, agg, modes[0], fdir)))
+    for mode in modes:
+        figs.append((f"Paired differences, {mode}", figures.fig_paired(tabs["paired"][1], mode, fdir)))
+        figs.append((f"IQM, {mode}", figures.fig_iqm(tabs["robust"][1], mode, fdir)))
+    if "tuning" in tabs:
+        figs.append(("Tuning against the ensembles", figures.fig_tuning(tabs["tuning"][1], fdir)))
+    return figs
+
+
+def write_loaded_report(report: ReportInput, out: Path) -> list[Path]:
+    """Write a loaded report's tables, figures and index into ``out``; returns every file written."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "tables").mkdir(exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
     written: list[Path] = []
-    modes, aggs = list(study.spec["modes"]), T.study_aggregations(study)
-    names = list(T.SUMMARY_TABLES) + (["regret_env", "regret_groups_env"] if T.has_env_td(study) else []) + \
-        (["paired_groups"] if T.pair_unit(study) == "run" else []) + \
-        (["credit"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in aggs) else []) + \
-        (["tuning", "trials"] if tuning.is_tuning(study) else [])
-    tabs: dict[str, tuple[list[str], list[dict[str, Any]]]] = {}
-    for name in names:
-        cols, rows = T.export_table(session, study, name)
-        tabs[name] = (cols, rows)
+    tabs = report_tables(report.data)
+    for name, (cols, rows) in tabs.items():
         with open(out / "tables" / f"{name}.csv", "w", newline="") as fh:
-            T.write_csv(fh, cols, rows)
+            write_csv(fh, cols, rows)
         (out / "tables" / f"{name}.md").write_text(markdown_table(cols, rows))
         written += [out / "tables" / f"{name}.csv", out / "tables" / f"{name}.md"]
-    figs: list[tuple[str, list[Path]]] = []
-    fdir = out / "figures"
-    for mode in modes:
-        figs.append((f"Final performance, {mode} (Fig. 3)", fig_final(tabs["final"][1], mode, aggs, fdir)))
-    for env in study.spec["envs"]:
-        for mode in modes:
-            figs.append((f"Learning curves, {env}, {mode} (Fig. 4)", fig_curves(session, study, env, mode, fdir)))
-    # The full model (Softmax TDError) where the study has it, else its first weighted aggregation; with both TD
-    # units, its env-unit variant too (same seeds), so the two W traces can be set side by side.
-    weighted = "softmax_tderror" if "softmax_tderror" in aggs else next((a for a in aggs if a in WEIGHTED_STRATEGIES),
-                                                                         None)
-    if weighted:
-        for env in study.spec["envs"]:
-            ens = session.scalars(select(Ensemble).where(Ensemble.study_id == study.id, Ensemble.env == env,
-                                                         Ensemble.group_name != BEST_SINGLE).order_by(Ensemble.id)).all()
-            seen: dict[str, Ensemble] = {}
-            for e in ens:
-                if not e.group_name.startswith(TUNING_PREFIXES):
-                    seen.setdefault(e.group_name, e)
-            for e in list(seen.values())[:WEIGHT_FIGURES_PER_ENV if T.pair_unit(study) == "ensemble" else None]:
-                for agg in [weighted] + ([weighted + ENV_TD] if weighted + ENV_TD in aggs else []):
-                    figs.append((f"W and action choices, {env} {e.group_name}, {agg} {modes[0]} (Fig. 5)",
-                                 fig_weights(session, study, e, agg, modes[0], fdir)))
-    for mode in modes:
-        figs.append((f"Paired differences, {mode}", fig_paired(tabs["paired"][1], mode, fdir)))
-        figs.append((f"IQM, {mode}", fig_iqm(tabs["robust"][1], mode, fdir)))
-    if "tuning" in tabs:
-        figs.append(("Tuning against the ensembles", fig_tuning(tabs["tuning"][1], fdir)))
+    figs = report_figures(report.data, tabs, out / "figures")
     for _, paths in figs:
         written += paths
-    written.append(_index(session, study, out, tabs, figs))
+    index = out / "README.md"
+    index.write_text(index_text(report, tabs, figs))
+    written.append(index)
     return written
 
 
-def _index(session: Session, study: Study, out: Path, tabs: dict[str, tuple[list[str], list[dict[str, Any]]]],
-           figs: list[tuple[str, list[Path]]]) -> Path:
-    import wqe
+CAPTIONS = {"regret": "Average relative regret (Eq. 11, Table 2)", "final": "Final performance (95% CI)",
+            "regret_env": "Average relative regret, weighted aggregations with TD errors in env units",
+            "paired": "Paired differences", "robust": "IQM and probability of improvement",
+            "regret_groups": "Regret per env and group", "tuning": "Tuning curves and comparisons",
+            "trials": "Tuning trials",
+            "credit": "Where W puts the credit: final W and test-action shares of the good members and of the "
+                      "smallest reward scale"}
+#: The tables the index shows inline, in this order (the others are linked).
+INDEX_TABLES = ("regret", "regret_env", "final", "paired", "robust", "regret_groups", "credit", "tuning")
 
-    st = study_status(session, study)
-    c = st.runs
-    lines = [f"# Study {study.name}", "", f"{study.spec.get('description', '')}", "",
-             f"Spec `{study.spec_name}`; created {study.created_at:%Y-%m-%d %H:%M} UTC; wqe {wqe.__version__}; "
+
+def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> str:
+    """The report's ``README.md``: the study's state, the main tables inline, every figure."""
+    st, c = report.status, report.status.runs
+    lines = [f"# Study {report.name}", "", f"{report.data.spec.description}", "",
+             f"Spec `{report.spec_name}`; created {report.created_at:%Y-%m-%d %H:%M} UTC; wqe {wqe.__version__}; "
              f"{c['done']} of {c['total']} runs done, {c['failed']} failed"
              + (f", {c['pruned']} pruned" if c["pruned"] else "") + f"; {st.steps_done} of {st.steps_total} steps.",
              "", "Tables: `tables/NAME.csv` (columns in docs/studies.md) and `tables/NAME.md`. Figures: "
              "`figures/NAME.svg` and `.png` (matplotlib, Agg backend).", ""]
-    captions = {"regret": "Average relative regret (Eq. 11, Table 2)", "final": "Final performance (95% CI)",
-                "regret_env": "Average relative regret, weighted aggregations with TD errors in env units",
-                "paired": "Paired differences", "robust": "IQM and probability of improvement",
-                "regret_groups": "Regret per env and group", "tuning": "Tuning curves and comparisons",
-                "trials": "Tuning trials",
-                "credit": "Where W puts the credit: final W and test-action shares of the good members and of the "
-                          "smallest reward scale"}
-    for name in ("regret", "regret_env", "final", "paired", "robust", "regret_groups", "credit", "tuning"):
+    for name in INDEX_TABLES:
         if name in tabs:
-            lines += [f"## {captions[name]}", "", markdown_table(*tabs[name]), ""]
+            lines += [f"## {CAPTIONS[name]}", "", markdown_table(*tabs[name]), ""]
     if "paired_groups" in tabs:
         lines += ["Paired differences within each group: [tables/paired_groups.md](tables/paired_groups.md).", ""]
     if "trials" in tabs:
@@ -360,6 +195,4 @@ def _index(session: Session, study: Study, out: Path, tabs: dict[str, tuple[list
         for p in paths:
             if p.suffix == ".png":
                 lines += [f"### {caption}", "", f"![{caption}](figures/{p.name})", ""]
-    index = out / "README.md"
-    index.write_text("\n".join(lines))
-    return index
+    return "\n".join(lines)

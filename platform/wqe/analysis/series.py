@@ -3,7 +3,8 @@ traces (Fig. 5), downsampled for plotting.
 
 Runs of one cell share a test schedule, so the runs' test points are aligned by test index: the value at index
 ``i`` is the mean (and Student-t CI, :func:`wqe.analysis.stats.mean_ci`) over the runs that have reached it.
-Runs that are still training count with the points they have, so the curves grow while a study runs.
+Runs that are still training count with the points they have, so the curves grow while a study runs. The
+functions here are pure: they take run and point records (:mod:`wqe.analysis.runs`), never a session.
 """
 
 from __future__ import annotations
@@ -12,11 +13,8 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Mapping, Optional, Protocol, Sequence
 
-from sqlalchemy import select
-from sqlalchemy.orm import Session
-
+from wqe.analysis.runs import PointRecord, RunRecord
 from wqe.analysis.stats import Estimate, mean_ci
-from wqe.store.models import Ensemble, Run, Study, TestPoint
 from wqe.vocab import RunStatus
 
 #: Runs whose points the curves show: finished ones and those still training (failed runs are left out).
@@ -93,15 +91,6 @@ def weight_trace(points: Mapping[int, Sequence[_Point]], n_members: int, max_poi
                        weights=w, choice_fraction=c)
 
 
-def points_of_runs(session: Session, run_ids: Sequence[int]) -> dict[int, list[TestPoint]]:
-    """The stored test points of the given runs, in test order, by run id (runs without points are absent)."""
-    pts: dict[int, list[TestPoint]] = defaultdict(list)
-    for tp in session.scalars(select(TestPoint).where(TestPoint.run_id.in_(list(run_ids)))
-                              .order_by(TestPoint.run_id, TestPoint.idx)):
-        pts[tp.run_id].append(tp)
-    return dict(pts)
-
-
 @dataclass
 class CellCurve:
     """One cell's mean learning curve."""
@@ -113,25 +102,30 @@ class CellCurve:
     curve: Curve
 
 
-def cell_curves(session: Session, study: Study, env: Optional[str] = None, group: Optional[str] = None,
-                aggregation: Optional[str] = None, mode: Optional[str] = None,
+def cell_curves(runs: Sequence[RunRecord], points: Mapping[int, Sequence[PointRecord]], env: Optional[str] = None,
+                group: Optional[str] = None, aggregation: Optional[str] = None, mode: Optional[str] = None,
                 max_points: int = 400) -> list[CellCurve]:
-    """The mean curve of every cell of ``study`` matching the given fields (every cell is listed, even empty)."""
-    q = select(Run.env, Run.group_name, Run.aggregation, Run.mode).where(Run.study_id == study.id).distinct()
-    for col, val in ((Run.env, env), (Run.group_name, group), (Run.aggregation, aggregation), (Run.mode, mode)):
-        if val is not None:
-            q = q.where(col == val)
-    out = []
-    for e, g, a, m in sorted(session.execute(q).all()):
-        ids = session.scalars(select(Run.id).where(Run.study_id == study.id, Run.env == e, Run.group_name == g,
-                                                   Run.aggregation == a, Run.mode == m, Run.status.in_(LIVE))).all()
-        out.append(CellCurve(e, g, a, m, mean_curve(points_of_runs(session, ids), max_points)))
-    return out
+    """The mean curve of every cell of ``runs`` matching the given fields (every cell is listed, even empty),
+    over the cell's live runs' points."""
+    cells: dict[tuple[str, str, str, str], list[int]] = defaultdict(list)
+    for r in runs:
+        if all(want is None or have == want for have, want in ((r.env, env), (r.group, group),
+                                                                (r.aggregation, aggregation), (r.mode, mode))):
+            live = cells[(r.env, r.group, r.aggregation, r.mode)]
+            if r.status in LIVE:
+                live.append(r.id)
+    return [CellCurve(e, g, a, m, mean_curve(_points_of(points, ids), max_points))
+            for (e, g, a, m), ids in sorted(cells.items())]
 
 
-def ensemble_weights(session: Session, ensemble: Ensemble, aggregation: str, mode: str,
-                     max_points: int = 400) -> WeightTrace:
-    """Mean W and choice fractions over the runs of one ensemble in one (aggregation, mode) cell (Fig. 5)."""
-    ids = session.scalars(select(Run.id).where(Run.ensemble_id == ensemble.id, Run.aggregation == aggregation,
-                                               Run.mode == mode, Run.status.in_(LIVE))).all()
-    return weight_trace(points_of_runs(session, ids), len(ensemble.members), max_points)
+def ensemble_weights(runs: Sequence[RunRecord], points: Mapping[int, Sequence[PointRecord]], ensemble_id: int,
+                     n_members: int, aggregation: str, mode: str, max_points: int = 400) -> WeightTrace:
+    """Mean W and choice fractions over the live runs of one ensemble in one (aggregation, mode) cell (Fig. 5)."""
+    ids = sorted(r.id for r in runs if r.ensemble_id == ensemble_id and r.aggregation == aggregation
+                 and r.mode == mode and r.status in LIVE)
+    return weight_trace(_points_of(points, ids), n_members, max_points)
+
+
+def _points_of(points: Mapping[int, Sequence[PointRecord]], run_ids: list[int]) -> dict[int, Sequence[PointRecord]]:
+    """The points of the given runs by run id, in run id order (runs without points absent)."""
+    return {i: points[i] for i in sorted(run_ids) if points.get(i)}

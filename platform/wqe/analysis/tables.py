@@ -25,25 +25,27 @@ Column names are stable (they are the CSV exports' headers):
 - ``weights``: run_id, env, group, aggregation, mode, seed, step, member, algo, weight, choices, mean_abs_td.
 - ``tuning`` and ``trials``: a tuning study's tuning curves and trials (:mod:`wqe.analysis.tuning`; empty for
   other studies).
-A run's performance is the mean return of its last ``metric_window`` tests after step 0, recomputed here.
+A run's performance is the mean return of its last ``metric_window`` tests after step 0, recomputed from its
+stored points (:func:`wqe.analysis.runs.run_performances`).
+
+Every function here is a pure function of records (:mod:`wqe.analysis.runs`) or of rows computed from them:
+none opens a session or runs a query. Loading them, the export registry and CSV writing are in
+:mod:`wqe.analysis.exports`.
 """
 
 from __future__ import annotations
 
-import csv
 import math
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import IO, Any, Iterator, Literal, Optional
+from typing import Any, Iterator, Literal, Mapping, Optional, Sequence
 
-from sqlalchemy import select
-from sqlalchemy.orm import Session
-
+from wqe.analysis.runs import PointRecord, RunPerf, StudyRecords
 from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_difference, probability_of_improvement,
                                 relative_regret, stratified_bootstrap_ci)
-from wqe.measure import performance, performance_window
-from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint
-from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, WEIGHTED_STRATEGIES, aggregation_labels, strategy_of
+from wqe.measure import performance_window
+from wqe.stored_spec import StoredSpec
+from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, WEIGHTED_STRATEGIES, RunStatus, strategy_of
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_GROUP_COLUMNS = ["env", "group", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low",
@@ -59,48 +61,10 @@ WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step
                   "mean_abs_td"]
 
 
-@dataclass
-class RunPerf:
-    """One finished run and its recomputed final performance."""
-
-    run_id: int
-    env: str
-    group: str
-    aggregation: str
-    mode: str
-    seed: int
-    replicate: int
-    performance: float
-
-
-def regret_aggregations(study: Study, env_td: bool = False) -> list[str]:
+def regret_aggregations(spec: StoredSpec, env_td: bool = False) -> list[str]:
     """The aggregations Eq. 11 compares: the spec's (the paper's set); ``env_td``: the same set with each
     weighted one in its env-unit TD variant (``STRATEGY@env``), for a study that runs both units."""
-    plain = list(study.spec["aggregations"])
-    return [a + ENV_TD if env_td and a in WEIGHTED_STRATEGIES else a for a in plain]
-
-
-def has_env_td(study: Study) -> bool:
-    """Whether the study runs its weighted aggregations in both TD units."""
-    return len(study_aggregations(study)) > len(study.spec["aggregations"])
-
-
-def study_aggregations(study: Study) -> list[str]:
-    """The aggregations of a study's cells: its spec's, with ``STRATEGY@env`` after each weighted one when it
-    runs TD errors in both units."""
-    return aggregation_labels(list(study.spec["aggregations"]), study.spec.get("td_units", "scaled"))
-
-
-def run_performances(session: Session, study: Study) -> list[RunPerf]:
-    """Every done run of the study with its performance recomputed from its stored test points."""
-    window = int(study.spec.get("metric_window", 20))
-    runs = session.scalars(select(Run).where(Run.study_id == study.id, Run.status == "done").order_by(Run.id)).all()
-    points: dict[int, list[TestPoint]] = defaultdict(list)
-    for tp in session.scalars(select(TestPoint).join(Run, Run.id == TestPoint.run_id).where(
-            Run.study_id == study.id, Run.status == "done").order_by(TestPoint.run_id, TestPoint.idx)):
-        points[tp.run_id].append(tp)
-    return [RunPerf(r.id, r.env, r.group_name, r.aggregation, r.mode, r.seed, r.replicate,
-                    performance(points[r.id], window)) for r in runs]
+    return [a + ENV_TD if env_td and a in WEIGHTED_STRATEGIES else a for a in spec.aggregations]
 
 
 def final_table(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:
@@ -178,9 +142,9 @@ class Paired:
     diff: Estimate
 
 
-def pair_unit(study: Study) -> PairUnit:
+def pair_unit(spec: StoredSpec) -> PairUnit:
     """The pairing unit of a study: its ensembles when they are random draws, else its runs (ensemble, seed)."""
-    return "ensemble" if study.spec["members"]["source"] == "random" else "run"
+    return "ensemble" if spec.random_members else "run"
 
 
 def paired_comparison(perfs: list[RunPerf], env: str, mode: str, a: str, b: str,
@@ -243,7 +207,12 @@ def paired_groups_table(perfs: list[RunPerf], aggregations: list[str]) -> list[d
     return sorted(rows, key=lambda r: (r["env"], r["group"], r["mode"]))
 
 
-def credit_table(session: Session, study: Study) -> list[dict[str, Any]]:
+CreditKey = tuple[str, str, str, str]  # env, group, aggregation, mode
+#: A cell's ensemble shape: members, good members, the smallest reward scale, whether not all share it.
+CreditShape = tuple[int, int, float, bool]
+
+
+def credit_table(data: StudyRecords) -> list[dict[str, Any]]:
     """Where W puts the credit, per (env, group, aggregation, mode) of the weighted aggregations.
 
     Per done run, from its last test point: ``w_good``, the final W (Eq. 8) summed over the members whose role
@@ -255,51 +224,53 @@ def credit_table(session: Session, study: Study) -> list[dict[str, Any]]:
     good member" from "W finds the smallest reward scale" where the two differ (a bad member with the smallest
     scale).
     """
-    window = int(study.spec.get("metric_window", 20))
-    runs = [r for r in _runs(session, study).values()
-            if r.status == "done" and strategy_of(r.aggregation) in WEIGHTED_STRATEGIES]
-    members: dict[int, list[dict[str, Any]]] = defaultdict(list)
-    for m in session.scalars(select(Member).where(Member.ensemble_id.in_({r.ensemble_id for r in runs}))
-                             .order_by(Member.ensemble_id, Member.position)):
-        members[m.ensemble_id].append(m.config)
-    points: dict[int, list[TestPoint]] = defaultdict(list)
-    for tp in session.scalars(select(TestPoint).where(TestPoint.run_id.in_([r.id for r in runs])).order_by(
-            TestPoint.run_id, TestPoint.idx)):
-        points[tp.run_id].append(tp)
-    cells: dict[tuple[str, str, str, str], list[tuple[float, float, float, float]]] = defaultdict(list)
-    shape: dict[tuple[str, str, str, str], tuple[int, int, float, bool]] = {}
-    for r in runs:
-        cfgs, pts = members[r.ensemble_id], points[r.id]
+    cells: dict[CreditKey, list[tuple[float, float, float, float]]] = defaultdict(list)
+    shape: dict[CreditKey, CreditShape] = {}
+    for r in data.runs:
+        if r.status != RunStatus.done or strategy_of(r.aggregation) not in WEIGHTED_STRATEGIES:
+            continue
+        ensemble = data.ensembles.get(r.ensemble_id)
+        cfgs, pts = (ensemble.members if ensemble else ()), data.points_of(r.id)
         if not cfgs or not pts:
             continue
-        good = [i for i, c in enumerate(cfgs) if c.get("role") == "good"]
-        scales = [float(c.get("reward_scale", 1.0)) for c in cfgs]
-        smallest = min(scales)
-        low = [i for i, sc in enumerate(scales) if sc == smallest]
-        key = (r.env, r.group_name, r.aggregation, r.mode)
-        shape[key] = (len(cfgs), len(good), smallest, len(low) < len(cfgs))
-        last = pts[-1].weights
-        tail = performance_window(pts, window)  # the tests the run's performance averages
-        total = sum(sum(p.choices) for p in tail)
+        key = (r.env, r.group, r.aggregation, r.mode)
+        shape[key], credit = _run_credit(cfgs, pts, data.spec.metric_window)
+        cells[key].append(credit)
+    return [_credit_row(key, vals, shape[key]) for key, vals in sorted(cells.items())]
 
-        def chose(idx: list[int]) -> float:
-            return sum(p.choices[i] for p in tail for i in idx) / total if total else float("nan")
 
-        cells[key].append((sum(last[i] for i in good), chose(good), sum(last[i] for i in low), chose(low)))
-    rows = []
-    for key, vals in sorted(cells.items()):
-        n_members, n_good, min_scale, distinct = shape[key]
-        wg, wl = mean_ci([v[0] for v in vals]), mean_ci([v[2] for v in vals])
-        nan = float("nan")
-        rows.append(dict(zip(("env", "group", "aggregation", "mode"), key), n=len(vals), members=n_members,
-                         good=n_good, uniform_good=n_good / n_members,
-                         w_good=wg.mean if n_good else nan, w_good_ci_low=wg.ci_low if n_good else nan,
-                         w_good_ci_high=wg.ci_high if n_good else nan,
-                         choice_good=sum(v[1] for v in vals) / len(vals) if n_good else nan, min_scale=min_scale,
-                         w_min_scale=wl.mean if distinct else nan, w_min_scale_ci_low=wl.ci_low if distinct else nan,
-                         w_min_scale_ci_high=wl.ci_high if distinct else nan,
-                         choice_min_scale=sum(v[3] for v in vals) / len(vals) if distinct else nan))
-    return rows
+def _run_credit(cfgs: Sequence[Mapping[str, Any]], pts: Sequence[PointRecord],
+                window: int) -> tuple[CreditShape, tuple[float, float, float, float]]:
+    """One run's ensemble shape, and its final W and window action shares of the good members and of the
+    members with the smallest reward scale."""
+    good = [i for i, c in enumerate(cfgs) if c.get("role") == "good"]
+    scales = [float(c.get("reward_scale", 1.0)) for c in cfgs]
+    smallest = min(scales)
+    low = [i for i, sc in enumerate(scales) if sc == smallest]
+    last = pts[-1].weights
+    tail = performance_window(pts, window)  # the tests the run's performance averages
+    total = sum(sum(p.choices) for p in tail)
+
+    def chose(idx: list[int]) -> float:
+        return sum(p.choices[i] for p in tail for i in idx) / total if total else float("nan")
+
+    return ((len(cfgs), len(good), smallest, len(low) < len(cfgs)),
+            (sum(last[i] for i in good), chose(good), sum(last[i] for i in low), chose(low)))
+
+
+def _credit_row(key: CreditKey, vals: list[tuple[float, float, float, float]], shape: CreditShape) -> dict[str, Any]:
+    """A credit row: means and 95% t-intervals over the cell's runs (NaN where the share is undefined)."""
+    n_members, n_good, min_scale, distinct = shape
+    wg, wl = mean_ci([v[0] for v in vals]), mean_ci([v[2] for v in vals])
+    nan = float("nan")
+    return dict(zip(("env", "group", "aggregation", "mode"), key), n=len(vals), members=n_members,
+                good=n_good, uniform_good=n_good / n_members,
+                w_good=wg.mean if n_good else nan, w_good_ci_low=wg.ci_low if n_good else nan,
+                w_good_ci_high=wg.ci_high if n_good else nan,
+                choice_good=sum(v[1] for v in vals) / len(vals) if n_good else nan, min_scale=min_scale,
+                w_min_scale=wl.mean if distinct else nan, w_min_scale_ci_low=wl.ci_low if distinct else nan,
+                w_min_scale_ci_high=wl.ci_high if distinct else nan,
+                choice_min_scale=sum(v[3] for v in vals) / len(vals) if distinct else nan)
 
 
 def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str],
@@ -338,38 +309,28 @@ def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str]
     return rows
 
 
-def _runs(session: Session, study: Study) -> dict[int, Run]:
-    return {r.id: r for r in session.scalars(select(Run).where(Run.study_id == study.id))}
+def curve_rows(data: StudyRecords) -> Iterator[dict[str, Any]]:
+    """Long-format learning curves: every test point and every training episode of every run (the episodes
+    are those loaded with ``data``)."""
+    meta = {r.id: dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode, seed=r.seed)
+            for r in data.runs}
+    for r in data.runs:
+        for tp in data.points_of(r.id):
+            yield {**meta[r.id], "kind": "test", "episode": tp.episode, "step": tp.step, "return": tp.ret}
+    for er in data.episodes:
+        yield {**meta[er.run_id], "kind": "train", "episode": er.episode, "step": er.step, "return": er.ret}
 
 
-def curve_rows(session: Session, study: Study) -> Iterator[dict[str, Any]]:
-    """Long-format learning curves: every test point and every training episode of every run."""
-    runs = _runs(session, study)
-    ids = list(runs)
-
-    def meta(r: Run) -> dict[str, Any]:
-        return dict(run_id=r.id, env=r.env, group=r.group_name, aggregation=r.aggregation, mode=r.mode, seed=r.seed)
-
-    for tp in session.scalars(select(TestPoint).where(TestPoint.run_id.in_(ids)).order_by(TestPoint.run_id, TestPoint.idx)):
-        yield {**meta(runs[tp.run_id]), "kind": "test", "episode": tp.episode, "step": tp.step, "return": tp.ret}
-    for er in session.scalars(select(EpisodeReturn).where(EpisodeReturn.run_id.in_(ids)).order_by(
-            EpisodeReturn.run_id, EpisodeReturn.episode)):
-        yield {**meta(runs[er.run_id]), "kind": "train", "episode": er.episode, "step": er.step, "return": er.ret}
-
-
-def weight_rows(session: Session, study: Study) -> Iterator[dict[str, Any]]:
+def weight_rows(data: StudyRecords) -> Iterator[dict[str, Any]]:
     """Long-format W traces, action-choice counts and mean |TD| per member at every test point."""
-    runs = _runs(session, study)
-    algos: dict[int, dict[int, str]] = defaultdict(dict)  # ensemble -> position -> the member's learner
-    for m in session.scalars(select(Member).where(Member.ensemble_id.in_({r.ensemble_id for r in runs.values()}))):
-        algos[m.ensemble_id][m.position] = m.config.get("algo", "ddpg")
-    for tp in session.scalars(select(TestPoint).where(TestPoint.run_id.in_(list(runs))).order_by(
-            TestPoint.run_id, TestPoint.idx)):
-        r = runs[tp.run_id]
-        for i, w in enumerate(tp.weights):
-            yield dict(run_id=r.id, env=r.env, group=r.group_name, aggregation=r.aggregation, mode=r.mode,
-                       seed=r.seed, step=tp.step, member=i, algo=algos[r.ensemble_id].get(i, "ddpg"), weight=w,
-                       choices=tp.choices[i], mean_abs_td=tp.mean_abs_td[i])
+    for r in data.runs:
+        ensemble = data.ensembles.get(r.ensemble_id)
+        algos = [c.get("algo", "ddpg") for c in ensemble.members] if ensemble else []  # each member's learner
+        for tp in data.points_of(r.id):
+            for i, w in enumerate(tp.weights):
+                yield dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode,
+                           seed=r.seed, step=tp.step, member=i, algo=algos[i] if i < len(algos) else "ddpg",
+                           weight=w, choices=tp.choices[i], mean_abs_td=tp.mean_abs_td[i])
 
 
 def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:
@@ -382,77 +343,34 @@ def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str,
 SUMMARY_TABLES = ("final", "regret", "regret_groups", "paired", "robust")
 
 
-def study_tables(session: Session, study: Study,
-                 names: tuple[str, ...] = SUMMARY_TABLES) -> dict[str, list[dict[str, Any]]]:
-    """The named summary tables of a study (all of them by default); only those asked for are computed."""
-    modes = list(study.spec["modes"])
-    aggs = study_aggregations(study)
-    perfs = run_performances(session, study)
+REGRET_TABLES = ("regret", "regret_groups", "regret_env", "regret_groups_env")
+
+
+def summary_tables(spec: StoredSpec, perfs: list[RunPerf],
+                   names: Sequence[str] = SUMMARY_TABLES) -> dict[str, list[dict[str, Any]]]:
+    """The named summary tables of a study from its done runs' performances (all of them by default); only
+    those asked for are computed."""
+    modes, aggs, unit = list(spec.modes), spec.aggregation_labels(), pair_unit(spec)
     out: dict[str, list[dict[str, Any]]] = {}
-    if {"final", "regret", "regret_groups", "regret_env", "regret_groups_env"} & set(names):
+    if {"final", *REGRET_TABLES} & set(names):
         final = final_table(perfs, modes)
-        if pair_unit(study) == "ensemble":  # a random-ensemble study
+        if unit == "ensemble":  # a random-ensemble study
             final = final + pooled_random_rows(perfs, modes)
         out["final"] = final
         # Eq. 11 normalises over the aggregations compared: the spec's set (Table 2's), and, with both TD units,
         # the same set with the weighted ones in env units; never all at once.
         for suffix, env_td in (("", False), ("_env", True)):
-            if env_td and not has_env_td(study):
+            if env_td and not spec.has_env_td:
                 out["regret_env"], out["regret_groups_env"] = [], []
                 continue
             if "regret" + suffix in names:
-                out["regret" + suffix] = regret_table(final, modes, regret_aggregations(study, env_td))
+                out["regret" + suffix] = regret_table(final, modes, regret_aggregations(spec, env_td))
             if "regret_groups" + suffix in names:
-                out["regret_groups" + suffix] = regret_groups_table(final, modes, regret_aggregations(study, env_td))
+                out["regret_groups" + suffix] = regret_groups_table(final, modes, regret_aggregations(spec, env_td))
     if "paired" in names:
-        out["paired"] = paired_table(perfs, aggs, pair_unit(study))
+        out["paired"] = paired_table(perfs, aggs, unit)
     if "paired_groups" in names:
         out["paired_groups"] = paired_groups_table(perfs, aggs)  # [] for random studies: no fixed groups
     if "robust" in names:  # the bootstrap: the costly one
-        out["robust"] = robust_table(perfs, modes, aggs, pool_random=pair_unit(study) == "ensemble")
+        out["robust"] = robust_table(perfs, modes, aggs, pool_random=unit == "ensemble")
     return {k: out[k] for k in names}
-
-
-EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups", "robust",
-           "credit", "curves", "weights", "tuning", "trials")
-
-
-def table_columns(study: Study, table: str) -> list[str]:
-    """The columns of one exportable table of ``study`` (regret tables have one per aggregation)."""
-    from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
-
-    plain, env = regret_aggregations(study), regret_aggregations(study, True)
-    columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS,
-               "paired_groups": PAIRED_GROUP_COLUMNS, "credit": CREDIT_COLUMNS,
-               "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
-               "regret": ["mode", *plain], "regret_groups": ["env", "group", "mode", *plain],
-               "regret_env": ["mode", *env], "regret_groups_env": ["env", "group", "mode", *env]}
-    if table not in columns:
-        raise KeyError(f"unknown table {table!r}: choose one of {', '.join(EXPORTS)}")
-    return list(columns[table])
-
-
-def export_table(session: Session, study: Study, table: str) -> tuple[list[str], list[dict[str, Any]]]:
-    """Columns and rows of one exportable table (the CSV exports and the dashboard's downloads)."""
-    from wqe.analysis import tuning
-
-    columns = table_columns(study, table)
-    if table == "tuning":
-        return columns, tuning.tuning_table(session, study)
-    if table == "trials":
-        return tuning.trials_table(session, study)
-    if table == "curves":
-        return columns, list(curve_rows(session, study))
-    if table == "weights":
-        return columns, list(weight_rows(session, study))
-    if table == "credit":
-        return columns, credit_table(session, study)
-    return columns, study_tables(session, study, (table,))[table]
-
-
-def write_csv(fh: IO[str], columns: list[str], rows: list[dict[str, Any]]) -> None:
-    """Rows as CSV with a header; non-finite numbers become empty cells."""
-    w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})

@@ -1,7 +1,8 @@
 """A tuning study's tables: tuning curves against the ensembles, at their cost, from the stored curves.
 
 Every number is recomputed from the stored test points and run rows (not from what was told to Optuna), so
-the tables and Optuna's records can be checked against each other.
+the tables and Optuna's records can be checked against each other. The functions here are pure: they take a
+study's records (:class:`wqe.analysis.runs.StudyRecords`), never a session.
 
 - A trial's *value* is its performance (the mean of its last ``metric_window`` tests after step 0), defined
   for a done trial with a finite one; pruned and failed trials have none and are never "best".
@@ -38,26 +39,18 @@ import json
 import math
 from collections import defaultdict
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
-from sqlalchemy import select
-from sqlalchemy.orm import Session
-
+from wqe.analysis.runs import PointRecord, RunRecord, StudyRecords, TrialRecord, run_performances
 from wqe.analysis.stats import mean_ci
 from wqe.measure import performance
-from wqe.store.models import Run, Study, TestPoint, Tuner, TuningRun
-from wqe.vocab import RunStatus
+from wqe.vocab import RANDOM_PREFIX, RETRAIN, TRIAL, RunStatus
 
 TUNING_COLUMNS = ["env", "kind", "method", "versus", "seed", "trials", "env_steps", "compute_hours", "n", "mean",
                   "ci_low", "ci_high"]
 TRIAL_COLUMNS = ["run_id", "env", "tuner", "seed", "role", "trial", "status", "told", "env_steps",
                  "compute_seconds", "value", "best_so_far"]
 ENDED = (RunStatus.done.value, RunStatus.failed.value, RunStatus.pruned.value)
-
-
-def is_tuning(study: Study) -> bool:
-    """Whether ``study`` is a tuning study."""
-    return study.spec.get("kind") == "tuning"
 
 
 @dataclass
@@ -79,33 +72,13 @@ class TrialRow:
     best_so_far: Optional[float] = None
 
 
-def trial_rows(session: Session, study: Study) -> list[TrialRow]:
+def trial_rows(data: StudyRecords) -> list[TrialRow]:
     """Every trial and retrain run of the study, ordered by tuner, seed, role (trials first) and number."""
-    window = int(study.spec.get("metric_window", 20))
-    rows = session.execute(select(TuningRun, Run, Tuner).join(Run, Run.id == TuningRun.run_id).join(
-        Tuner, Tuner.id == TuningRun.tuner_id).where(Tuner.study_id == study.id)).all()
-    points: dict[int, list[TestPoint]] = defaultdict(list)
-    for tp in session.scalars(select(TestPoint).join(TuningRun, TuningRun.run_id == TestPoint.run_id).join(
-            Tuner, Tuner.id == TuningRun.tuner_id).where(Tuner.study_id == study.id).order_by(TestPoint.run_id,
-                                                                                            TestPoint.idx)):
-        points[tp.run_id].append(tp)
-    tuners = list(study.spec.get("tuning", {}).get("tuners", []))
-    out = []
-    for tr, run, t in rows:
-        pts = points[run.id]
-        value = steps = None
-        if run.status == RunStatus.done:
-            v = performance(pts, window)
-            value = v if math.isfinite(v) else None
-            steps = run.steps_total
-        elif run.status == RunStatus.pruned:
-            steps = max((p.step for p in pts), default=0)
-        elif run.status == RunStatus.failed:
-            steps = int(run.progress_step or 0)
-        out.append(TrialRow(run.id, run.env, t.tuner, t.seed, tr.role, tr.number, str(run.status), tr.state, steps,
-                            run.compute_seconds, value, dict(tr.params)))
+    runs = {r.id: r for r in data.runs}
+    out = [_trial_row(t, runs[t.run_id], data.points_of(t.run_id), data.spec.metric_window) for t in data.trials]
+    tuners = list(data.spec.tuning.tuners) if data.spec.tuning else []
     out.sort(key=lambda r: (tuners.index(r.tuner) if r.tuner in tuners else len(tuners), r.tuner, r.seed,
-                            r.role != "trial", r.number, r.run_id))
+                            r.role != TRIAL, r.number, r.run_id))
     for _, group in _streams(out).items():
         best = None
         for r in group:
@@ -117,11 +90,26 @@ def trial_rows(session: Session, study: Study) -> list[TrialRow]:
     return out
 
 
+def _trial_row(t: TrialRecord, run: RunRecord, pts: Sequence[PointRecord], window: int) -> TrialRow:
+    """A trial's row: its value and environment steps recomputed from its run and stored points."""
+    value = steps = None
+    if run.status == RunStatus.done:
+        v = performance(pts, window)
+        value = v if math.isfinite(v) else None
+        steps = run.steps_total
+    elif run.status == RunStatus.pruned:
+        steps = max((p.step for p in pts), default=0)
+    elif run.status == RunStatus.failed:
+        steps = int(run.progress_step or 0)
+    return TrialRow(run.id, run.env, t.tuner, t.seed, t.role, t.number, str(run.status), t.told, steps,
+                    run.compute_seconds, value, dict(t.params))
+
+
 def _streams(rows: list[TrialRow]) -> dict[tuple[str, int], list[TrialRow]]:
     """The trials (retrains left out) of each (tuner, seed), by trial number."""
     out: dict[tuple[str, int], list[TrialRow]] = defaultdict(list)
     for r in rows:
-        if r.role == "trial":
+        if r.role == TRIAL:
             out[(r.tuner, r.seed)].append(r)
     for group in out.values():
         group.sort(key=lambda r: r.number)
@@ -147,12 +135,12 @@ def _row(env: str, kind: str, method: str, values: list[float], trials: Optional
                 compute_hours=hours, n=est.n, mean=est.mean, ci_low=est.ci_low, ci_high=est.ci_high)
 
 
-def tuning_table(session: Session, study: Study) -> list[dict[str, Any]]:
+def tuning_table(data: StudyRecords) -> list[dict[str, Any]]:
     """The ``tuning`` table (module docstring); empty for a study that is not a tuning study."""
-    if not is_tuning(study):
+    if not data.spec.is_tuning:
         return []
-    rows = trial_rows(session, study)
-    env = study.spec["envs"][0]
+    rows = trial_rows(data)
+    env = data.spec.envs[0]
     out: list[dict[str, Any]] = []
     curves = {key: _stream_curve(group) for key, group in _streams(rows).items()}
     for (tuner, seed), curve in curves.items():
@@ -172,20 +160,20 @@ def tuning_table(session: Session, study: Study) -> list[dict[str, Any]]:
             pts = by_k[k]
             out.append(_row(env, "tuner", tuner, [b for _, _, b in pts], k, _mean([s for s, _, _ in pts]),
                             _mean([h for _, h, _ in pts])))
-    budget = int(study.spec["tuning"]["trials"])
+    budget = data.spec.tuning.trials
     for tuner in tuners:
         picks, steps, hours = [], [], []
         for (t, seed), curve in curves.items():
             if t != tuner:
                 continue
-            vals = [r.value for r in rows if r.role == "retrain" and r.tuner == t and r.seed == seed
+            vals = [r.value for r in rows if r.role == RETRAIN and r.tuner == t and r.seed == seed
                     and r.value is not None]
             if vals and curve and curve[-1][0] == budget:
                 picks.append(sum(vals) / len(vals))
                 steps.append(curve[-1][1])
                 hours.append(curve[-1][2])
         out.append(_row(env, "retrain", tuner, picks, budget, _mean(steps), _mean(hours)))
-    ensembles = ensemble_rows(session, study)
+    ensembles = ensemble_rows(data)
     out += ensembles
     for ens in ensembles:
         for tuner in tuners:
@@ -201,24 +189,21 @@ def tuning_table(session: Session, study: Study) -> list[dict[str, Any]]:
     return out
 
 
-def ensemble_rows(session: Session, study: Study) -> list[dict[str, Any]]:
+def ensemble_rows(data: StudyRecords) -> list[dict[str, Any]]:
     """The ``ensemble`` rows: each aggregation's random ensembles (online), one unit per ensemble."""
-    from wqe.analysis.tables import run_performances
-
-    cost = {r.id: r.compute_seconds for r in session.scalars(select(Run).where(
-        Run.study_id == study.id, Run.status == RunStatus.done, Run.group_name.like("random-%")))}
+    cost = {r.id: r.compute_seconds for r in data.runs
+            if r.status == RunStatus.done and r.group.startswith(RANDOM_PREFIX)}
     by: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
     hours: dict[str, list[float]] = defaultdict(list)
-    for p in run_performances(session, study):
+    for p in run_performances(data.runs, data.points, data.spec.metric_window):
         if p.run_id in cost and math.isfinite(p.performance):
             # One row per aggregation and mode (the method names a mode other than online).
             method = p.aggregation if p.mode == "online" else f"{p.aggregation} ({p.mode})"
             by[method][p.group].append(p.performance)
             if cost[p.run_id] is not None:
                 hours[method].append(cost[p.run_id] / 3600.0)
-    env = study.spec["envs"][0]
-    steps = study.spec["steps"][env] if isinstance(study.spec["steps"], dict) else study.spec["steps"]
-    return [_row(env, "ensemble", agg, [sum(v) / len(v) for v in groups.values()], 1, float(steps),
+    env = data.spec.envs[0]
+    return [_row(env, "ensemble", agg, [sum(v) / len(v) for v in groups.values()], 1, float(data.spec.steps[env]),
                  _mean(hours[agg])) for agg, groups in sorted(by.items())]
 
 
@@ -226,11 +211,11 @@ def _mean(x: list[float]) -> float:
     return sum(x) / len(x) if x else float("nan")
 
 
-def trials_table(session: Session, study: Study) -> tuple[list[str], list[dict[str, Any]]]:
+def trials_table(data: StudyRecords) -> tuple[list[str], list[dict[str, Any]]]:
     """The ``trials`` table: every trial and retrain with its hyperparameters (one column each)."""
-    if not is_tuning(study):
+    if not data.spec.is_tuning:
         return list(TRIAL_COLUMNS), []
-    rows = trial_rows(session, study)
+    rows = trial_rows(data)
     names = sorted({k for r in rows for k in r.params})
     out = []
     for r in rows:

@@ -12,7 +12,7 @@ from typing import Any, Optional
 
 from fastapi.responses import Response
 
-from wqe.analysis import tables as T  # noqa: N812
+from wqe.analysis.exports import write_csv
 from wqe.analysis.stats import Estimate
 from wqe.rl.config import MemberConfig
 from wqe.store.models import Ensemble, Run
@@ -80,6 +80,6 @@ CSV_CONTENT: dict[int | str, dict[str, Any]] = {
 def csv_response(rows: list[dict[str, Any]], columns: list[str], filename: str) -> CSVResponse:
     """Rows as a CSV attachment (non-finite numbers as empty cells)."""
     buf = io.StringIO()
-    T.write_csv(buf, columns, rows)
+    write_csv(buf, columns, rows)
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in filename)
     return CSVResponse(buf.getvalue(), headers={"Content-Disposition": f'attachment; filename="{safe}"'})

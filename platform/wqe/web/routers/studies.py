@@ -12,9 +12,11 @@ from fastapi import APIRouter, Path, Query
 from sqlalchemy import func, select
 from sqlalchemy.orm import selectinload
 
-from wqe.analysis import series
-from wqe.analysis import tables as T  # noqa: N812
+from wqe.analysis import exports, series, tuning
+from wqe.analysis.runs import RunQuery, load_performances, load_points, load_runs
+from wqe.analysis.tables import pair_unit, paired_comparison
 from wqe.store.models import Ensemble, Run, Study, TestPoint
+from wqe.stored_spec import StoredSpec
 from wqe.study.status import counts, coverage, study_status
 from wqe.vocab import Aggregation, Mode
 from wqe.web import schemas as S  # noqa: N812
@@ -35,12 +37,12 @@ def list_studies(session: SessionDep) -> list[S.StudySummary]:
 @router.get("/{name}", response_model=S.StudyDetail, responses=NOT_FOUND, tags=["studies"])
 def get_study(study: StudyDep, session: SessionDep) -> S.StudyDetail:
     """A study: spec, axes, ensembles, runs per state in every cell, failed runs."""
-    status = study_status(session, study)
+    status, spec = study_status(session, study), StoredSpec.of(study)
     ens = session.scalars(select(Ensemble).where(Ensemble.study_id == study.id).order_by(Ensemble.id)
                           .options(selectinload(Ensemble.members))).all()  # not one query per ensemble
     return S.StudyDetail(summary=summary(status), spec=study.spec, overrides=study.overrides or {},
-                         envs=list(study.spec["envs"]), groups=list(dict.fromkeys(e.group_name for e in ens)),
-                         aggregations=T.study_aggregations(study), modes=list(study.spec["modes"]),
+                         envs=list(spec.envs), groups=list(dict.fromkeys(e.group_name for e in ens)),
+                         aggregations=spec.aggregation_labels(), modes=list(spec.modes),
                          ensembles=[S.EnsembleInfo(id=e.id, env=e.env, group=e.group_name, members=member_infos(e))
                                     for e in ens],
                          cells=[S.CellCoverage(**c) for c in coverage(session, study)],
@@ -60,8 +62,8 @@ def study_version(study: StudyDep, session: SessionDep) -> S.StudyVersion:
 @router.get("/{name}/tables", response_model=S.Tables, responses=NOT_FOUND, tags=["analysis"])
 def get_tables(study: StudyDep, session: SessionDep) -> S.Tables:
     """The final, regret, regret_groups, paired and robust tables, with their columns (non-finite numbers null)."""
-    tabs = T.study_tables(session, study)
-    return S.Tables(columns={k: T.table_columns(study, k) for k in tabs},
+    tabs, spec = exports.study_tables(session, study), StoredSpec.of(study)
+    return S.Tables(columns={k: exports.table_columns(spec, k) for k in tabs},
                     **{k: finite_rows(rows) for k, rows in tabs.items()})
 
 
@@ -70,10 +72,9 @@ def get_tuning(study: StudyDep, session: SessionDep) -> S.TuningTables:
     """A tuning study's tuning curves (best so far against environment steps and compute, per tuner, with the
     retrained picks and the ensembles at their cost) and its trials with their hyperparameters; empty for
     other studies."""
-    from wqe.analysis import tuning
-
-    trial_columns, trials = tuning.trials_table(session, study)
-    return S.TuningTables(columns=list(tuning.TUNING_COLUMNS), rows=finite_rows(tuning.tuning_table(session, study)),
+    data = exports.load_for(session, study, "tuning")  # the same records make both tables
+    trial_columns, trials = tuning.trials_table(data)
+    return S.TuningTables(columns=list(tuning.TUNING_COLUMNS), rows=finite_rows(tuning.tuning_table(data)),
                           trial_columns=trial_columns, trials=finite_rows(trials))
 
 
@@ -81,12 +82,12 @@ def get_tuning(study: StudyDep, session: SessionDep) -> S.TuningTables:
             tags=["analysis"])
 def table_csv(study: StudyDep, session: SessionDep,
               # Declared as an enum, checked here: an unknown table is a missing resource (404), like a study.
-              table: Annotated[str, Path(description=f"one of {', '.join(T.EXPORTS)}",
-                                         json_schema_extra={"enum": list(T.EXPORTS)})]) -> CSVResponse:
+              table: Annotated[str, Path(description=f"one of {', '.join(exports.EXPORTS)}",
+                                         json_schema_extra={"enum": list(exports.EXPORTS)})]) -> CSVResponse:
     """One analysis table as a CSV download (columns: docs/studies.md)."""
-    if table not in T.EXPORTS:
-        raise not_found(f"no table {table!r}: choose one of {', '.join(T.EXPORTS)}")
-    cols, rows = T.export_table(session, study, table)
+    if table not in exports.EXPORTS:
+        raise not_found(f"no table {table!r}: choose one of {', '.join(exports.EXPORTS)}")
+    cols, rows = exports.export_table(session, study, table)
     return csv_response(rows, cols, f"{study.name}-{table}.csv")
 
 
@@ -95,11 +96,13 @@ def curves(study: StudyDep, session: SessionDep, env: Optional[str] = None, grou
            aggregation: Optional[Aggregation] = None, mode: Optional[Mode] = None,
            max_points: MaxPoints = MAX_POINTS) -> list[S.CellCurve]:
     """Mean test return and 95% CI per test point over each matching cell's runs (Fig. 4); runs=0: no points yet."""
+    cells = RunQuery(study.id, env=env, group=group, aggregation=aggregation, mode=mode)
+    live = RunQuery(study.id, series.LIVE, env=env, group=group, aggregation=aggregation, mode=mode)
     return [S.CellCurve(env=c.env, group=c.group, aggregation=c.aggregation, mode=c.mode, runs=c.curve.runs,
                         step=c.curve.step, mean=[finite(e.mean) for e in c.curve.estimates],
                         ci_low=[finite(e.ci_low) for e in c.curve.estimates],
                         ci_high=[finite(e.ci_high) for e in c.curve.estimates])
-            for c in series.cell_curves(session, study, env, group, aggregation, mode, max_points)]
+            for c in series.cell_curves(load_runs(session, cells), load_points(session, live), max_points=max_points)]
 
 
 @router.get("/{name}/weights", response_model=S.WeightTrace, responses=NOT_FOUND, tags=["analysis"])
@@ -108,7 +111,9 @@ def weights(study: StudyDep, session: SessionDep,
             aggregation: Aggregation, mode: Mode, max_points: MaxPoints = MAX_POINTS) -> S.WeightTrace:
     """Mean W and action-choice fractions per member over training for one ensemble (Fig. 5); runs=0: none yet."""
     ensemble = ensemble_of(session, study, ensemble_id)
-    w = series.ensemble_weights(session, ensemble, aggregation, mode, max_points)
+    runs = RunQuery(study.id, series.LIVE, ensemble_id=ensemble.id, aggregation=aggregation, mode=mode)
+    w = series.ensemble_weights(load_runs(session, runs), load_points(session, runs), ensemble.id,
+                                len(ensemble.members), aggregation, mode, max_points)
     return S.WeightTrace(ensemble_id=ensemble.id, env=ensemble.env, group=ensemble.group_name,
                          aggregation=aggregation, mode=mode, runs=w.runs, step=w.step,
                          members=member_infos(ensemble), weights=[[finite(x) for x in m] for m in w.weights],
@@ -119,7 +124,7 @@ def weights(study: StudyDep, session: SessionDep,
 def pairs(study: StudyDep, session: SessionDep, a: Aggregation, b: Aggregation,
           env: Annotated[str, Query(description="an env of the study")], mode: Mode) -> S.Pairs:
     """Aggregations a and b on the same units (the paired table's definition and row, with its points)."""
-    c = T.paired_comparison(T.run_performances(session, study), env, mode, a, b, T.pair_unit(study))
+    c = paired_comparison(load_performances(session, study), env, mode, a, b, pair_unit(StoredSpec.of(study)))
     return S.Pairs(env=env, mode=mode, a=a, b=b, unit=c.unit, n=c.diff.n,
                    points=[S.PairPoint(group=p.group, replicate=p.replicate, runs=p.runs, a=p.a, b=p.b)
                            for p in c.points],
