@@ -126,3 +126,29 @@ def test_tuning_tables_from_records_hand_computed():
     (retrain,) = [r for r in table if r["kind"] == "retrain"]
     assert (retrain["n"], retrain["mean"], retrain["trials"], retrain["env_steps"]) == (1, 6.0, 3, 250.0)
     assert not [r for r in table if r["kind"] == "ensemble"]  # no random ensembles in these records
+
+
+def test_the_computing_modules_never_load():
+    # Loading apart from computing: only runs.py (the loaders) and exports.py (which calls them) see the store;
+    # tables and tuning never import each other (they both take runs.py's records).
+    import ast
+    from pathlib import Path
+
+    import wqe.analysis
+
+    pkg = Path(wqe.analysis.__file__).parent
+
+    def imports(name):
+        out = set()
+        for node in ast.walk(ast.parse((pkg / f"{name}.py").read_text())):
+            if isinstance(node, ast.Import):
+                out |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        return out
+
+    for name in ("tables", "tuning", "series", "stats"):
+        bad = {m for m in imports(name) if m.split(".")[0] == "sqlalchemy" or m.split(".")[:2] == ["wqe", "store"]}
+        assert not bad, f"analysis/{name}.py imports {bad}"
+    assert not {m for m in imports("tables") if m.startswith("wqe.analysis.tuning")}
+    assert not {m for m in imports("tuning") if m.startswith("wqe.analysis.tables")}
