@@ -4,6 +4,7 @@ The tables are checked against a recomputation here from the exported curves (an
 of the performance, best-so-far and t-interval), and Optuna's own records against wqe's."""
 
 import csv
+from datetime import timedelta
 import io
 import math
 import os
@@ -68,7 +69,7 @@ def _sessions(url):
 
 
 def _export(url, study_name, table):
-    from wqe.analysis.tables import export_table, write_csv
+    from wqe.analysis.exports import export_table, write_csv
     from wqe.study.queue import get_study
 
     with _sessions(url)() as s:
