@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from wqe.rl.config import MemberConfig
+from wqe.rl.layout import shape_key as shape_key  # re-exported: it was defined here before rl/layout.py held it
 from wqe.rl.networks import (BatchedAdam, Params, Precision, activation, actor_forward, critic_forward,
                              critic_of_actions, critic_scores, per_member, split_w2)
 from wqe.rl.replay import Batch
@@ -22,12 +23,6 @@ from wqe.rl.replay import Batch
 
 def _col(values: list[float], device: torch.device) -> torch.Tensor:
     return torch.tensor(values, dtype=torch.float32, device=device).reshape(-1, 1)
-
-
-def shape_key(m: MemberConfig) -> tuple:
-    """What must agree for members to share one stacked program: architecture, update schedule and learner
-    (a TD3 member's actor delay is part of its schedule)."""
-    return (*m.architecture, m.minibatch, m.replay_steps, m.algo, m.policy_delay if m.algo == "td3" else 0)
 
 
 class DDPGGroup:

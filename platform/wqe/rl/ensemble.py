@@ -33,15 +33,15 @@ import torch
 
 from wqe import aggregation
 from wqe.rl.config import MemberConfig
-from wqe.rl.ddpg import DDPGGroup, shape_key
+from wqe.rl.ddpg import DDPGGroup
+from wqe.rl.layout import Layout, Program, ShapeKey, init_networks, mixed_programs, shape_key, stacked_programs
+from wqe.rl.networks import PRECISIONS
 from wqe.rl.sac import SACGroup
 from wqe.rl.td3 import TD3Group
-from wqe.rl.layout import Layout, _pad_actor, _pad_critic
-from wqe.rl.networks import PRECISIONS, init_actor, init_critic
 from wqe.rl.replay import Batch, ReplayBuffer
 from wqe.rl.weights import CriticWeights
 
-__all__ = ["EnsemblePack", "OneRunEnsemble", "Layout", "shape_key"]
+__all__ = ["EnsemblePack", "OneRunEnsemble", "Layout", "ShapeKey", "shape_key"]
 
 #: The learner of each member algorithm (one module each: ddpg.py, td3.py, sac.py).
 LEARNERS: dict[str, type[DDPGGroup]] = {"ddpg": DDPGGroup, "td3": TD3Group, "sac": SACGroup}
@@ -102,28 +102,11 @@ class EnsemblePack:
         self.action_scale = tensor((high - low) / 2)  # == high for a symmetric box
         self.action_center = tensor((high + low) / 2) if np.any(high + low != 0) else None
 
-        def init(ms: Sequence[MemberConfig], seed: int) -> dict[tuple, tuple]:
-            # One run's networks, per exact shape in order of first appearance (the same for every layout and
-            # whatever pack the run is in): its initialisation stream is consumed in this order.
-            exact: dict[tuple, list[int]] = {}
-            for i, m in enumerate(ms):
-                exact.setdefault(shape_key(m), []).append(i)
-            gen = torch.Generator().manual_seed(int(seed))
-            nets = {}
-            for key, idx in exact.items():
-                m0 = ms[idx[0]]
-                h1, h2, _ = m0.architecture
-                out = 2 * act_dim if m0.algo == "sac" else act_dim  # SAC's actor gives mean and log std
-                nets[key] = (init_actor(len(idx), obs_dim, out, h1, h2, gen), init_critic(len(idx), obs_dim, act_dim, h1, h2, gen))
-                if m0.twin:
-                    nets[key] += (init_critic(len(idx), obs_dim, act_dim, h1, h2, gen),)
-            return nets
-
-        inits = [init(ms, seed) for ms, seed in zip(members, seeds)]
+        inits = [init_networks(ms, seed, obs_dim, act_dim) for ms, seed in zip(members, seeds)]
         if self.mixed:
-            self._build_mixed(members, inits, precision)
+            self._build(mixed_programs(members, inits), precision)
         else:
-            self._build(members, shapes, inits, layout, obs_dim, act_dim, precision)
+            self._build(stacked_programs(members, inits, layout, obs_dim, act_dim), precision)
         # Per-run streams of the TD3/SAC noise: the learners' draws, and SAC's samples when it acts alone.
         streams = noise_seeds if noise_seeds is not None else [(int(s) + 1, int(s) + 2) for s in seeds]
         self.noise_gens = [torch.Generator().manual_seed(int(a)) for a, _ in streams]
@@ -140,75 +123,22 @@ class EnsemblePack:
         self._by_strategy = {s: np.array([r for r in range(runs) if self.strategies[r] == s])
                              for s in dict.fromkeys(self.strategies)}
 
-    def _build(self, members: Sequence[Sequence[MemberConfig]], shapes: list[tuple], inits: list[dict],
-               layout: Layout, obs_dim: int, act_dim: int, precision: str) -> None:
-        """Programs of a pack whose runs share one ensemble's shapes: ``R x e`` members each, run-major."""
-        runs = self.runs
-        exact: dict[tuple, list[int]] = {}
-        for i, key in enumerate(shapes):
-            exact.setdefault(key, []).append(i)
-        subgroups = list(exact.values())
-        params = [[nets[shapes[idx[0]]] for idx in subgroups] for nets in inits]  # [run][subgroup]
-
-        merged: dict[tuple, list[int]] = {}  # program key -> subgroup numbers
-        for k, idx in enumerate(subgroups):
-            h1, h2, act, mb, rs, algo = shapes[idx[0]][:6]
-            pad = layout == "pad" and act == "relu" and algo == "ddpg"  # only DDPG members are padded together
-            merged.setdefault(("relu", mb, rs) if pad else shapes[idx[0]], []).append(k)
-        self.groups: list[DDPGGroup] = []
-        for ks in merged.values():
-            indices = [i for k in ks for i in subgroups[k]]
-            w1 = max(shapes[subgroups[k][0]][0] for k in ks)
-            w2 = max(shapes[subgroups[k][0]][1] for k in ks)
-            actor, critic, critic2 = [], [], []
-            for r in range(runs):
-                for k in ks:
-                    h1, h2 = shapes[subgroups[k][0]][:2]
-                    a, c, *c2 = params[r][k]
-                    if len(ks) > 1:
-                        a = _pad_actor(a, h1, h2, obs_dim, act_dim, w1, w2)
-                        c = _pad_critic(c, h1, h2, obs_dim, act_dim, w1, w2)
-                    actor.append(a)
-                    critic.append(c)
-                    critic2 += c2
-            stack = lambda ps: [torch.cat(layer) for layer in zip(*ps)]  # noqa: E731
-            configs = [members[r][i] for r in range(runs) for i in indices]
-            learner = LEARNERS[configs[0].algo]
-            twin = (stack(critic2),) if critic2 else ()
-            self.groups.append(learner(configs, indices, runs, stack(actor), stack(critic), *twin, self.action_scale,
-                                       self.device, self.action_center, precision=precision))
-        order = [i for g in self.groups for i in g.indices]
+    def _build(self, programs: list[Program], precision: str) -> None:
+        """Each program's learner group, and where each member's rows live."""
+        self.groups: list[DDPGGroup] = [
+            LEARNERS[p.configs[0].algo](p.configs, p.indices, p.runs, *p.nets, self.action_scale, self.device,
+                                        self.action_center, precision=precision) for p in programs]
         #: (run, member) -> (program, row in it): where each member's state lives (checkpoints).
-        self._member_rows = {(r, i): (k, r * g.e + j) for k, g in enumerate(self.groups)
-                             for r in range(runs) for j, i in enumerate(g.indices)}
-        self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
-
-    def _build_mixed(self, members: Sequence[Sequence[MemberConfig]], inits: list[dict], precision: str) -> None:
-        """Programs of a pack across ensembles: one per shape, holding every (run, member) of that shape.
-
-        A program's rows belong to different runs in different numbers, so it runs as a stack of single-member
-        "runs" (``runs = rows, e = 1``) whose inputs the pack gathers per row (:meth:`_in`); every member is
-        still its own matrix, so a run's numbers do not depend on its pack-mates."""
-        rows: dict[tuple, list[tuple[int, int]]] = {}
-        for r, ms in enumerate(members):
-            for i, m in enumerate(ms):
-                rows.setdefault(shape_key(m), []).append((r, i))
-        self.groups, self._row_runs, position = [], [], {}
-        self._member_rows = {}
-        for key, rs in rows.items():
-            runs_in = list(dict.fromkeys(r for r, _ in rs))
-            # Each run's members of this shape, in its own order: its initialised stack for this shape.
-            parts = [inits[r][key] for r in runs_in]
-            nets = [torch.cat(layer) for layer in zip(*[p[0] for p in parts])], \
-                [torch.cat(layer) for layer in zip(*[p[1] for p in parts])]
-            configs = [members[r][i] for r, i in rs]
-            start = len(position)  # the rows so far, in program order
-            position.update({ri: start + row for row, ri in enumerate(rs)})
-            self._member_rows.update({ri: (len(self.groups), row) for row, ri in enumerate(rs)})
-            self.groups.append(DDPGGroup(configs, [0], len(rs), *nets, self.action_scale, self.device,
-                                         self.action_center, precision=precision))
-            self._row_runs.append(torch.as_tensor([r for r, _ in rs], device=self.device))
+        self._member_rows = {ri: (k, row) for k, p in enumerate(programs) for row, ri in enumerate(p.rows)}
+        if not self.mixed:
+            order = [i for g in self.groups for i in g.indices]
+            self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
+            return
+        # A pack across ensembles: a program's inputs are gathered per row (:meth:`_in`), and its outputs put
+        # back in (run, member) order through the rows' positions in program order.
+        self._row_runs = [torch.as_tensor([r for r, _ in p.rows], device=self.device) for p in programs]
         self._row_runs_np = [rr.cpu().numpy() for rr in self._row_runs]
+        position = {ri: j for j, ri in enumerate(ri for p in programs for ri in p.rows)}
         self._perm = torch.as_tensor([position[(r, i)] for r in range(self.runs) for i in range(self.n)],
                                      device=self.device)
         # The programs holding each run's members: a run's update rounds per step are the most any of them asks.
