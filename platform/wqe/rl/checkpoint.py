@@ -1,8 +1,9 @@
 """Checkpoint files of single runs: written atomically, checked on reading, one file per run.
 
-A checkpoint holds one run's whole training state at a step boundary (``trainer._RunState``): its networks,
-targets, Adam moments, W, replay buffer, every random stream, its env copies' states and its curves so far. A
-run's state is separable from its pack-mates', so a run resumes bit-exactly in whatever pack it lands in next.
+A checkpoint holds one run's whole training state at a step boundary (its format: ``wqe.rl.state``): its
+networks, targets, Adam moments, W, replay buffer, every random stream, its env copies' states and its curves
+so far. A run's state is separable from its pack-mates', so a run resumes bit-exactly in whatever pack it
+lands in next.
 
 File layout: a magic line, the SHA-256 of the payload in hex, a newline, then the payload (``torch.save`` of
 the state). A file that is cut short, altered, or of another format fails the check and is reported in one

@@ -29,13 +29,10 @@ Choices where the paper is silent (docs/method.md lists them with what the autho
 
 from __future__ import annotations
 
-import hashlib
-import json
 import logging
-import math
 import time
-from dataclasses import asdict, dataclass, field
-from typing import Any, Callable, Protocol, Sequence
+from dataclasses import dataclass
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -44,111 +41,38 @@ from wqe.envs import eval_options, resolve_env
 from wqe.envs.vector import (CheckpointUnsupported, env_state, errors, final_observations, load_env_state,
                              load_vector_states, make_contained, make_vector, vector_states)
 from wqe.measure import performance
+from wqe.rl import state
 from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
-from wqe.rl.ensemble import EnsemblePack, Layout, shape_key
+from wqe.rl.ensemble import EnsemblePack, Layout, ShapeKey, shape_key
+from wqe.rl.evaluation import GreedyTests
+from wqe.rl.records import Callback, EpisodeRecord, RunResult, TestRecord, as_callback
 from wqe.rl.replay import OUNoise, ReplayBuffer
+from wqe.rl.state import STATE_FORMAT, STATE_KEYS, RunStreams, run_identity
+
+__all__ = ["CHECKPOINT_SECONDS", "STATE_FORMAT", "STATE_KEYS", "Callback", "Checkpointing", "EpisodeRecord",
+           "PackKey", "RunResult", "TestRecord", "denormals_flushed", "pack_key", "resolve_device", "run_identity",
+           "train", "train_runs"]
 
 #: Seconds between checkpoints by default (``WQE_CHECKPOINT_SECONDS`` and the workers' option set it).
 CHECKPOINT_SECONDS = 600.0
-#: The layout of a checkpoint's run state; a file of another format restarts its run clean.
-STATE_FORMAT = 1
-#: What a run state holds at its top level (a file without one of them restarts its run clean).
-STATE_KEYS = frozenset({"format", "identity", "step", "episodes", "ret", "obs", "wall_seconds", "curves", "ensemble",
-                        "replay", "streams", "env", "test_env"})
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class TestRecord:
-    """One greedy test episode: its return, W, how often each actor was chosen, mean |TD| per critic."""
-
-    __test__ = False  # not a pytest class
-
-    step: int
-    episode: int
-    ret: float
-    weights: list[float]
-    choices: list[int]
-    mean_abs_td: list[float]
-
-
-@dataclass
-class EpisodeRecord:
-    """One training episode's return, with the training step count at its end and who acted."""
-
-    episode: int
-    step: int
-    ret: float
-
-
-@dataclass
-class RunResult:
-    """Everything a run produced: curves, W trace, action counts, the final performance."""
-
-    config: dict[str, Any]
-    members: list[dict[str, Any]]
-    episodes: list[EpisodeRecord] = field(default_factory=list)
-    tests: list[TestRecord] = field(default_factory=list)
-    performance: float = float("nan")
-    wall_seconds: float = 0.0
-    #: The run's share of its packs' process time: each pack's wall time divided by its runs, summed over the
-    #: packs it trained in (a resumed run's earlier packs included).
-    compute_seconds: float = 0.0
-    steps: int = 0
-    error: str | None = None  # why the run stopped early (its task raised), None if it trained to the end
-    pruned_at: int | None = None  # the step its callback stopped it at (a tuner's pruner), None if it did not
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-ready dict (non-finite numbers become None)."""
-        return _json_safe(asdict(self))
-
-
-def _json_safe(x: Any) -> Any:
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    return x
-
-
-class Callback(Protocol):
-    """Receives progress as the run goes (the CLI's progress bar, a study's store writer).
-
-    A callback may also have ``on_checkpoint() -> bool``: called just before the run's checkpoint is written,
-    it makes everything reported so far durable (a study writes it to the store) and answers whether the
-    checkpoint may be written (False: this run is no longer ours to save). A callback whose attribute
-    ``stop_run`` is true after ``on_test`` stops its run there (a tuner's pruner); its pack-mates go on."""
-
-    def on_episode(self, rec: EpisodeRecord) -> None: ...
-
-    def on_test(self, point: TestRecord) -> None: ...
 
 
 @dataclass
 class Checkpointing:
     """Where a pack's runs save their state, how often, and the states they resume from.
 
-    ``save(i, state)`` stores run i's state (``wqe.rl.checkpoint.RunCheckpoint.save`` in a study);
-    ``resume[i]`` is run i's saved state or None. A pack resumes all its runs or none, all from one step.
-    ``stop``, asked after every step: True makes the pack checkpoint at once and raise KeyboardInterrupt (a
-    Ctrl-C that loses no training). ``clock`` is the time source the interval is measured on (tests pass
-    their own)."""
+    ``save(i, state)`` stores run i's state (``wqe.rl.checkpoint.RunCheckpoint.save`` in a study; the state's
+    format: ``wqe.rl.state``); ``resume[i]`` is run i's saved state or None. A pack resumes all its runs or
+    none, all from one step. ``stop``, asked after every step: True makes the pack checkpoint at once and
+    raise KeyboardInterrupt (a Ctrl-C that loses no training). ``clock`` is the time source the interval is
+    measured on (tests pass their own)."""
 
     save: Callable[[int, dict[str, Any]], Any] | None = None
     every_s: float = CHECKPOINT_SECONDS
     resume: Sequence[dict[str, Any] | None] | None = None
     stop: Callable[[], bool] | None = None
     clock: Callable[[], float] = time.monotonic
-
-
-def run_identity(config: TrainConfig, members: Sequence[MemberConfig]) -> str:
-    """A digest of everything that defines a run (its config with the seed, every member): a checkpoint
-    resumes only the run it was written by."""
-    text = json.dumps([config.model_dump(mode="json"), [m.model_dump(mode="json") for m in members]],
-                      sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def resolve_device(device: str) -> torch.device:
@@ -162,7 +86,19 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> tuple:
+class PackKey(NamedTuple):
+    """What runs must share to train in one lockstep pack (:func:`pack_key`); equal keys pack together."""
+
+    shared: str  # the run config outside PER_RUN_FIELDS, the env as its id (a repr of its sorted items)
+    observation_steps: int  # the largest over members
+    memory_size: int  # the largest over members
+    shapes: tuple[ShapeKey, ...] | None  # the member shapes position by position; None for DDPG members
+    algo: str | None  # the members' one algorithm, None if they mix; "ddpg": runs of other ensembles may join
+    members: int
+    minibatch: int  # the smallest over members
+
+
+def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> PackKey:
     """What runs must share to train in one lockstep pack: the run config outside
     :data:`~wqe.rl.config.PER_RUN_FIELDS` (task, length, test schedule, precision), the observation phase and
     the replay capacity; and either the member shapes position by position (runs of one ensemble), or, for
@@ -173,11 +109,13 @@ def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> tuple:
     """
     shared = {k: v for k, v in config.model_dump().items() if k not in PER_RUN_FIELDS}
     shared["env"] = resolve_env(config.env, config.env_modules).env_id  # an alias and its id are one task
-    base = (repr(sorted(shared.items())), max(m.observation_steps for m in members),
-            max(m.memory_size for m in members))
-    if all(m.algo == "ddpg" for m in members):
-        return (*base, "ddpg", len(members), min(m.minibatch for m in members))
-    return (*base, tuple(shape_key(m) for m in members))
+    algos = {m.algo for m in members}
+    # The shapes decide the algorithm, member count and minibatch of a non-DDPG key, so these fields make no
+    # two keys of different shapes equal; ``key[-3] == "ddpg"`` still tells a DDPG key (study/queue.py).
+    shapes = None if algos == {"ddpg"} else tuple(shape_key(m) for m in members)
+    return PackKey(repr(sorted(shared.items())), max(m.observation_steps for m in members),
+                   max(m.memory_size for m in members), shapes, algos.pop() if len(algos) == 1 else None,
+                   len(members), min(m.minibatch for m in members))
 
 
 def train(config: TrainConfig, members: list[MemberConfig], device: str = "auto",
@@ -196,6 +134,7 @@ def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[Member
     depend on which runs share the pack beyond float rounding. The runs must agree on :func:`pack_key`.
     With ``checkpointing``, runs save their state every ``every_s`` seconds and a pack given saved states
     goes on from them: the result (curves, W trace, performance) is the uninterrupted run's, bit for bit.
+    A callback that does not subclass :class:`Callback` but has its methods works as well.
     """
     if not configs or len(configs) != len(members):
         raise ValueError("one member list per run config, and at least one run")
@@ -245,224 +184,248 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
         env.close()
         raise
     try:
-        return _loop(configs, members, dev, callbacks, layout, env, test_envs, streams, checkpointing)
+        return _loop(PackRun(configs, members, dev, callbacks, layout, env, test_envs, streams, checkpointing))
     finally:
         env.close()
         for e in test_envs:
             e.close()
 
 
-def _loop(configs: list[TrainConfig], members: list[list[MemberConfig]], dev: torch.device,
-          callbacks: list[Callback | None], layout: Layout, env: Any, test_envs: list[Any],
-          seeds: tuple, ckpt: Checkpointing) -> list[RunResult]:
-    cfg0, runs = configs[0], len(configs)
-    s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps, s_learn, s_sample = seeds
-    obs_dim = int(np.prod(env.single_observation_space.shape))
-    act_dim = int(np.prod(env.single_action_space.shape))
-    low = env.single_action_space.low.astype(np.float64)
-    high = env.single_action_space.high.astype(np.float64)
+def _loop(run: PackRun) -> list[RunResult]:
+    """The training loop of Section 3.2 for one pack: every iteration is one environment step of every run."""
+    run.start()
+    while run.step < run.steps and run.alive.any():
+        # ---- algorithm: act, step, store, learn (Sec. 3.2) ----
+        actions = run.act()
+        ended = run.store(actions)
+        run.learn()
+        # ---- plumbing: records, tests, checkpoints ----
+        due = run.end_episodes(ended)
+        if due:
+            run.test(due)
+        run.checkpoint_if_due()
+    return run.finish()
 
-    pack = EnsemblePack(members, obs_dim, act_dim, high, [c.aggregation for c in configs],
-                        [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout,
-                        action_low=low, noise_seeds=list(zip(s_learn, s_sample)), precision=cfg0.precision)
-    n = pack.n
-    buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
-    replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
-    policy_rngs = [np.random.default_rng(s) for s in s_policy]
-    noises = [OUNoise(act_dim, float(np.mean([m.ou_theta for m in ms])), float(np.mean([m.ou_sigma for m in ms])),
-                      np.random.default_rng(s)) for ms, s in zip(members, s_noise)]
-    observation_steps = max(m.observation_steps for m in members[0])
-    online = np.array([c.mode == "online" for c in configs])
-    epsilon = np.array([c.member_epsilon if c.mode == "online" else 0.0 for c in configs])
-    eps_rngs = [np.random.default_rng(s) for s in s_eps]
 
-    def explore_members() -> np.ndarray | None:
+class PackRun:
+    """One pack's training in progress: its ensembles, replay buffer, every run's random streams and place in
+    training, and the steps of :func:`_loop`.
+
+    ``act``, ``store`` and ``learn`` are the algorithm; ``end_episodes``, ``test``, ``checkpoint_if_due`` and
+    ``finish`` the plumbing. A run whose task failed (``fail``) or whose callback stopped it stops training
+    (``alive``); its pack-mates go on."""
+
+    def __init__(self, configs: list[TrainConfig], members: list[list[MemberConfig]], dev: torch.device,
+                 callbacks: list[Any], layout: Layout, env: Any, test_envs: list[Any], seeds: tuple,
+                 ckpt: Checkpointing) -> None:
+        cfg0, runs = configs[0], len(configs)
+        s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps, s_learn, s_sample = seeds
+        self.configs, self.members, self.runs, self.cfg, self.steps = configs, members, runs, cfg0, cfg0.steps
+        self.env, self.test_envs, self.env_seeds, self.ckpt = env, test_envs, list(s_env), ckpt
+        obs_dim = int(np.prod(env.single_observation_space.shape))
+        act_dim = int(np.prod(env.single_action_space.shape))
+        self.low = env.single_action_space.low.astype(np.float64)
+        self.high = env.single_action_space.high.astype(np.float64)
+        self.pack = EnsemblePack(members, obs_dim, act_dim, self.high, [c.aggregation for c in configs],
+                                 [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout,
+                                 action_low=self.low, noise_seeds=list(zip(s_learn, s_sample)),
+                                 precision=cfg0.precision)
+        self.n = self.pack.n
+        self.buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
+        self.replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
+        noises = [OUNoise(act_dim, float(np.mean([m.ou_theta for m in ms])), float(np.mean([m.ou_sigma for m in ms])),
+                          np.random.default_rng(s)) for ms, s in zip(members, s_noise)]
+        self.streams = [RunStreams(g, np.random.default_rng(p), nz, np.random.default_rng(e))
+                        for g, p, nz, e in zip(self.replay_gens, s_policy, noises, s_eps)]
+        self.observation_steps = max(m.observation_steps for m in members[0])
+        self.online = np.array([c.mode == "online" for c in configs])
+        self.epsilon = np.array([c.member_epsilon if c.mode == "online" else 0.0 for c in configs])
+        self.results = [RunResult(config=c.model_dump(), members=[m.model_dump() for m in ms])
+                        for c, ms in zip(configs, members)]
+        self.callbacks = [as_callback(cb) for cb in callbacks]
+        self.identities = [run_identity(c, ms) for c, ms in zip(configs, members)]
+        self.greedy = GreedyTests(self.pack, test_envs, s_eval, obs_dim, self.low, self.high)
+        self.alive = np.ones(runs, dtype=bool)  # a run whose task failed stops here; its pack-mates go on
+        self.started = time.perf_counter()
+        self.step = 0
+        self.episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per run
+        self.ret = np.zeros(runs)  # the return so far of each run's episode
+        self.obs = np.zeros((runs, obs_dim), dtype=np.float32)
+        self.prior_wall = np.zeros(runs)  # training seconds before the checkpoint this call resumed from
+        self.prior_compute = np.zeros(runs)  # and the run's share of them
+        self.last_checkpoint = 0.0
+
+    # ------------------------------------------------------------------------------------------- algorithm
+    def act(self) -> np.ndarray:
+        """Every run's action ``[R, act]``: uniformly random in the observation phase, then its acting policy
+        with OU noise on top, clipped to the action box."""
+        actor = self.episodes % self.n  # alternate mode: member e mod n acts for the run's whole episode e
+        if len(self.buffer) < self.observation_steps:
+            return np.stack([s.policy.uniform(self.low, self.high) for s in self.streams])
+        a = self._policy_actions(actor)
+        return np.clip(a + self._exploration(actor), self.low, self.high)
+
+    def _policy_actions(self, actor: np.ndarray) -> np.ndarray:
+        # Online mode: the ensemble's action (Eq. 9); alternate mode: member ``actor[r]``'s own action.
+        online, pack, obs = self.online, self.pack, self.obs
+        if online.all():
+            return pack.act(obs, self._explore_members())[0]
+        if not online.any():
+            return pack.member_actions(obs, actor, explore=True)
+        return np.where(online[:, None], pack.act(obs, self._explore_members())[0],
+                        pack.member_actions(obs, actor, explore=True))
+
+    def _explore_members(self) -> np.ndarray | None:
         # The authors' online mode: with probability epsilon a uniformly chosen member acts this step
         # (wce_ddpg.py's rnd_epsilon_action). Each run draws from its own stream, and only if it explores.
-        if not epsilon.any():
+        if not self.epsilon.any():
             return None
-        k = np.full(runs, -1, dtype=np.int64)
-        for i in np.flatnonzero(epsilon > 0):
-            if eps_rngs[i].random() < epsilon[i]:
-                k[i] = eps_rngs[i].integers(n)
+        k = np.full(self.runs, -1, dtype=np.int64)
+        for i in np.flatnonzero(self.epsilon > 0):
+            if self.streams[i].epsilon.random() < self.epsilon[i]:
+                k[i] = self.streams[i].epsilon.integers(self.n)
         return k
 
-    results = [RunResult(config=c.model_dump(), members=[m.model_dump() for m in ms]) for c, ms in zip(configs, members)]
-    alive = np.ones(runs, dtype=bool)  # a run whose task failed stops here; its pack-mates go on
-    started = time.perf_counter()
+    def _exploration(self, actor: np.ndarray) -> np.ndarray:
+        # OU noise with the members' mean parameters (online) or the acting member's (alternate).
+        noise = np.stack([s.noise.sample() if on else s.noise.sample(ms[k].ou_theta, ms[k].ou_sigma)
+                          for s, on, ms, k in zip(self.streams, self.online, self.members, actor)])
+        # A SAC member acting alone explores by sampling its policy: no noise on top (docs/method.md).
+        sampled = np.array([not on and ms[k].algo == "sac" for on, ms, k in zip(self.online, self.members, actor)])
+        return np.where(sampled[:, None], 0.0, noise)
 
-    def fail(i: int, error: str) -> None:
-        if alive[i]:
-            alive[i] = False
-            results[i].error, results[i].steps = error, step
+    def store(self, actions: np.ndarray) -> np.ndarray:
+        """Step every run's env and store its transition; returns which runs' episodes ended ``[R]``."""
+        next_obs, r, terminated, truncated, step_info = self.env.step(actions.astype(np.float32))
+        # A terminated transition is stored without bootstrap, a truncated one with it (replay.py).
+        self.buffer.add(self.obs, actions, r, final_observations(next_obs, step_info), terminated)
+        self.obs = next_obs  # the autoreset already started the next episode where one ended
+        self.ret += r
+        self.step += 1
+        for i, error in enumerate(errors(step_info, self.runs)):
+            if error:
+                self.fail(i, error)
+        return terminated | truncated
 
-    def test(step: int, episodes: np.ndarray, rows: list[int], first: bool = False) -> None:
-        # Greedy test episodes of the runs in ``rows``: the ensemble's action (Eq. 9), no noise, not stored.
-        obs = np.zeros((runs, obs_dim), dtype=np.float32)
-        for i in rows:
-            obs[i], reset_info = test_envs[i].reset(seed=s_eval[i] if first else None)
-            if "wqe_error" in reset_info:
-                fail(i, reset_info["wqe_error"])
-        active = [i for i in rows if alive[i]]
-        ret, choices = np.zeros(runs), np.zeros((runs, n), dtype=np.int64)
-        while active:
-            a, k = pack.act(obs)
-            a = np.clip(a, low, high).astype(np.float32)
-            for i in list(active):
-                choices[i, k[i]] += 1
-                obs[i], r, terminated, truncated, step_info = test_envs[i].step(a[i])
-                ret[i] += r
-                if "wqe_error" in step_info:
-                    fail(i, step_info["wqe_error"])
-                if terminated or truncated:
-                    active.remove(i)
-        rows = [i for i in rows if alive[i]]
-        weights, tds = pack.weights(), pack.pop_mean_abs_td(rows)
-        for i, td in zip(rows, tds):
-            point = TestRecord(step, int(episodes[i]), float(ret[i]), weights[i].tolist(), choices[i].tolist(), td)
-            results[i].tests.append(point)
-            if callbacks[i]:
-                callbacks[i].on_test(point)
-                if getattr(callbacks[i], "stop_run", False) and alive[i] and step < cfg0.steps:  # not at the end
-                    alive[i] = False
-                    results[i].pruned_at = results[i].steps = step
+    def learn(self) -> None:
+        """The members' and W's updates due after this step (Eqs. 3-6 and 10), once the observation phase is over."""
+        if len(self.buffer) >= self.observation_steps:
+            self.pack.train_step(self.buffer, self.replay_gens)
 
-    identities = [run_identity(c, ms) for c, ms in zip(configs, members)]
+    # -------------------------------------------------------------------------------------------- plumbing
+    def fail(self, i: int, error: str) -> None:
+        """Stop run i here with its task's error (its first one counts)."""
+        if self.alive[i]:
+            self.alive[i] = False
+            self.results[i].error, self.results[i].steps = error, self.step
 
-    def capture(i: int, env_blob: bytes) -> dict[str, Any]:
-        # Run i's whole state at a step boundary: resuming from it is the next loop iteration of this run.
-        return {"format": STATE_FORMAT, "identity": identities[i], "step": step, "episodes": int(episodes[i]),
-                "ret": float(ret[i]), "obs": np.array(obs[i], copy=True),
-                "wall_seconds": prior_wall[i] + time.perf_counter() - started,
-                "compute_seconds": prior_compute[i] + (time.perf_counter() - started) / runs,
-                "curves": {"episodes": [asdict(e) for e in results[i].episodes],
-                           "tests": [asdict(t) for t in results[i].tests]},
-                "ensemble": pack.run_state(i), "replay": buffer.run_state(i),
-                "streams": {"replay": replay_gens[i].get_state(), "policy": policy_rngs[i].bit_generator.state,
-                            "noise": noises[i].state(), "epsilon": eps_rngs[i].bit_generator.state},
-                "env": env_blob, "test_env": env_state(test_envs[i])}
+    def end_episodes(self, ended: np.ndarray) -> list[int]:
+        """Record the training episodes that ended and restart their noise; returns the runs due a test."""
+        due = []
+        for i in np.flatnonzero(ended & self.alive):
+            self.episodes[i] += 1
+            rec = EpisodeRecord(int(self.episodes[i]), self.step, float(self.ret[i]))
+            self.results[i].episodes.append(rec)
+            self.callbacks[i].on_episode(rec)
+            self.ret[i] = 0.0
+            self.streams[i].noise.reset()
+            if self.cfg.test_steps is None and self.episodes[i] % self.cfg.test_interval == 0:
+                due.append(int(i))
+        if self.cfg.test_steps is not None and self.step % self.cfg.test_steps == 0:
+            due = [i for i in range(self.runs) if self.alive[i]]
+        return due
 
-    def restore(states: list[dict[str, Any]]) -> int:
+    def test(self, rows: list[int], first: bool = False) -> None:
+        """A greedy test episode of each run in ``rows`` (``wqe.rl.evaluation``), recorded and reported; a
+        callback's ``stop_run`` stops its run there (not at the end)."""
+        points, failed = self.greedy.run(self.step, self.episodes, rows, first)
+        for i, error in failed.items():
+            self.fail(i, error)
+        for i, point in points:
+            self.results[i].tests.append(point)
+            cb = self.callbacks[i]
+            cb.on_test(point)
+            if cb.stop_run and self.alive[i] and self.step < self.steps:
+                self.alive[i] = False
+                self.results[i].pruned_at = self.results[i].steps = self.step
+
+    def start(self) -> None:
+        """Resume every run from its checkpoint, or test the untrained policies (step 0) and reset the envs."""
+        ckpt = self.ckpt
+        resume = list(ckpt.resume) if ckpt.resume is not None else [None] * self.runs
+        if len(resume) != self.runs:
+            raise ValueError("one resume state (or None) per run")
+        if any(st is not None for st in resume):
+            if any(st is None for st in resume):
+                raise ValueError("a pack resumes all its runs from checkpoints, or none")
+            self.resume(resume)
+            if isinstance(ckpt.resume, list):
+                ckpt.resume.clear()  # the loaded states are in the pack now; a replay buffer can be 168 MB
+            ckpt.resume = resume = None
+        else:
+            self.test(list(range(self.runs)), first=True)
+            self.obs, _ = self.env.reset(seed=self.env_seeds)
+        self.last_checkpoint = ckpt.clock()
+
+    def resume(self, states: list[dict[str, Any]]) -> None:
+        """Load every run's saved state (``wqe.rl.state``): training goes on from the step they were taken at."""
+        step = state.check(states, self.identities)
+        self.pack.load_run_states(dict(enumerate(st["ensemble"] for st in states)))
         for i, st in enumerate(states):
-            if st.get("format") != STATE_FORMAT or st.get("identity") != identities[i]:
-                raise ValueError(f"run {i}: the checkpoint is of another format or another run configuration")
-        if len({st["step"] for st in states}) > 1:
-            raise ValueError("runs resumed into one pack must come from the same step")
-        pack.load_run_states(dict(enumerate(st["ensemble"] for st in states)))
-        for i, st in enumerate(states):
-            buffer.load_run_state(i, st["replay"])
-            replay_gens[i].set_state(st["streams"]["replay"])
-            policy_rngs[i].bit_generator.state = st["streams"]["policy"]
-            noises[i].load_state(st["streams"]["noise"])
-            eps_rngs[i].bit_generator.state = st["streams"]["epsilon"]
-            load_env_state(test_envs[i], st["test_env"])
-            episodes[i], ret[i], obs[i], prior_wall[i] = st["episodes"], st["ret"], st["obs"], st["wall_seconds"]
-            prior_compute[i] = st.get("compute_seconds", st["wall_seconds"])  # files written before it was kept
-            results[i].episodes = [EpisodeRecord(**e) for e in st["curves"]["episodes"]]
-            results[i].tests = [TestRecord(**t) for t in st["curves"]["tests"]]
-        load_vector_states(env, [st["env"] for st in states])
-        return int(states[0]["step"])
+            (self.episodes[i], self.ret[i], self.obs[i], self.prior_wall[i],
+             self.prior_compute[i]) = state.restore(st, i, self.buffer, self.streams[i], self.results[i])
+            load_env_state(self.test_envs[i], st["test_env"])
+        load_vector_states(self.env, [st["env"] for st in states])
+        self.step = step
 
-    def checkpoint() -> None:
+    def checkpoint_if_due(self) -> None:
+        """Checkpoint every ``every_s`` seconds; on a stop request checkpoint now and raise KeyboardInterrupt."""
+        ckpt, saved = self.ckpt, False
+        if ckpt.save is not None and self.step < self.steps and ckpt.clock() - self.last_checkpoint >= ckpt.every_s:
+            self.checkpoint()
+            self.last_checkpoint, saved = ckpt.clock(), True
+        if ckpt.stop is not None and self.step < self.steps and ckpt.stop():
+            if ckpt.save is not None and not saved:
+                self.checkpoint()
+            raise KeyboardInterrupt
+
+    def checkpoint(self) -> None:
+        """Save every live run's state (``wqe.rl.state``) whose callback agrees; unsupported envs turn it off."""
         # Everything reported so far is made durable first (on_checkpoint), then each run's state is
         # written: a kill between the two leaves points past the old checkpoint, which a resume replaces.
         try:
-            blobs = vector_states(env)
+            blobs = vector_states(self.env)
         except CheckpointUnsupported as err:
             log.warning("checkpoints are off for this pack: %s", err)
-            ckpt.save = None
+            self.ckpt.save = None
             return
-        for i in np.flatnonzero(alive):
-            hook = getattr(callbacks[i], "on_checkpoint", None)
-            if hook is not None and not hook():
+        for i in np.flatnonzero(self.alive):
+            if not self.callbacks[i].on_checkpoint():
                 continue
             try:
-                ckpt.save(int(i), capture(int(i), blobs[i]))
+                self.ckpt.save(int(i), self._capture(int(i), blobs[i]))
             except CheckpointUnsupported as err:
                 log.warning("checkpoints are off for this pack: %s", err)
-                ckpt.save = None
+                self.ckpt.save = None
                 return
             except OSError as err:  # a full disk costs the run its protection, not its training
-                log.warning("run %d of the pack: checkpoint at step %d not written: %s", i, step, err)
+                log.warning("run %d of the pack: checkpoint at step %d not written: %s", i, self.step, err)
 
-    episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per run
-    ret = np.zeros(runs)
-    prior_wall = np.zeros(runs)  # training seconds before the checkpoint this call resumed from
-    prior_compute = np.zeros(runs)  # and the run's share of them
-    resume = list(ckpt.resume) if ckpt.resume is not None else [None] * runs
-    if len(resume) != runs:
-        raise ValueError("one resume state (or None) per run")
-    if any(st is not None for st in resume):
-        if any(st is None for st in resume):
-            raise ValueError("a pack resumes all its runs from checkpoints, or none")
-        obs = np.zeros((runs, obs_dim), dtype=np.float32)
-        step = restore(resume)
-        if isinstance(ckpt.resume, list):
-            ckpt.resume.clear()  # the loaded states are in the pack now; a replay buffer can be 168 MB
-        ckpt.resume = resume = None
-    else:
-        step = 0
-        test(0, episodes, list(range(runs)), first=True)
-        obs, _ = env.reset(seed=list(s_env))
-    last_checkpoint = ckpt.clock()
-    while step < cfg0.steps and alive.any():
-        actor = episodes % n  # alternate mode: member e mod n acts for the run's whole episode e
-        if len(buffer) < observation_steps:
-            a = np.stack([rng.uniform(low, high) for rng in policy_rngs])
-        else:
-            if online.all():
-                a = pack.act(obs, explore_members())[0]
-            elif not online.any():
-                a = pack.member_actions(obs, actor, explore=True)
-            else:
-                a = np.where(online[:, None], pack.act(obs, explore_members())[0],
-                             pack.member_actions(obs, actor, explore=True))
-            noise = np.stack([nz.sample() if on else nz.sample(ms[k].ou_theta, ms[k].ou_sigma)
-                              for nz, on, ms, k in zip(noises, online, members, actor)])
-            # A SAC member acting alone explores by sampling its policy: no noise on top (docs/method.md).
-            sampled = np.array([not on and ms[k].algo == "sac" for on, ms, k in zip(online, members, actor)])
-            a = np.clip(a + np.where(sampled[:, None], 0.0, noise), low, high)
-        next_obs, r, terminated, truncated, step_info = env.step(a.astype(np.float32))
-        # A terminated transition is stored without bootstrap, a truncated one with it (replay.py).
-        buffer.add(obs, a, r, final_observations(next_obs, step_info), terminated)
-        obs = next_obs  # the autoreset already started the next episode where one ended
-        ret += r
-        step += 1
-        for i, error in enumerate(errors(step_info, runs)):
-            if error:
-                fail(i, error)
-        if len(buffer) >= observation_steps:
-            pack.train_step(buffer, replay_gens)
-        due = []
-        for i in np.flatnonzero((terminated | truncated) & alive):
-            episodes[i] += 1
-            rec = EpisodeRecord(int(episodes[i]), step, float(ret[i]))
-            results[i].episodes.append(rec)
-            if callbacks[i]:
-                callbacks[i].on_episode(rec)
-            ret[i] = 0.0
-            noises[i].reset()
-            if cfg0.test_steps is None and episodes[i] % cfg0.test_interval == 0:
-                due.append(int(i))
-        if cfg0.test_steps is not None and step % cfg0.test_steps == 0:
-            due = [i for i in range(runs) if alive[i]]
-        if due:
-            test(step, episodes, due)
-        saved = False
-        if ckpt.save is not None and step < cfg0.steps and ckpt.clock() - last_checkpoint >= ckpt.every_s:
-            checkpoint()
-            last_checkpoint, saved = ckpt.clock(), True
-        if ckpt.stop is not None and step < cfg0.steps and ckpt.stop():
-            if ckpt.save is not None and not saved:
-                checkpoint()
-            raise KeyboardInterrupt
+    def _capture(self, i: int, env_blob: bytes) -> dict[str, Any]:
+        # Run i's whole state at a step boundary: resuming from it is the next loop iteration of this run.
+        return state.capture(
+            identity=self.identities[i], step=self.step, episodes=int(self.episodes[i]), ret=float(self.ret[i]),
+            obs=self.obs[i], wall_seconds=self.prior_wall[i] + time.perf_counter() - self.started,
+            compute_seconds=self.prior_compute[i] + (time.perf_counter() - self.started) / self.runs,
+            result=self.results[i], ensemble=self.pack.run_state(i), replay=self.buffer.run_state(i),
+            streams=self.streams[i], env=env_blob, test_env=env_state(self.test_envs[i]))
 
-    wall = time.perf_counter() - started
-    for i, (res, c) in enumerate(zip(results, configs)):
-        res.steps = step if res.error is None and res.pruned_at is None else res.steps
-        res.performance = performance(res.tests, c.metric_window) if res.error is None else float("nan")
-        res.wall_seconds = prior_wall[i] + wall
-        res.compute_seconds = prior_compute[i] + wall / runs
-    return results
-
-
+    def finish(self) -> list[RunResult]:
+        """Every run's result: its steps, performance (the mean of its last tests) and time."""
+        wall = time.perf_counter() - self.started
+        for i, (res, c) in enumerate(zip(self.results, self.configs)):
+            res.steps = self.step if res.error is None and res.pruned_at is None else res.steps
+            res.performance = performance(res.tests, c.metric_window) if res.error is None else float("nan")
+            res.wall_seconds = self.prior_wall[i] + wall
+            res.compute_seconds = self.prior_compute[i] + wall / self.runs
+        return self.results

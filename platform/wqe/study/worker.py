@@ -275,7 +275,7 @@ class _Part:
 
 def _usable(f: RunCheckpoint | None, cfg: TrainConfig, members: list[MemberConfig]) -> dict[str, Any] | None:
     """The checkpoint's state if it is whole and this run's, else None (logged as a clean restart)."""
-    from wqe.rl.trainer import STATE_FORMAT, STATE_KEYS, run_identity
+    from wqe.rl.state import STATE_FORMAT, STATE_KEYS, run_identity
 
     if f is None:
         return None
