@@ -105,7 +105,8 @@ def _train_with_progress(cfgs: list, member_list: list, device: str, layout: str
     move in lockstep)."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    from wqe.rl.trainer import Callback, train_runs
+    from wqe.rl.records import Callback
+    from wqe.rl.trainer import train_runs
 
     total = cfgs[0].steps
     columns = [TextColumn("ep {task.fields[ep]:>5}"), BarColumn(), TextColumn("{task.completed:>8.0f}/{task.total:.0f} steps"),
@@ -124,7 +125,7 @@ def _train_with_progress(cfgs: list, member_list: list, device: str, layout: str
 
         try:
             return train_runs(cfgs, [member_list] * len(cfgs), device=device,
-                              callbacks=[Reporter()] + [None] * (len(cfgs) - 1), layout=layout)  # type: ignore[arg-type]
+                              callbacks=[Reporter()] + [None] * (len(cfgs) - 1), layout=layout)
         except ValueError as err:
             fail(str(err))
 

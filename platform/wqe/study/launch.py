@@ -7,6 +7,7 @@ from typing import Callable
 from sqlalchemy.orm import Session
 
 from wqe.store.models import Study
+from wqe.stored_spec import StoredSpec
 from wqe.study import queue, remaining, tuning
 from wqe.study.executors import Executor
 from wqe.study.pool import LocalPool
@@ -18,10 +19,11 @@ def prepare_run(session_factory: Callable[[], Session], study: Study) -> int:
     """Before workers start: hand dead workers' runs back, tell and ask the tuners (trials that ended while no
     worker ran); returns the runs the workers can expect now (:func:`remaining.expected_runs`)."""
     transaction(session_factory, queue.reap, what="reaping expired leases")
+    spec = StoredSpec.of(study)
     parallel = 0
-    if study.spec.get("kind") == "tuning":
+    if spec.is_tuning and spec.tuning is not None:
         tuning.advance(session_factory, [study.id])
-        parallel = int(study.spec["tuning"]["parallel"])
+        parallel = spec.tuning.parallel
     return transaction(session_factory, remaining.expected_runs, study.id, parallel, what="counting pending runs")
 
 

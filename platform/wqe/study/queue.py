@@ -131,7 +131,7 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
                 q = q.where(Run.study_id.in_(study_ids))
             if dialect == "postgresql":
                 q = q.with_for_update(skip_locked=True)
-            if key is not None and key[-3] == "ddpg":
+            if key is not None and key.algo == "ddpg":
                 ids += [r.id for r in session.execute(q)
                         if _mixable_key(session, r.config, r.ensemble_id, cache) == key][:size - len(ids)]
         now = utcnow()

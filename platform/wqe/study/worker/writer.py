@@ -8,7 +8,7 @@ from typing import Any, Callable
 
 from sqlalchemy.orm import Session
 
-from wqe.rl.trainer import Callback, EpisodeRecord, TestRecord
+from wqe.rl.records import Callback, EpisodeRecord, TestRecord
 from wqe.store.models import EpisodeReturn, TestPoint
 from wqe.study import queue
 from wqe.study.errors import LeaseLost
