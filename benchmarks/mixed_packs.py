@@ -18,7 +18,7 @@ import time
 import torch
 
 from wqe.rl.config import MemberConfig, train_config
-from wqe.rl.ddpg import shape_key
+from wqe.rl.layout import shape_key
 from wqe.rl.trainer import pack_key, train_runs
 from wqe.study.spec import expand, find_spec, parse_spec
 
