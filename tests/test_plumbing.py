@@ -22,7 +22,7 @@ def test_a_transaction_commits_on_success_and_rolls_back_on_error(sqlite_url):
     S = sessions(make_engine(sqlite_url))
 
     def take_all(s, worker):
-        return [queue.claim(s, worker) for _ in range(2)]
+        return queue.claim_pack(s, worker, None, 2)
 
     def take_then_fail(s):
         queue.claim(s, "doomed:1")
@@ -30,7 +30,7 @@ def test_a_transaction_commits_on_success_and_rolls_back_on_error(sqlite_url):
 
     with pytest.raises(ValueError):
         txn.transaction(S, take_then_fail, what="a failing claim")
-    with S() as s:  # rolled back: nothing is running
+    with S() as s:  # rolled back: nothing is running (and the claim was made, then undone)
         assert s.scalar(select(func.count()).select_from(Run).where(Run.status == RunStatus.running)) == 0
     claims = txn.transaction(S, take_all, "me:1", what="claiming")
     with S() as s:  # committed: both claims are visible to another session
@@ -109,3 +109,15 @@ def test_worker_count_is_capped_at_the_cores_unless_oversubscribed(monkeypatch):
     assert executors.worker_count(2) == (2, 4)
     assert executors.worker_count(9) == (4, 4)
     assert executors.worker_count(9, oversubscribe=True) == (9, 4)
+
+
+def test_owner_ids_name_the_host_and_process_and_a_stream_holder_uniquely():
+    import os
+    import socket
+
+    from wqe.study.lease import owner_id
+
+    assert owner_id() == f"{socket.gethostname()}:{os.getpid()}"  # what the reaper parses for local workers
+    unique = owner_id(unique=True)
+    host, pid, token = unique.rsplit(":", 2)
+    assert f"{host}:{pid}" == owner_id() and len(token) == 8 and owner_id(unique=True) == unique  # stable per process

@@ -92,6 +92,7 @@ def test_expired_lease_is_requeued_then_failed_after_max_attempts(sqlite_url):
             s.commit()
             # the worker on another host went silent: after the lease the reaper acts
             assert queue.reap(s, now=queue.utcnow() + timedelta(seconds=queue.LEASE_SECONDS + 1)) == 1
+            s.commit()  # the caller owns the transaction: the next claim begins its own
         run = s.get(Run, c.run_id)
         s.refresh(run)
         assert run.status == "failed" and "gave up after 3 attempts: its lease expired" in run.error
@@ -110,7 +111,10 @@ def test_reap_hands_back_the_runs_of_workers_known_dead_at_once(sqlite_url):
     new_study(sqlite_url, runs=1, steps=100)
     S = sessions(make_engine(sqlite_url))
     with S() as s:
-        a, b = queue.claim(s, "farhost:11"), queue.claim(s, "farhost:12")
+        a = queue.claim(s, "farhost:11")
+        s.commit()  # the caller owns the transaction: each claim begins its own
+        b = queue.claim(s, "farhost:12")
+        s.commit()
         assert queue.reap(s) == 0  # leases valid, pids of another host: nothing to do yet
         assert queue.reap(s, dead={"farhost:11"}) == 1
         assert s.get(Run, a.run_id).status == "pending" and s.get(Run, b.run_id).status == "running"

@@ -365,6 +365,7 @@ def test_runs_of_different_ensembles_pack_together_and_store_what_they_store_alo
         groups = {r.id: ens[r.ensemble_id] for r in s.scalars(select(Run))}
         s.rollback()  # a claim begins its own (immediate) transaction
         first = [groups[c.run_id] for c in claim_pack(s, "w0", None, 8)]
+        s.commit()  # the caller owns the transaction: the next claim begins its own
         second = [groups[c.run_id] for c in claim_pack(s, "w1", None, 8)]
     assert sorted(first) == ["a", "a", "b", "b", "c", "c"]  # one ensemble's runs first, then the others
     assert second == ["td3", "td3"]  # TD3 members pack with their own ensemble only

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import socket
+import uuid
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
@@ -26,9 +27,18 @@ LEASE_SECONDS = float(os.environ.get("WQE_LEASE_SECONDS", "120"))
 STREAM_LEASE_S = 60.0
 
 
-def owner_id() -> str:
-    """This process's identity as a lease holder: ``host:pid`` (the reaper tells a dead local worker by it)."""
-    return f"{socket.gethostname()}:{os.getpid()}"
+_TOKENS: dict[int, str] = {}
+
+
+def owner_id(unique: bool = False) -> str:
+    """This process's identity as a lease holder: ``host:pid`` (the reaper tells a dead local worker of this
+    host by it); with ``unique``, ``host:pid:token``, a token drawn once per process, for leases no reaper reads
+    (tuner streams): two containers can share a hostname and a pid, and must never renew each other's lease."""
+    base = f"{socket.gethostname()}:{os.getpid()}"
+    if not unique:
+        return base
+    token = _TOKENS.setdefault(os.getpid(), uuid.uuid4().hex[:8])  # a forked child draws its own
+    return f"{base}:{token}"
 
 
 @dataclass(frozen=True)

@@ -84,17 +84,20 @@ class LocalPool(Executor):
     def watch(self) -> bool:
         """Drop the workers that ended, reap and replace the dead while work is left; True if one was stopped
         by Ctrl-C (on a busy machine the pool must never mistake its interrupted workers for a drained queue)."""
-        procs, self.procs, interrupted = self.procs, [], False
-        for p in procs:
+        alive, interrupted = [], False
+        for p in list(self.procs):
             if p.is_alive():
-                self.procs.append(p)
+                alive.append(p)
             elif p.exitcode == INTERRUPTED:
                 interrupted = True
             elif p.exitcode not in (0, None):
                 log.warning("worker process %d died (exit code %s); reaping its runs", p.pid, p.exitcode)
                 transaction(self.sessions, queue.reap, what="reaping a dead worker's runs")
                 if transaction(self.sessions, remaining.work_left, self.study_ids, what="counting pending runs"):
-                    self.start()
+                    alive.append(self.start())
+        # Only now (a replacement joined the list as it started): a Ctrl-C or a database error above leaves every
+        # worker in the list, to be stopped or terminated.
+        self.procs = [p for p in self.procs if p in alive]
         return interrupted
 
     def stop(self) -> None:

@@ -24,6 +24,7 @@ from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
 from wqe.study.seeds import SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, TUNING_STREAMS, run_seed
+from wqe.stored_spec import METRIC_WINDOW
 from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, STRATEGIES, Mode, Strategy, aggregation_labels, strategy_of
 
 if sys.version_info >= (3, 11):
@@ -156,7 +157,7 @@ class StudySpec(_Strict):
     test_interval: int = Field(10, ge=1)
     test_steps: Optional[int] = Field(None, ge=1)
     precision: Literal["fp32", "bf16"] = "fp32"
-    metric_window: int = Field(20, ge=1)
+    metric_window: int = Field(METRIC_WINDOW, ge=1)
     best_single: bool = False
     seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)
     #: TD errors for W in each member's scaled reward units (the paper) or in env units; both (a list): every

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from wqe.store.models import Run, Study, Tuner, TuningRun
 from wqe.stored_spec import ENSEMBLES, StoredSpec
-from wqe.vocab import RunStatus
+from wqe.vocab import RETRAIN, TRIAL, RunStatus
 
 
 @dataclass
@@ -107,9 +107,9 @@ def tuner_progress(session: Session, study: Study) -> list[TunerProgress]:
     for tuner, n, finished in sorted(streams, key=lambda r: order.index(r[0]) if r[0] in order else len(order)):
         by = {(role, state): int(c) for t, role, state, c in told if t == tuner}
         out.append(TunerProgress(tuner, int(n), int(finished or 0), spec.tuning.trials,
-                                 sum(c for (role, _), c in by.items() if role == "trial"),
-                                 by.get(("trial", "complete"), 0), by.get(("trial", "pruned"), 0),
-                                 by.get(("trial", "failed"), 0), by.get(("retrain", "retrain"), 0)))
+                                 sum(c for (role, _), c in by.items() if role == TRIAL),
+                                 by.get((TRIAL, "complete"), 0), by.get((TRIAL, "pruned"), 0),
+                                 by.get((TRIAL, "failed"), 0), by.get((RETRAIN, RETRAIN), 0)))
     return out
 
 

@@ -20,7 +20,7 @@ from wqe.study.lease import STREAM_LEASE, owner_id
 def lock(s: Session, tuner_id: int) -> bool:
     """Take the lease of unfinished stream ``tuner_id`` if it is free or ran out; whether this process holds it."""
     now = utcnow()
-    won = STREAM_LEASE.grant(s, tuner_id, owner_id(), Tuner.finished.is_(False),
+    won = STREAM_LEASE.grant(s, tuner_id, owner_id(unique=True), Tuner.finished.is_(False),
                              (Tuner.lock_owner.is_(None)) | (Tuner.lock_until < now), now=now)
     s.commit()
     return won
@@ -28,7 +28,7 @@ def lock(s: Session, tuner_id: int) -> bool:
 
 def renew(s: Session, tuner_id: int) -> None:
     """Extend the lease before each write; LeaseLost if it ran out meanwhile (another may hold it now)."""
-    held = STREAM_LEASE.renew(s, tuner_id, owner_id(), Tuner.lock_until > utcnow())
+    held = STREAM_LEASE.renew(s, tuner_id, owner_id(unique=True), Tuner.lock_until > utcnow())
     s.commit()
     if not held:
         raise LeaseLost(f"tuner stream {tuner_id}: lease lost mid-advance")
@@ -36,5 +36,5 @@ def renew(s: Session, tuner_id: int) -> None:
 
 def unlock(s: Session, tuner_id: int) -> None:
     """Give the lease back (if this process still holds it)."""
-    STREAM_LEASE.end(s, tuner_id, owner_id())
+    STREAM_LEASE.end(s, tuner_id, owner_id(unique=True))
     s.commit()
