@@ -109,3 +109,18 @@ def test_a_created_tuning_study_stores_the_documented_seeds(tmp_path):
             got = s.execute(select(TuningRun.number, Run.seed).join(Run, Run.id == TuningRun.run_id).where(
                 TuningRun.tuner_id == t.id).order_by(TuningRun.number)).all()
             assert [tuple(g) for g in got] == [(n, 200_000 + 20_000 + k * 1_000 + n) for n in (0, 1)]
+
+
+def test_ask_seeds_stay_below_numpys_limit_for_any_study_seed():
+    # (6 * 100_000 + 20_000) * 7919 + 1 = 4_909_780_001 passes 2**32 - 1, which numpy refuses: reduced mod 2**32,
+    # as 4_909_780_001 - 4_294_967_296 = 614_812_705; seeds below the limit are unchanged.
+    import numpy as np
+    import optuna
+
+    assert seeds.ask_seed(6, 0, 0) == 614_812_705
+    assert seeds.ask_seed(5, 0, 0) == 4_117_880_001  # below the limit: as before
+    for study_seed in (0, 5, 6, 1000, 10**6):
+        s = seeds.ask_seed(study_seed, 39, 999)
+        np.random.default_rng(s)  # accepted
+        optuna.samplers.RandomSampler(seed=s)
+        assert 0 <= s < 2**32

@@ -13,7 +13,7 @@ A study with ``seed = S`` owns the block of :data:`SEED_STRIDE` seeds from ``S *
   ``k``'s best trial takes ``S * SEED_STRIDE + RETRAIN_SEEDS + k * SEED_BLOCK + r``, where ``RETRAIN_SEEDS =
   TRIAL_SEEDS + TUNING_STREAMS * SEED_BLOCK``: never a seed any trial or ensemble run used (so selection
   bias does not flatter tuning).
-- The sampler that asks trial ``n`` of stream ``k`` is seeded with ``trial_seed * ASK_SEED_FACTOR + 1``.
+- The sampler that asks trial ``n`` of stream ``k`` is seeded with ``(trial_seed * ASK_SEED_FACTOR + 1) mod 2**32``.
 
 The spec's validation keeps each part inside its range (``ensembles * runs <= SEED_STRIDE``, at most
 ``TUNING_STREAMS`` streams of fewer than ``SEED_BLOCK`` trials, ``ensembles * runs <= TRIAL_SEEDS`` in a
@@ -30,6 +30,8 @@ TRIAL_SEEDS, SEED_BLOCK, TUNING_STREAMS = 20_000, 1_000, 40
 RETRAIN_SEEDS = TRIAL_SEEDS + TUNING_STREAMS * SEED_BLOCK
 #: From a trial's run seed to the seed of the sampler that asks it (7919, the 1000th prime).
 ASK_SEED_FACTOR = 7919
+#: Seeds numpy accepts are below this.
+SEED_LIMIT = 2**32
 
 
 def run_seed(study_seed: int, replicate: int, draw: int = 0, runs: int = 0) -> int:
@@ -52,4 +54,6 @@ def ask_seed(study_seed: int, stream: int, number: int) -> int:
     """The seed of the sampler that asks trial ``number`` of stream ``stream``."""
     # A sampler is made again for every ask (asks happen in whichever worker advances), seeded by the stream
     # and the trial number: a fixed seed would repeat its first draw at every ask.
-    return trial_seed(study_seed, stream, number) * ASK_SEED_FACTOR + 1
+    # numpy (Optuna's samplers) takes seeds below 2**32: reduced modulo it, every seed that was valid before is
+    # the same, and a study seed of 6 or more (whose products pass 2**32) no longer stops its streams.
+    return (trial_seed(study_seed, stream, number) * ASK_SEED_FACTOR + 1) % SEED_LIMIT
