@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from wqe.rl.config import MemberConfig
-from wqe.rl.layout import shape_key as shape_key  # re-exported: it was defined here before rl/layout.py held it
 from wqe.rl.networks import (BatchedAdam, Params, Precision, activation, actor_forward, critic_forward,
                              critic_of_actions, critic_scores, per_member, split_w2)
 from wqe.rl.replay import Batch
