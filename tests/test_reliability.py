@@ -310,15 +310,21 @@ def test_sqlite_locked_by_another_writer(sqlite_url, capsys):
     import sqlite3
 
     new_study(sqlite_url, runs=2, steps=400)
-    procs = [start_worker(sqlite_url) for _ in range(2)]
+    # One run a claim: with the default pack of 8 the first worker to start takes all 8 runs and the other
+    # rightly ends at once (nothing left to claim), which is not what this scenario is about.
+    procs = [start_worker(sqlite_url, extra=("--pack", "1")) for _ in range(2)]
     S = sessions(make_engine(sqlite_url))
     deadline = time.time() + 600
     while True:
         with S() as s:
             if s.scalar(select(func.count()).select_from(EpisodeReturn)) >= 2:
+                unfinished = s.scalar(select(func.count()).select_from(Run).where(Run.status != "done"))
                 break
-        assert time.time() < deadline and all(p.poll() is None for p in procs), "the workers never started"
+        failed = [p for p in procs if p.poll() not in (None, 0)]
+        assert not failed, f"a worker failed before the lock: {failed[0].communicate()[1][-2000:]}"
+        assert time.time() < deadline, "the workers never started"
         time.sleep(0.2)
+    assert unfinished > 0, "every run ended before the lock was taken: the scenario tested nothing"
     con = sqlite3.connect(sqlite_url.replace("sqlite:///", ""), isolation_level=None)
     con.execute("BEGIN EXCLUSIVE")  # another writer holds the database for 8 seconds
     time.sleep(8)
