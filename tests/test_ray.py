@@ -18,7 +18,7 @@ from wqe.study.worker import CheckpointSettings
 
 import helpers
 from helpers import SUBPROCESS_ENV, tiny_spec
-from test_reliability import check_exactly_once, record
+from test_reliability import check_exactly_once, record, uninterrupted  # noqa: F401 - a fixture
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
 
@@ -147,3 +147,33 @@ def test_stop_gives_the_runs_back_checkpointed(local_ray, sqlite_url, tmp_path):
     assert states == {"pending": 4}  # given back, not left running for the reaper
     files = list(folder.rglob("run-*.ckpt"))
     assert len(files) == 4 and all(ck.read(f)["step"] > 0 for f in files)  # saved where they stopped
+
+
+@pytest.mark.slow
+def test_sigterm_to_the_ray_driver_stops_its_actors_gracefully(tmp_path, uninterrupted):  # noqa: F811
+    # ray.init makes SIGTERM end the driver at once (sys.exit), which left the actors' runs running: a SIGTERM
+    # (docker stop, systemd, SLURM) must be the graceful stop of Ctrl-C, its cluster and every actor gone after.
+    import os
+    import signal
+
+    from test_reliability import (STOP_STEPS, descendants, process_alive, results, running_count, start_cli,
+                                  stop_command, wait_training_with_a_checkpoint, wait_until)
+    from wqe.rl import checkpoint as ck
+
+    url = f"sqlite:///{tmp_path / 'wqe.db'}"
+    helpers.new_study(url, tiny_spec(runs=1, steps=STOP_STEPS))
+    proc = start_cli([*stop_command("study run", url), "--executor", "ray"], tmp_path)
+    folder = tmp_path / "wqe.db.checkpoints"
+    wait_training_with_a_checkpoint(url, folder)
+    tree = descendants(proc.pid)
+    os.kill(proc.pid, signal.SIGTERM)  # the driver only
+    proc.wait(timeout=300)
+    wait_until(lambda: not any(process_alive(p) for p in tree), "every Ray process is gone", timeout=120)
+    assert proc.returncode == 130, (tmp_path / "stderr.txt").read_text()
+    assert running_count(url) == 0
+    files = list(folder.rglob("run-*.ckpt"))
+    assert files and all(ck.read(f)["step"] > 0 for f in files)
+    again = subprocess.run([sys.executable, "-m", "wqe.cli", *stop_command("study run", url)], cwd=tmp_path,
+                           env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr
+    assert results(url) == uninterrupted  # resumed bit-exactly

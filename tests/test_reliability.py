@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
+from wqe.rl import checkpoint as ck
 from wqe.store.engine import make_engine, sessions
 from wqe.store.models import EpisodeReturn, Run, TestPoint
 from wqe.study import queue
@@ -140,8 +141,9 @@ def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
         assert s.scalar(select(func.count()).select_from(EpisodeReturn)) == 0 and new.attempt == 2
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=["SIGINT", "SIGTERM", "SIGHUP"])
 @pytest.mark.parametrize("moment", ["claim committed", "pack finishing"])
-def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatch, request, moment):
+def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatch, request, moment, sig):
     # The race behind a flaky SIGINT pool test: a Ctrl-C that lands right after a claim commits (before
     # the worker holds the claims) left the runs "running" until their lease expired. Deliver SIGINT to this
     # process at exactly that moment, and at the moment a pack's first run is recorded done.
@@ -156,13 +158,19 @@ def test_ctrl_c_at_any_moment_gives_the_claimed_runs_back(sqlite_url, monkeypatc
         out = original(*args, **kwargs)
         if not fired:
             fired.append(True)
-            os.kill(os.getpid(), signal.SIGINT)  # Python raises it at the next bytecode
+            os.kill(os.getpid(), sig)  # Python raises it at the next bytecode
         return out
 
     monkeypatch.setattr(*target, then_interrupt)
     # Python's own Ctrl-C handler, even if whatever launched the tests left SIGINT ignored (a background job).
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    request.addfinalizer(lambda: signal.signal(signal.SIGINT, previous))
+    # SIGTERM and SIGHUP as the CLI sets them up: the same as Ctrl-C.
+    from wqe.study.worker.signals import stop_signals_as_ctrl_c
+
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    request.addfinalizer(lambda: [signal.signal(s, h) for s, h in previous.items()])
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)  # even if whatever launched the tests ignores it (nohup)
+    stop_signals_as_ctrl_c()
     with pytest.raises(KeyboardInterrupt):
         worker.work(sqlite_url, pack=2)
     with sessions(make_engine(sqlite_url))() as s:
@@ -335,3 +343,179 @@ def test_sqlite_locked_by_another_writer(sqlite_url, capsys):
         assert p.returncode == 0, err
     runs, lost, dup = check_exactly_once(sqlite_url, episodes=4, tests=5)
     record(capsys, f"sqlite exclusive lock: held 8 s by another writer, {len(runs)} runs done, points lost {lost}")
+
+
+# ------------------------------------------------------------------ stop signals (SIGTERM = Ctrl-C), real processes
+STOP_STEPS = 1000  # 4 runs of 10 episodes: long enough to be stopped mid-run
+
+
+def descendants(pid):
+    """Every live process below ``pid``, read from /proc (psutil may not be installed)."""
+    children = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as fh:
+                    fields = fh.read().rsplit(")", 1)[1].split()
+            except OSError:
+                continue  # it ended meanwhile
+            if fields[0] != "Z":
+                children.setdefault(int(fields[1]), []).append(int(entry))
+    found, todo = [], [pid]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            found.append(c)
+            todo.append(c)
+    return found
+
+
+def process_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def worker_pids(pid):
+    """The spawned worker processes below ``pid`` (not multiprocessing's resource tracker)."""
+    out = []
+    for p in descendants(pid):
+        try:
+            with open(f"/proc/{p}/cmdline", "rb") as fh:
+                if b"spawn_main" in fh.read():
+                    out.append(p)
+        except OSError:
+            pass
+    return out
+
+
+def wait_until(pred, what, timeout=300):
+    deadline = time.time() + timeout
+    while not pred():
+        assert time.time() < deadline, f"timed out waiting until {what}"
+        time.sleep(0.2)
+
+
+def results(url):
+    """Each run's stored curves and performance, keyed by its cell and seed (ids differ between databases)."""
+    with sessions(make_engine(url))() as s:
+        out = {}
+        for r in s.scalars(select(Run)):
+            eps = s.execute(select(EpisodeReturn.episode, EpisodeReturn.step, EpisodeReturn.ret)
+                            .where(EpisodeReturn.run_id == r.id).order_by(EpisodeReturn.episode)).all()
+            tps = s.execute(select(TestPoint.idx, TestPoint.step, TestPoint.ret)
+                            .where(TestPoint.run_id == r.id).order_by(TestPoint.idx)).all()
+            out[(r.env, r.group_name, r.aggregation, r.mode, r.seed)] = (r.status, r.performance, [tuple(e) for e in eps],
+                                                                        [tuple(t) for t in tps])
+        return out
+
+
+def stop_command(kind, url):
+    ckpt = ("--checkpoint-every", "1")
+    if kind == "study run":
+        return ["study", "run", "s", "--workers", "2", "--db", url, *ckpt]
+    if kind == "worker --processes 2":
+        return ["worker", "--processes", "2", "--pack", "2", "--db", url, *ckpt]
+    return ["worker", "--pack", "2", "--db", url, *ckpt]
+
+
+def start_cli(args, cwd, env=None):
+    """The CLI in a session of its own (a signal reaches only whom the test sends it to), SIGINT not ignored."""
+    err = open(cwd / "stderr.txt", "w")
+    return subprocess.Popen([sys.executable, "-m", "wqe.cli", *args], cwd=cwd, env=env or ENV,
+                            stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    """The stop tests' study trained without interruption (its checkpoints as theirs): what every stopped and
+    resumed copy must store, bit for bit."""
+    folder = tmp_path_factory.mktemp("reference")
+    url = f"sqlite:///{folder / 'wqe.db'}"
+    new_study(url, runs=1, steps=STOP_STEPS)
+    out = subprocess.run([sys.executable, "-m", "wqe.cli", *stop_command("study run", url)], cwd=folder, env=ENV,
+                         capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr
+    ref = results(url)
+    assert len(ref) == 4 and all(v[0] == "done" and len(v[2]) == 10 for v in ref.values())
+    return ref
+
+
+def wait_training_with_a_checkpoint(url, folder):
+    S = sessions(make_engine(url))
+
+    def ready():
+        with S() as s:
+            running = s.scalar(select(func.count()).select_from(Run).where(Run.status == "running"))
+        return running >= 1 and any(folder.rglob("run-*.ckpt"))
+    wait_until(ready, "runs train and a checkpoint exists")
+
+
+def running_count(url):
+    with sessions(make_engine(url))() as s:
+        return s.scalar(select(func.count()).select_from(Run).where(Run.status == "running"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["study run", "worker --processes 2", "worker"])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT], ids=["SIGTERM", "SIGHUP", "SIGINT"])
+def test_a_stop_signal_to_the_parent_alone_stops_every_worker_gracefully(tmp_path, uninterrupted, kind, sig):
+    # docker stop, systemd and a SLURM time limit send SIGTERM to the parent alone: it must do what Ctrl-C
+    # does, for its spawned workers too: checkpoint at the end of the step, give the runs back, be gone.
+    if kind != "study run" and sig == signal.SIGHUP:
+        pytest.skip("SIGHUP is handled by the same code as SIGTERM; once (study run) is enough")
+    url = f"sqlite:///{tmp_path / 'wqe.db'}"
+    new_study(url, runs=1, steps=STOP_STEPS)
+    proc = start_cli(stop_command(kind, url), tmp_path)
+    folder = tmp_path / "wqe.db.checkpoints"
+    wait_training_with_a_checkpoint(url, folder)
+    tree = descendants(proc.pid)
+    assert len(worker_pids(proc.pid)) == (0 if kind == "worker" else 2)
+    os.kill(proc.pid, sig)  # the parent only
+    proc.wait(timeout=300)
+    wait_until(lambda: not any(process_alive(p) for p in tree), "every child process is gone", timeout=120)
+    assert proc.returncode == 130, (tmp_path / "stderr.txt").read_text()
+    assert running_count(url) == 0  # given back at once, not left for the lease to run out
+    files = list(folder.rglob("run-*.ckpt"))
+    assert files and all(ck.read(f)["step"] > 0 for f in files)
+    again = subprocess.run([sys.executable, "-m", "wqe.cli", "--log-level", "info", *stop_command("study run", url)],
+                           cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr
+    assert again.stderr.count("resumes from its checkpoint") >= 1, again.stderr
+    assert results(url) == uninterrupted  # resumed bit-exactly: every point once, every number the same
+    check_exactly_once(url, episodes=10, tests=11)
+
+
+@pytest.mark.slow
+def test_a_second_sigterm_stops_at_once(tmp_path, uninterrupted):
+    # Workers that cannot stop gracefully (here: frozen by SIGSTOP) hold the first SIGTERM's graceful stop up
+    # for the grace period (600 s here); a second SIGTERM stops them at once.
+    url = f"sqlite:///{tmp_path / 'wqe.db'}"
+    new_study(url, runs=1, steps=STOP_STEPS)
+    proc = start_cli(stop_command("study run", url), tmp_path, env={**ENV, "WQE_STOP_GRACE_SECONDS": "600"})
+    folder = tmp_path / "wqe.db.checkpoints"
+    wait_training_with_a_checkpoint(url, folder)
+    tree, workers = descendants(proc.pid), worker_pids(proc.pid)
+    assert len(workers) == 2
+    for p in workers:
+        os.kill(p, signal.SIGSTOP)
+    os.kill(proc.pid, signal.SIGTERM)
+    log = tmp_path / "stderr.txt"
+    wait_until(lambda: "a second stop signal: stop at once" in log.read_text(), "the graceful stop began")
+    t0 = time.monotonic()
+    os.kill(proc.pid, signal.SIGTERM)
+    proc.wait(timeout=300)
+    wait_until(lambda: not any(process_alive(p) for p in tree), "every child process is gone", timeout=120)
+    assert time.monotonic() - t0 < 300, "the second SIGTERM waited for the graceful stop's 600 s"
+    assert proc.returncode == 130, log.read_text()
+    assert running_count(url) == 0
+    again = subprocess.run([sys.executable, "-m", "wqe.cli", *stop_command("study run", url)], cwd=tmp_path, env=ENV,
+                           capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0, again.stderr
+    assert results(url) == uninterrupted  # from their last periodic checkpoints, still bit-exact

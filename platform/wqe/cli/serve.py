@@ -25,7 +25,9 @@ def worker(
     from wqe.store.engine import database_url
     from wqe.study.pool import run_pool
     from wqe.study.worker import work
+    from wqe.study.worker.signals import stop_signals_as_ctrl_c
 
+    stop_signals_as_ctrl_c()  # docker stop, systemd, a SLURM time limit: the same graceful stop as Ctrl-C
     _, session_factory = open_store(db)
     checkpoints = checkpoint_options(db, checkpoint_dir, checkpoint_every)
     ids = [find_study(session_factory, study).id] if study else None

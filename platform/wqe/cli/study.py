@@ -78,7 +78,9 @@ def study_run(
     from wqe.store.engine import database_url
     from wqe.study.launch import local_executor, prepare_run
     from wqe.study.remaining import pack_size
+    from wqe.study.worker.signals import stop_signals_as_ctrl_c
 
+    stop_signals_as_ctrl_c()  # docker stop, systemd, a SLURM time limit: the same graceful stop as Ctrl-C
     _, session_factory = open_store(db, migrate=True)
     study = find_study(session_factory, name)
     checkpoints = checkpoint_options(db, checkpoint_dir, checkpoint_every)

@@ -8,7 +8,7 @@ import os
 import signal
 import sys
 import time
-from typing import Callable
+from typing import Any, Callable
 
 from wqe.logs import configure_from_env
 from wqe.store.engine import make_engine, sessions
@@ -17,20 +17,25 @@ from wqe.study.executors import Executor
 from wqe.study.lease import LEASE_SECONDS
 from wqe.study.txn import transaction
 from wqe.study.worker import CheckpointSettings, work
+from wqe.study.worker.signals import STOP_NOW, stop_signals_as_ctrl_c
 
 #: A worker process stopped by Ctrl-C exits with this code (the shell's 128 + SIGINT).
 INTERRUPTED = 130
-#: Seconds the pool waits for interrupted workers to checkpoint and give their runs back, twice.
-STOP_GRACE_S = 30.0
+#: Seconds the pool waits for stopped workers to checkpoint and give their runs back (``WQE_STOP_GRACE_SECONDS``).
+STOP_GRACE_S = float(os.environ.get("WQE_STOP_GRACE_SECONDS", "30"))
+#: Seconds it waits for workers stopped at once to give their runs back, before it kills them.
+STOP_NOW_GRACE_S = 10.0
 log = logging.getLogger(__name__)
 
 
 def worker_main(url: str, study_ids: list[int] | None, device: str, pack: int = 1,
-                checkpoints: CheckpointSettings | None = None) -> None:
-    """The body of a spawned worker process; exits with :data:`INTERRUPTED` if it was stopped."""
+                checkpoints: CheckpointSettings | None = None, stop: Any = None) -> None:
+    """The body of a spawned worker process; exits with :data:`INTERRUPTED` if it was stopped (a stop signal of
+    its own, ``stop`` set by the pool, or :data:`STOP_NOW`)."""
     configure_from_env()  # a spawned process starts with no logging set up
+    stop_signals_as_ctrl_c(now=True)  # systemd or SLURM may signal every process, not just the parent
     try:
-        work(url, study_ids, device=device, pack=pack, checkpoints=checkpoints)
+        work(url, study_ids, device=device, pack=pack, checkpoints=checkpoints, stop=stop)
     except KeyboardInterrupt:
         sys.exit(INTERRUPTED)  # its runs went back to the queue; tell the pool it was stopped, not done
 
@@ -44,12 +49,15 @@ class LocalPool(Executor):
         self.checkpoints = checkpoints
         self.sessions = sessions(make_engine(url))
         self.ctx = mp.get_context("spawn")
+        # Set to stop every worker gracefully: a SIGTERM sent to this process alone reaches them through it, and
+        # a worker that saw the signal itself (Ctrl-C in a terminal reaches the whole group) is not asked twice.
+        self.stopping = self.ctx.Event()
         self.procs: list[mp.Process] = []
 
     def start(self) -> mp.Process:
         """Spawn one more worker process."""
         p = self.ctx.Process(target=worker_main, args=(self.url, self.study_ids, self.device, self.pack,
-                                                       self.checkpoints), daemon=False)
+                                                       self.checkpoints, self.stopping), daemon=False)
         p.start()
         self.procs.append(p)
         return p
@@ -74,9 +82,9 @@ class LocalPool(Executor):
             self.stop()
             raise
         finally:
-            for p in self.procs:
+            for p in self.procs:  # a third signal, or a worker that never stopped: its runs are reaped later
                 if p.is_alive():
-                    p.terminate()
+                    p.kill()
             if on_tick:
                 on_tick()
         return 0
@@ -101,16 +109,39 @@ class LocalPool(Executor):
         return interrupted
 
     def stop(self) -> None:
-        """The workers saw the same Ctrl-C: each saves its runs' checkpoints and gives them back (a pack of big
-        replay buffers takes seconds); a second SIGINT would cut that short, so it waits for them first."""
-        deadline = time.monotonic() + STOP_GRACE_S
+        """Ask every worker to save its runs' checkpoints at the end of its step and give them back (a pack of big
+        replay buffers takes seconds), and wait for them; a second stop signal here (or a worker still busy
+        after :data:`STOP_GRACE_S`) stops them at once (:data:`STOP_NOW`: they give their runs back as they
+        are, to resume from their last periodic checkpoint); one that does not end then is killed and reaped."""
+        log.warning("stopping: every worker saves its runs' checkpoints at the end of its step and gives them back "
+                    "(a second stop signal: stop at once)")
+        self.stopping.set()
+        try:
+            self.join(STOP_GRACE_S)
+        except KeyboardInterrupt:
+            log.warning("stopping the workers now: their runs resume from their last periodic checkpoint")
+        self.send(STOP_NOW)
+        self.join(STOP_NOW_GRACE_S)
+        if any(p.is_alive() for p in self.procs):
+            log.warning("killing the workers that did not stop; their runs go back to the queue")
+            self.send(signal.SIGKILL)
+            self.join(STOP_NOW_GRACE_S)
+            transaction(self.sessions, queue.reap, what="reaping the killed workers' runs")
+
+    def send(self, sig: int) -> None:
+        """Send ``sig`` to every worker process still alive."""
+        for p in self.procs:
+            if p.is_alive():
+                try:
+                    os.kill(p.pid, sig)
+                except ProcessLookupError:
+                    pass  # it ended meanwhile
+
+    def join(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` seconds in all for every worker process to end."""
+        deadline = time.monotonic() + timeout_s
         for p in self.procs:
             p.join(timeout=max(0.0, deadline - time.monotonic()))
-        for p in self.procs:  # one that did not (it was not in the terminal's process group): ask it to
-            if p.is_alive():
-                os.kill(p.pid, signal.SIGINT)
-        for p in self.procs:
-            p.join(timeout=STOP_GRACE_S)
 
 
 def run_pool(url: str, study_ids: list[int] | None, workers: int, device: str = "cpu",

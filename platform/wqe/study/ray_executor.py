@@ -31,6 +31,7 @@ from wqe.study.executors import Executor
 from wqe.study.lease import owner_id
 from wqe.study.txn import transaction
 from wqe.study.worker import CheckpointSettings, checkpoint_settings
+from wqe.study.worker.signals import stop_signals_as_ctrl_c
 
 #: Dead or failed workers the driver replaces, per worker asked for, before it gives up.
 MAX_RESTARTS = 3
@@ -121,6 +122,9 @@ class RayExecutor(Executor):
             if address:
                 kwargs["address"] = address
             ray.init(**kwargs)
+            # ray.init makes SIGTERM exit the driver at once (leaving the actors' runs running): make it, and
+            # SIGHUP, the graceful stop of Ctrl-C again (the driver's main thread only; no-op elsewhere).
+            stop_signals_as_ctrl_c()
         self.url, self.study_ids, self.pack = _absolute(url), study_ids, pack
         checkpoints = checkpoints or checkpoint_settings(url)
         if checkpoints.folder:
@@ -241,9 +245,12 @@ class RayExecutor(Executor):
         return ended
 
     def stop(self, grace_s: float = STOP_GRACE_S) -> None:
-        """Ask every actor to checkpoint and give its runs back; kill those still busy after ``grace_s``
-        (their runs go back to the queue from their last periodic checkpoint)."""
+        """Ask every actor to checkpoint and give its runs back; kill those still busy after ``grace_s``, or at
+        once on a second stop signal (KeyboardInterrupt here): their runs go back to the queue at once and
+        resume from their last periodic checkpoint."""
         ray = self.ray
+        log.warning("stopping: every Ray worker saves its runs' checkpoints at the end of its step and gives them "
+                    "back (a second stop signal: stop at once)")
         for actor in self.actors:
             try:
                 actor.stop.remote()
@@ -251,20 +258,22 @@ class RayExecutor(Executor):
                 pass
         deadline = time.monotonic() + grace_s
         dead: set[str] = set()
-        while self._calls and time.monotonic() < deadline:
-            done, _ = ray.wait(list(self._calls), num_returns=len(self._calls), timeout=1.0)
-            for call in done:
-                actor, where = self._calls.pop(call)
-                try:
-                    ray.get(call)
-                except Exception:  # noqa: BLE001 - it died meanwhile: its runs must not wait for the lease
-                    wid = self._worker_id(where)
-                    if wid:
-                        dead.add(wid)
+        try:
+            while self._calls and time.monotonic() < deadline:
+                done, _ = ray.wait(list(self._calls), num_returns=len(self._calls), timeout=1.0)
+                for call in done:
+                    actor, where = self._calls.pop(call)
+                    try:
+                        ray.get(call)
+                    except Exception:  # noqa: BLE001 - it died meanwhile: its runs must not wait for the lease
+                        wid = self._worker_id(where)
+                        if wid:
+                            dead.add(wid)
+        except KeyboardInterrupt:
+            log.warning("stopping the Ray workers now: their runs resume from their last periodic checkpoint")
         for actor, where in list(self._calls.values()):
             wid = self._worker_id(where)
-            log.warning("Ray worker %s did not stop in %.0f s: killing it (its runs resume from their last "
-                        "checkpoint)", wid, grace_s)
+            log.warning("Ray worker %s did not stop: killing it (its runs resume from their last checkpoint)", wid)
             ray.kill(actor)
             if wid:
                 dead.add(wid)
