@@ -14,7 +14,7 @@ from wqe.cli.common import (CKPT_DIR_HELP, CKPT_EVERY_HELP, DB_HELP, PACK_HELP, 
 from wqe.cli.render import live_table, print_status, status_dict
 
 study_app = typer.Typer(no_args_is_help=True, help="Create, run, inspect and export hyperparameter studies.")
-db_app = typer.Typer(no_args_is_help=True, help="Database schema management.")
+db_app = typer.Typer(no_args_is_help=True, help="Database schema management and checkpoint clean-up.")
 
 
 @db_app.command("upgrade")
@@ -24,6 +24,36 @@ def db_upgrade(db: Optional[str] = typer.Option(None, "--db", help=DB_HELP)) -> 
 
     engine, _ = open_store(db, migrate=True)
     typer.echo(f"schema at revision {current_revision(engine)}")
+
+
+@db_app.command("gc")
+def db_gc(
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    checkpoint_dir: Optional[str] = typer.Option(None, help=CKPT_DIR_HELP),
+    dry_run: bool = typer.Option(False, "--dry-run", help="list what would be removed, remove nothing"),
+    keep_unknown: bool = typer.Option(False, help="keep the folders of studies this database does not hold (a "
+                                      "checkpoint folder shared by several databases)"),
+) -> None:
+    """Remove the checkpoint files no pending or running run owns (failed runs', deleted or recreated studies'),
+    one line each, then a summary."""
+    from wqe.store.engine import database_url
+    from wqe.study.leftovers import collect
+    from wqe.study.worker.settings import checkpoint_folder
+
+    _, session_factory = open_store(db)
+    folder = checkpoint_folder(database_url(db), checkpoint_dir)
+    if folder is None:
+        fail("this database has no checkpoint folder (an in-memory SQLite): give --checkpoint-dir")
+    try:
+        removed = collect(session_factory, folder, dry_run=dry_run, keep_unknown=keep_unknown)
+    except OSError as err:
+        fail(f"cannot clean the checkpoint folder {folder}: {err.strerror or err}")
+    verb = "would remove" if dry_run else "removed"
+    for r in removed:
+        typer.echo(f"{verb} {r.path}" + ("/" if r.folder else f" ({r.size} bytes)"))
+    files = [r for r in removed if not r.folder]
+    typer.echo(f"{folder}: {verb} {len(files)} checkpoint files ({sum(r.size for r in files)} bytes) and "
+               f"{len(removed) - len(files)} study folders")
 
 
 @study_app.command("create")

@@ -52,6 +52,12 @@ def default_checkpoint_folder(url: str | None) -> str | None:
     return str(cache / "wqe" / "checkpoints" / name.replace("/", "_"))
 
 
+def checkpoint_folder(url: str | None, folder: str | None = None) -> str | None:
+    """The checkpoint folder of a database: ``folder``, else ``WQE_CHECKPOINT_DIR``, else
+    :func:`default_checkpoint_folder`."""
+    return folder or os.environ.get("WQE_CHECKPOINT_DIR") or default_checkpoint_folder(url)
+
+
 def checkpoint_settings(url: str | None, folder: str | None = None, every_s: float | None = None) -> CheckpointSettings:
     """The settings a worker uses: the arguments, else ``WQE_CHECKPOINT_DIR`` / ``WQE_CHECKPOINT_SECONDS``,
     else :func:`default_checkpoint_folder` and every 600 s. An interval of 0 turns checkpoints off."""
@@ -65,5 +71,5 @@ def checkpoint_settings(url: str | None, folder: str | None = None, every_s: flo
             raise ConfigError(f"WQE_CHECKPOINT_SECONDS={raw!r} is not a number of seconds") from None
     if not every_s >= 0:
         raise ConfigError(f"the checkpoint interval must be 0 (off) or more seconds, got {every_s}")
-    folder = folder or os.environ.get("WQE_CHECKPOINT_DIR") or default_checkpoint_folder(url)
+    folder = checkpoint_folder(url, folder)
     return CheckpointSettings(folder if every_s > 0 else None, float(every_s))
