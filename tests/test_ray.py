@@ -177,3 +177,60 @@ def test_sigterm_to_the_ray_driver_stops_its_actors_gracefully(tmp_path, uninter
                            env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stderr
     assert results(url) == uninterrupted  # resumed bit-exactly
+
+
+@pytest.mark.slow
+def test_a_lost_node_s_runs_resume_from_their_checkpoints(pg_url, tmp_path, monkeypatch, uninterrupted, capsys):  # noqa: F811
+    # A node lost mid-run (its raylet and actors gone, as when a spot instance is reclaimed), on Ray's own
+    # multi-node test cluster (separate raylets on this host): the study finishes, the lost runs are trained again
+    # from their checkpoints, nothing is stored twice, and every number is an uninterrupted study's.
+    from ray.cluster_utils import Cluster
+    from test_reliability import STOP_STEPS, results
+    from wqe.rl import checkpoint as ck
+
+    if ray.is_initialized():
+        ray.shutdown()  # this test needs a cluster of its own
+    monkeypatch.setenv("WQE_LEASE_SECONDS", "10")  # the actors' reapers, should a lost worker's id be unknown
+    helpers.new_study(pg_url, tiny_spec(runs=1, steps=STOP_STEPS))  # the stop tests' study: 4 runs of 10 episodes
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    node = cluster.add_node(num_cpus=1)
+    folder = tmp_path / "ckpt"
+    try:
+        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
+        ex = RayExecutor(pg_url, None, workers=2, pack=2, checkpoints=CheckpointSettings(str(folder), 1.0))
+        S = sessions(make_engine(pg_url))
+        lost = {}
+
+        def lose_the_node():
+            # Once a run held by an actor of the added node has a checkpoint past step 0, remove the node.
+            if lost:
+                return
+            on_node = {}
+            for actor, where in list(ex._calls.values()):
+                try:
+                    wid, node_id = ray.get(where, timeout=1)
+                except Exception:  # noqa: BLE001 - not placed yet
+                    continue
+                if node_id == node.node_id:
+                    on_node[wid] = actor
+            with S() as s:
+                held = s.execute(select(Run.id, Run.worker).where(Run.status == "running")).all()
+            victims = [(r, w) for r, w in held if w in on_node]
+            files = {int(f.stem.split("-")[1]): f for f in folder.rglob("run-*.ckpt")}
+            if victims and all(r in files and ck.read(files[r])["step"] > 0 for r, _ in victims):
+                lost.update({r: w for r, w in victims})
+                cluster.remove_node(node)
+
+        ex.run(on_tick=lose_the_node, tick_s=0.5)
+        ex.close()
+    finally:
+        ray.shutdown()
+        cluster.shutdown()
+    assert lost, "no run of the added node was in flight with a checkpoint"
+    runs, n_lost, dup = check_exactly_once(pg_url, episodes=10, tests=11)
+    assert {r.id for r in runs if r.attempts == 2} == set(lost)  # the lost runs trained again, once each
+    assert all(r.attempts == 1 for r in runs if r.id not in lost) and all(r.worker not in lost.values() for r in runs)
+    assert results(pg_url) == uninterrupted  # resumed from their checkpoints: every number as if never lost
+    assert not list(folder.rglob("run-*.ckpt"))  # every run done: no checkpoint left
+    record(capsys, f"ray node lost: runs {sorted(lost)} lost with their node, resumed elsewhere; {len(runs)} runs done,"
+                   f" points lost {n_lost}, duplicated {dup}")
