@@ -50,6 +50,8 @@ services:
       WQE_CHECKPOINT_DIR: /checkpoints
     volumes:
       - checkpoints:/checkpoints
+    # docker stop sends SIGTERM: the worker checkpoints its runs and gives them back; give it the time to.
+    stop_grace_period: 2m
     depends_on:
       migrate:
         condition: service_completed_successfully

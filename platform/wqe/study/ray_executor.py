@@ -11,9 +11,9 @@ Failures: when an actor dies (its process crashed, its node went away, ``ray.kil
 is gone, wherever it ran) and starts a new actor while runs are pending, up to ``MAX_RESTARTS`` per worker.
 Ray's own actor restarts (``max_restarts``) are not used: calls to an actor Ray was restarting after its
 process was killed hung here (Ray 2.61), while a new actor starts in seconds. A run is never trained twice at once: the dead process trains nothing, and a claim is a
-conditional update only one worker wins. Stopping (Ctrl-C in the driver): each actor is asked to
-checkpoint its pack at the end of the current step and give its runs back; after ``STOP_GRACE_S`` the rest
-are killed (their runs come back from their last periodic checkpoint).
+conditional update only one worker wins. Stopping (Ctrl-C, SIGTERM or SIGHUP in the driver): each actor is asked to
+checkpoint its pack at the end of the current step and give its runs back; after ``STOP_GRACE_S``, or at
+once on a second signal, the rest are killed (their runs come back from their last periodic checkpoint).
 """
 
 from __future__ import annotations
