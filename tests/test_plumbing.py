@@ -117,7 +117,11 @@ def test_owner_ids_name_the_host_and_process_and_a_stream_holder_uniquely():
 
     from wqe.study.lease import owner_id
 
-    assert owner_id() == f"{socket.gethostname()}:{os.getpid()}"  # what the reaper parses for local workers
+    host, tag, pid = owner_id().split(":")  # what the reaper parses for local workers: host, boot and PID namespace
+    boot, ns = tag.split(".")
+    with open("/proc/sys/kernel/random/boot_id") as fh:
+        assert boot == fh.read().strip().replace("-", "")[:8]
+    assert host == socket.gethostname() and ns == str(os.stat("/proc/self/ns/pid").st_ino) and pid == str(os.getpid())
     unique = owner_id(unique=True)
-    host, pid, token = unique.rsplit(":", 2)
-    assert f"{host}:{pid}" == owner_id() and len(token) == 8 and owner_id(unique=True) == unique  # stable per process
+    base, token = unique.rsplit(":", 1)
+    assert base == owner_id() and len(token) == 8 and owner_id(unique=True) == unique  # stable per process

@@ -14,6 +14,7 @@ from sqlalchemy import func, select
 
 from wqe.store.engine import make_engine, sessions
 from wqe.store.models import EpisodeReturn, Run
+from wqe.study.lease import local_owner
 from wqe.study.worker import CheckpointSettings
 
 import helpers
@@ -112,16 +113,10 @@ def test_ray_and_plain_workers_share_one_queue(local_ray, sqlite_url, capsys):
     assert plain.returncode == 0, err
     runs, lost, dup = check_exactly_once(sqlite_url, episodes=2, tests=3)
     assert len(runs) == 20 and all(r.attempts == 1 for r in runs)
-    by_plain = sum(r.worker == f"{plain_host()}:{plain.pid}" for r in runs)
+    by_plain = sum(r.worker == local_owner(plain.pid) for r in runs)
     assert result["ended"] + by_plain == 20  # every run ended by one of the two, none by both
     record(capsys, f"ray + plain worker: {len(runs)} runs shared by a Ray actor ({result['ended']}) and a platform "
                    f"worker ({by_plain}), each trained exactly once, duplicated {dup}")
-
-
-def plain_host():
-    import socket
-
-    return socket.gethostname()
 
 
 def test_stop_gives_the_runs_back_checkpointed(local_ray, sqlite_url, tmp_path):

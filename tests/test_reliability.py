@@ -120,6 +120,36 @@ def test_reap_hands_back_the_runs_of_workers_known_dead_at_once(sqlite_url):
         assert s.get(Run, a.run_id).status == "pending" and s.get(Run, b.run_id).status == "running"
 
 
+def test_reap_sees_a_dead_worker_only_in_its_own_host_boot_and_pid_namespace(sqlite_url):
+    # Containers can share a hostname but not a PID namespace: a pid that is dead here may be alive in the other.
+    import socket
+    from datetime import timedelta
+
+    from wqe.study.lease import host_tag, local_owner
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    host, (boot, ns) = socket.gethostname(), host_tag().split(".")
+    others = [f"{host}:{dead.pid}",  # the old host:pid form: which namespace it ran in is unknown
+              f"{host}:{boot}.{int(ns) + 1 if ns.isdigit() else 1}:{dead.pid}",  # another container of this host
+              f"{host}:{'0' * 8 if boot != '0' * 8 else '1' * 8}.{ns}:{dead.pid}",  # another machine of this name
+              f"{host}:{boot}.{ns}:{os.getpid()}"]  # alive here
+    new_study(sqlite_url, runs=2, steps=100)  # 8 runs
+    S = sessions(make_engine(sqlite_url))
+    with S() as s:
+        held = {}
+        for w in [*others, local_owner(dead.pid)]:
+            held[w] = queue.claim(s, w).run_id
+            s.commit()  # each claim begins its own transaction
+        assert others[-1] == local_owner(os.getpid())
+        assert queue.reap(s) == 1  # only this namespace's dead pid, at once
+        s.commit()
+        assert s.get(Run, held[local_owner(dead.pid)]).status == "pending"
+        assert all(s.get(Run, held[w]).status == "running" for w in others)  # they wait for their lease
+        later = queue.utcnow() + timedelta(seconds=queue.LEASE_SECONDS + 1)
+        assert queue.reap(s, now=later) == len(others)
+
+
 def test_zombie_worker_cannot_write_after_losing_its_lease(sqlite_url):
     from wqe.study.worker import LeaseLost, StoreWriter
     from wqe.rl.trainer import EpisodeRecord

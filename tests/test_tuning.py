@@ -8,7 +8,6 @@ from datetime import timedelta
 import io
 import math
 import os
-import socket
 import subprocess
 import sys
 
@@ -230,6 +229,7 @@ def test_the_best_trial_is_retrained_on_fresh_seeds(tuned):
 def test_a_trial_is_retried_after_its_worker_dies_and_told_once(tmp_path):
     from wqe.store.models import Run, Tuner, TuningRun
     from wqe.study import queue, tuning
+    from wqe.study.lease import local_owner
     from wqe.study.worker import CheckpointSettings, work
 
     url = f"sqlite:///{tmp_path / 'wqe.db'}"
@@ -237,7 +237,7 @@ def test_a_trial_is_retried_after_its_worker_dies_and_told_once(tmp_path):
     factory = _sessions(url)
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    ghost = f"{socket.gethostname()}:{dead.pid}"  # a worker of this host whose process is gone
+    ghost = local_owner(dead.pid)  # a worker of this host whose process is gone
     with factory() as s:
         first = s.scalar(select(TuningRun.run_id).where(TuningRun.number == 0))
         s.execute(update(Run).where(Run.id != first).values(status="done", performance=-1.0))  # park the ensembles

@@ -9,6 +9,7 @@ transaction (:func:`wqe.study.txn.transaction`) does.
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
 import uuid
@@ -28,13 +29,47 @@ STREAM_LEASE_S = 60.0
 
 
 _TOKENS: dict[int, str] = {}
+#: Stands for a part of :func:`host_tag` this system does not expose (no ``/proc``, e.g. macOS).
+UNKNOWN = "-"
+
+
+@functools.lru_cache(maxsize=1)
+def host_tag() -> str:
+    """What tells this machine and PID namespace apart from others of the same hostname: the first 8 characters
+    of the boot id and the PID namespace's inode, ``bootid8.inode`` (``-`` for a part without ``/proc``)."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as fh:
+            boot = fh.read().strip().replace("-", "")[:8] or UNKNOWN
+    except OSError:
+        boot = UNKNOWN
+    try:
+        ns = str(os.stat("/proc/self/ns/pid").st_ino)
+    except OSError:
+        ns = UNKNOWN
+    return f"{boot}.{ns}"
+
+
+def local_owner(pid: int) -> str:
+    """The owner id process ``pid`` of this host and PID namespace has: ``host:bootid8.inode:pid``."""
+    return f"{socket.gethostname()}:{host_tag()}:{pid}"
+
+
+def local_pid(owner: str | None) -> int | None:
+    """The pid of ``owner`` if it is a process of this host, boot and PID namespace (so that its death can be
+    seen here), else None: another container of the same hostname, another host, or an id of the old ``host:pid``
+    form, whose runs wait for their lease to expire."""
+    parts = (owner or "").rsplit(":", 2)
+    if len(parts) != 3 or not parts[2].isdigit() or parts[:2] != [socket.gethostname(), host_tag()]:
+        return None
+    return int(parts[2])
 
 
 def owner_id(unique: bool = False) -> str:
-    """This process's identity as a lease holder: ``host:pid`` (the reaper tells a dead local worker of this
-    host by it); with ``unique``, ``host:pid:token``, a token drawn once per process, for leases no reaper reads
-    (tuner streams): two containers can share a hostname and a pid, and must never renew each other's lease."""
-    base = f"{socket.gethostname()}:{os.getpid()}"
+    """This process's identity as a lease holder: ``host:bootid8.inode:pid`` (:func:`local_owner`; the reaper
+    tells a dead worker of this host and PID namespace by it); with ``unique``, ``...:pid:token``, a token drawn
+    once per process, for leases no reaper reads (tuner streams): two containers can share a hostname and a pid,
+    and must never renew each other's lease."""
+    base = local_owner(os.getpid())
     if not unique:
         return base
     token = _TOKENS.setdefault(os.getpid(), uuid.uuid4().hex[:8])  # a forked child draws its own

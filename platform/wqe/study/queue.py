@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import os
-import socket
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -22,7 +21,7 @@ from sqlalchemy.orm import Session
 from wqe.rl.config import PER_RUN_FIELDS
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.errors import QueueError
-from wqe.study.lease import LEASE_SECONDS, RUN_LEASE
+from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, local_pid
 from wqe.vocab import RunStatus
 
 __all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "claim", "claim_pack", "finish", "get_study",
@@ -218,12 +217,11 @@ def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | Non
     """Return runs with an expired lease, or a dead worker on this host, to the queue; returns how many.
     ``dead``: worker ids known to be dead wherever they ran (an executor saw them die, e.g. a Ray actor)."""
     now = now or utcnow()
-    host = socket.gethostname()
     count = 0
     for run in session.scalars(select(Run).where(Run.status == RunStatus.running)).all():
         expires = run.lease_expires
-        w_host, _, w_pid = (run.worker or "").rpartition(":")
-        dead_local = run.worker in dead or (w_host == host and w_pid.isdigit() and not _pid_alive(int(w_pid)))
+        pid = local_pid(run.worker)  # None unless a process of this host and PID namespace: its death shows here
+        dead_local = run.worker in dead or (pid is not None and not _pid_alive(pid))
         if not (dead_local or expires is None or expires < now):
             continue
         reason = "its worker process died" if dead_local else "its lease expired"

@@ -79,7 +79,7 @@ class RayWorker:
         self._stop = threading.Event()
 
     def where(self) -> tuple[str, str]:
-        """This actor's worker id in the queue (``host:pid``) and its Ray node."""
+        """This actor's worker id in the queue (:func:`~wqe.study.lease.owner_id`, the pid last) and its Ray node."""
         import ray
 
         return owner_id(), ray.get_runtime_context().get_node_id()
