@@ -236,9 +236,9 @@ def test_workers_drain_a_queue_exactly_once(backend, workers, request, capsys):
 def test_kill_9_worker_mid_run_is_requeued_and_finishes(backend, request, capsys):
     url = request.getfixturevalue("pg_url" if backend == "postgresql" else "sqlite_url")
     new_study(url, runs=1, steps=1200)  # 4 runs of 12 episodes
-    # A short lease so the killed worker's run comes back soon; 8 s leaves a loaded machine's heartbeats (every
-    # 2 s) slack, so a live worker never loses its run to the reaper.
-    procs = [start_worker(url, lease=8) for _ in range(2)]
+    # A short lease so the killed worker's run comes back soon (10 s, the shortest allowed) leaves a loaded
+    # machine's heartbeats (every 2.5 s) slack, so a live worker never loses its run to the reaper.
+    procs = [start_worker(url, lease=10) for _ in range(2)]
     S = sessions(make_engine(url))
     victim = None
     t0 = time.time()
@@ -254,7 +254,7 @@ def test_kill_9_worker_mid_run_is_requeued_and_finishes(backend, request, capsys
     pid = int(victim.worker.rsplit(":", 1)[1])
     os.kill(pid, signal.SIGKILL)
     survivors = [p for p in procs if p.pid != pid]
-    survivors.append(start_worker(url, lease=8))  # as a new worker joining later would
+    survivors.append(start_worker(url, lease=10))  # as a new worker joining later would
     for p in survivors:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err

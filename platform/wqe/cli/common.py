@@ -65,16 +65,20 @@ def members_from_toml(path: Path) -> list:
 
 
 def open_store(db: str | None, migrate: bool = False):  # noqa: ANN201
-    """An engine and session factory for ``db``; one-line errors for a bad URL or an unreachable database."""
+    """An engine and session factory for ``db``; one-line errors for a bad URL or an unreachable database, and
+    for a bad ``WQE_LEASE_SECONDS`` or ``WQE_MAX_ATTEMPTS`` (which importing the queue does not check)."""
+    from wqe.rl.config import ConfigError
     from wqe.store.engine import StoreError, check_schema, make_engine, sessions, upgrade
+    from wqe.study.queue import check_settings
 
     try:
+        check_settings()
         engine = make_engine(db)
         if migrate:
             upgrade(engine)
         else:
             check_schema(engine)
-    except StoreError as err:
+    except (StoreError, ConfigError) as err:
         fail(str(err))
     return engine, sessions(engine)
 

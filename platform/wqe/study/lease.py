@@ -15,15 +15,53 @@ import socket
 import uuid
 from dataclasses import dataclass
 from datetime import datetime, timedelta
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from sqlalchemy import ColumnElement, update
 from sqlalchemy.orm import InstrumentedAttribute, Session
 
+from wqe.rl.config import ConfigError
 from wqe.store.models import Run, Tuner, utcnow
 
+#: The shortest run lease ``WQE_LEASE_SECONDS`` may ask for: a shorter one runs out over a slow heartbeat (a busy
+#: database, a checkpoint being written), and a run whose lease ran out is trained twice.
+MIN_LEASE_SECONDS = 10.0
+DEFAULT_LEASE_SECONDS = 120.0
+
+
+def env_number(name: str, default: float, minimum: float, integer: bool = False,
+               environ: Mapping[str, str] | None = None) -> float:
+    """The number in environment variable ``name`` (``default`` if unset), at least ``minimum``; a ConfigError
+    (one line, naming the variable) otherwise."""
+    raw = (os.environ if environ is None else environ).get(name, "").strip()
+    if not raw:
+        return default
+    kind = "a whole number" if integer else "a finite number"
+    try:
+        value = int(raw) if integer else float(raw)
+    except ValueError:
+        value = None
+    if value is None or not minimum <= value < float("inf"):  # (NaN fails the comparison too)
+        raise ConfigError(f"bad {name}={raw!r}: give {kind} of at least {minimum:g}")
+    return value
+
+
+def lease_seconds(environ: Mapping[str, str] | None = None) -> float:
+    """``WQE_LEASE_SECONDS`` (default 120, at least :data:`MIN_LEASE_SECONDS`), or a ConfigError."""
+    return env_number("WQE_LEASE_SECONDS", DEFAULT_LEASE_SECONDS, MIN_LEASE_SECONDS, environ=environ)
+
+
+def _or_default(read: Callable[[], float], default: float) -> float:
+    # Importing never fails on a bad variable: the command line checks them first (one line, naming it).
+    try:
+        return read()
+    except ConfigError:
+        return default
+
+
 #: Seconds a run's claim stays valid without renewal (``WQE_LEASE_SECONDS``; its heartbeat renews every quarter).
-LEASE_SECONDS = float(os.environ.get("WQE_LEASE_SECONDS", "120"))
+LEASE_SECONDS = _or_default(lease_seconds, DEFAULT_LEASE_SECONDS)
 #: Seconds a tuner stream's lease lasts: one advance takes well under a second; a holder that died lets go after it.
 STREAM_LEASE_S = 60.0
 

@@ -13,20 +13,39 @@ import logging
 import os
 from dataclasses import dataclass
 from datetime import datetime
+from collections.abc import Mapping
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
-from wqe.rl.config import PER_RUN_FIELDS
+from wqe.rl.config import PER_RUN_FIELDS, ConfigError
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.errors import QueueError
-from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, local_pid
+from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, env_number, lease_seconds, local_pid
 from wqe.vocab import RunStatus
 
-__all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "claim", "claim_pack", "finish", "get_study",
-           "packable", "pending_count", "reap", "release", "renew", "resume_at"]
-MAX_ATTEMPTS = int(os.environ.get("WQE_MAX_ATTEMPTS", "3"))
+__all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "check_settings", "claim", "claim_pack", "finish",
+           "get_study", "packable", "pending_count", "reap", "release", "renew", "resume_at"]
+DEFAULT_MAX_ATTEMPTS = 3
+
+
+def max_attempts(environ: Mapping[str, str] | None = None) -> int:
+    """``WQE_MAX_ATTEMPTS``: a run's tries before it fails (default 3, at least 1), or a ConfigError."""
+    return int(env_number("WQE_MAX_ATTEMPTS", DEFAULT_MAX_ATTEMPTS, 1, integer=True, environ=environ))
+
+
+def check_settings(environ: Mapping[str, str] | None = None) -> None:
+    """Raise a ConfigError (one line, naming the variable) for a bad ``WQE_LEASE_SECONDS`` or ``WQE_MAX_ATTEMPTS``:
+    the command line calls it first, since importing falls back to the defaults."""
+    lease_seconds(environ)
+    max_attempts(environ)
+
+
+try:
+    MAX_ATTEMPTS = max_attempts()
+except ConfigError:  # importing never fails: check_settings says why, at the command line
+    MAX_ATTEMPTS = DEFAULT_MAX_ATTEMPTS
 #: Conditional-update rounds a claim tries before it gives up for now (only lost races use more than one).
 CLAIM_ROUNDS = 20
 log = logging.getLogger(__name__)
