@@ -16,14 +16,17 @@ from sqlalchemy.orm import Session
 from wqe.store.models import Study
 from wqe.study import tuning
 from wqe.study.errors import QueueError
+from wqe.study.names import STUDY_NAME_MAX, study_name_problem
 from wqe.study.rows import ensemble_row, run_row
 from wqe.study.spec import StudySpec, apply_overrides, check_envs, expand, find_spec, parse_spec
 
 
 def check_name(session: Session, name: str) -> None:
     """QueueError unless ``name`` is a valid study name not taken in this database."""
-    if not name or "/" in name or any(ord(c) < 32 for c in name) or len(name) > 200:
-        raise QueueError(f"bad study name {name!r}: 1-200 characters, no '/' and no control characters")
+    problem = study_name_problem(name)
+    if problem:
+        raise QueueError(f"bad study name {name!r}: {problem} (1-{STUDY_NAME_MAX} characters, no '/', no control "
+                         "characters)")
     if session.scalar(select(Study.id).where(Study.name == name)) is not None:
         raise QueueError(f"study {name!r} already exists (use --name to create another copy)")
 
@@ -33,6 +36,9 @@ def create_study(session: Session, name: str, spec_name: str, spec_text: str, sp
     """Store a study with every ensemble, member and run (and a tuning study's streams); commits. Fails if the
     name is taken."""
     check_name(session, name)
+    if len(spec_name) > STUDY_NAME_MAX:  # (the file's name, when the study is stored under another)
+        raise QueueError(f"spec name {spec_name[:20]!r}...: {len(spec_name)} characters, at most {STUDY_NAME_MAX} "
+                         "allowed: rename the file")
     if spec.kind == "tuning":
         session.commit()  # Optuna's storage writes on its own connection: no transaction of ours may be open
         tuning.check_free(session, name, spec)

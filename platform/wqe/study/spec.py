@@ -23,6 +23,7 @@ from wqe.envs import action_half_range, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
+from wqe.study.names import ENV_NAME_MAX, GROUP_NAME_MAX, name_problem, nul_field
 from wqe.study.seeds import SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, TUNING_STREAMS, run_seed
 from wqe.stored_spec import METRIC_WINDOW
 from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, STRATEGIES, Mode, Strategy, aggregation_labels, strategy_of
@@ -60,6 +61,15 @@ class InlineMembers(_Strict):
     defaults: dict[str, Any] = Field(default_factory=dict)
     #: The study's ``best_single`` baseline: this member alone (with the defaults), e.g. the groups' good one.
     best_single: Optional[dict[str, Any]] = None
+
+    @field_validator("groups")
+    @classmethod
+    def _group_names(cls, v: dict[str, Any]) -> dict[str, Any]:
+        for gname in v:
+            problem = name_problem(gname, GROUP_NAME_MAX)
+            if problem:
+                raise ValueError(f"group name {gname!r}: {problem}")
+        return v
 
 
 class RandomMembers(_Strict):
@@ -184,6 +194,9 @@ class StudySpec(_Strict):
     @classmethod
     def _envs(cls, v: list[str], info: ValidationInfo) -> list[str]:
         keys = [resolve_env(e, info.data.get("env_modules", ())).key for e in v]
+        for key in keys:
+            if len(key) > ENV_NAME_MAX:
+                raise ValueError(f"env {key!r}: {len(key)} characters, at most {ENV_NAME_MAX} allowed")
         if len(set(keys)) != len(keys):
             raise ValueError("each env may appear only once")
         return keys
@@ -275,6 +288,9 @@ def parse_spec(text: str, where: str = "study spec") -> StudySpec:
 
 def validate_spec(data: dict[str, Any], where: str = "study spec") -> StudySpec:
     """Validate a spec dict (already parsed), including every inline member."""
+    nul = nul_field(data)
+    if nul:  # PostgreSQL stores no NUL character
+        raise SpecError(f"{where}: field {nul!r}: a NUL character is not allowed")
     try:
         spec = StudySpec(**data)
     except ValidationError as err:
