@@ -20,8 +20,10 @@ PACK_HELP = ("runs of one ensemble a worker trains together in lockstep in one p
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
-    """Print a one-line error and exit with ``code``."""
-    typer.echo(f"error: {message}", err=True)
+    """Print a one-line error (any URL's password shown as ``***``) and exit with ``code``."""
+    from wqe.store.engine import mask_urls
+
+    typer.echo(f"error: {mask_urls(message)}", err=True)
     raise typer.Exit(code)
 
 

@@ -8,10 +8,12 @@ at connection time, so workers and readers do not trip over each other.
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
+from urllib.parse import quote
 
 from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -29,6 +31,30 @@ class StoreError(RuntimeError):
     """The database cannot be used as asked; the message is one line."""
 
 
+def mask_url(url: str) -> str:
+    """``url`` with its password shown as ``***``, whatever it holds (an unencoded ``@`` included): for messages."""
+    if url.startswith("sqlite"):  # no password; a file name may hold ':' and '@'
+        return url
+    m = re.match(r"^([A-Za-z][\w+.-]*://)([^?]*)@([^@?]*(?:\?.*)?)$", url)
+    if not m or ":" not in m.group(2):
+        return url
+    return f"{m.group(1)}{m.group(2).split(':', 1)[0]}:***@{m.group(3)}"
+
+
+def mask_urls(text: str) -> str:
+    """``text`` with the password of every URL in it shown as ``***`` (a driver's message may quote its DSN)."""
+    return re.sub(r"([A-Za-z][\w+.-]*://[^\s:/@'\"]*):[^\s'\"]*@", r"\1:***@", text)
+
+
+def _scrub(message: str, url: URL) -> str:
+    # A driver may quote what it was given: the password itself, or percent-encoded, never reaches the message.
+    message = mask_urls(message)
+    if url.password:
+        for secret in {str(url.password), quote(str(url.password), safe="")}:
+            message = message.replace(secret, "***")
+    return message
+
+
 def database_url(url: str | None = None) -> str:
     """The URL to use: the argument, else ``WQE_DB``, else ``sqlite:///wqe.db``."""
     return url or os.environ.get("WQE_DB") or DEFAULT_URL
@@ -39,27 +65,34 @@ def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
     url = database_url(url)
     try:
         parsed = make_url(url)
-    except ArgumentError:
-        raise StoreError(f"bad database URL {url!r}: expected e.g. sqlite:///wqe.db or "
-                         "postgresql+psycopg://user@host/db") from None
+    except (ArgumentError, ValueError):  # (a port that is not a number is a ValueError)
+        raise StoreError(f"bad database URL {mask_url(url)!r}: expected e.g. sqlite:///wqe.db or "
+                         "postgresql+psycopg://user@host/db (percent-encode special characters)") from None
+    if parsed.host and "@" in parsed.host:  # an unencoded '@' in the password: the rest of it became the host
+        raise StoreError(f"bad database URL {mask_url(url)!r}: its host holds an '@': percent-encode '@' in the "
+                         "password as %40")
     kwargs: dict = {}
+    if parsed.get_backend_name() == "sqlite" and "/" in url.partition("?")[2]:
+        # The URL's query would begin inside the path and silently name another file.
+        raise StoreError(f"bad database URL {url!r}: a '?' in a SQLite path is written %3F in the URL (and '%' %25)")
     if parsed.get_backend_name() == "sqlite":
         db = parsed.database
         if db and db != ":memory:":
             folder = Path(db).expanduser().resolve().parent
             if not folder.is_dir():
-                raise StoreError(f"bad database URL {url!r}: folder {folder} does not exist")
+                raise StoreError(f"bad database URL {mask_url(url)!r}: folder {folder} does not exist")
             if read_only:
                 if not Path(db).exists():
                     raise StoreError(f"no database at {db}")
-                parsed = parsed.set(database=f"file:{Path(db).resolve()}?mode=ro", query={"uri": "true"})
+                # A URI's path is percent-encoded: a '#', '?' or '%' in it would otherwise open another file.
+                parsed = parsed.set(database=f"file:{quote(str(Path(db).resolve()))}?mode=ro", query={"uri": "true"})
         kwargs["connect_args"] = {"timeout": BUSY_TIMEOUT_MS / 1000}
     else:
         kwargs["pool_pre_ping"] = True
     try:
         engine = create_engine(parsed, **kwargs)
     except (NoSuchModuleError, ModuleNotFoundError, ImportError) as err:
-        raise StoreError(f"bad database URL {url!r}: {err}") from None
+        raise StoreError(f"bad database URL {mask_url(url)!r}: {_scrub(str(err), parsed)}") from None
     if parsed.get_backend_name() == "sqlite":
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
@@ -124,8 +157,26 @@ def current_revision(engine: Engine) -> str | None:
             return (MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}).get_current_revision()
                     or _legacy_revision(conn))
     except Exception as err:  # noqa: BLE001 - any driver error becomes one line
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise StoreError(f"cannot open database {engine.url.render_as_string(hide_password=True)}: "
-                         f"{str(err).splitlines()[0]}") from None
+                         f"{_scrub(first, engine.url)}") from None
+
+
+def _check_not_newer(engine: Engine, rev: str | None) -> None:
+    """StoreError if ``rev`` is a revision this code does not know: a newer wqe wrote it, and no command of this
+    one may write there (Alembic could not migrate it anyway)."""
+    from alembic.script import ScriptDirectory
+    from alembic.util import CommandError
+
+    if rev is None:
+        return
+    try:
+        known = ScriptDirectory(str(MIGRATIONS)).get_revision(rev) is not None
+    except CommandError:  # (alembic's ResolutionError is one: no such revision)
+        known = False
+    if not known:
+        raise StoreError(f"database {engine.url.render_as_string(hide_password=True)} is at schema {rev}, newer "
+                         f"than this wqe ({head_revision()}): upgrade wqe")
 
 
 def upgrade(engine: Engine) -> None:
@@ -134,7 +185,9 @@ def upgrade(engine: Engine) -> None:
 
     from sqlalchemy import text
 
-    if current_revision(engine) is None:  # (a clear error first if the database is unreachable)
+    rev = current_revision(engine)  # (a clear error first if the database is unreachable)
+    _check_not_newer(engine, rev)
+    if rev is None:
         # A database new to wqe gets the head schema in one go, then the revision stamp, rather than every
         # migration from 0001 (whose table "studies" would collide with Optuna's if Optuna got there first).
         from wqe.store.models import Base
@@ -154,6 +207,7 @@ def upgrade(engine: Engine) -> None:
 def check_schema(engine: Engine) -> None:
     """Raise StoreError unless the schema is at this code's revision (workers never migrate)."""
     rev, head = current_revision(engine), head_revision()
+    _check_not_newer(engine, rev)
     if rev != head:
         what = "has no wqe schema" if rev is None else f"is at schema {rev}, this wqe expects {head}"
         raise StoreError(f"database {engine.url.render_as_string(hide_password=True)} {what}: "

@@ -15,6 +15,8 @@ from typing import Any, Callable, TypeVar
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session
 
+from wqe.store.engine import mask_urls
+
 #: Retrying the database: the first wait, its growth factor, its ceiling, and the total patience.
 RETRY_FIRST_S, RETRY_FACTOR, RETRY_MAX_S, RETRY_BUDGET_S = 0.2, 2.0, 5.0, 120.0
 #: What counts as "the database is away or locked for now": worth a retry.
@@ -30,7 +32,7 @@ def with_retry(fn: Callable[[], T], what: str, budget_s: float = RETRY_BUDGET_S)
         try:
             return fn()
         except RETRYABLE as err:
-            first = str(err).splitlines()[0]
+            first = mask_urls(str(err).splitlines()[0])  # (a driver's message may quote its DSN)
             if waited >= budget_s:
                 log.error("%s: giving up after %.0f s: %s", what, waited, first)
                 raise RuntimeError(f"{what}: database unavailable for {waited:.0f} s: {first}") from None
