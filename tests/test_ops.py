@@ -123,3 +123,122 @@ def test_a_nul_anywhere_in_a_spec_is_one_line_on_postgresql(pg_url, tmp_path):
     spec = write_spec(tmp_path, description="a\x00b")
     line = one_line_error(*platform("study", "create", str(spec), "--db", pg_url)[::2])
     assert "'description'" in line and "NUL" in line, line
+
+
+# ---------------------------------------------------------------------------------------- database URLs
+@pytest.mark.parametrize("url", ["postgresql+psycopg://u:s3cret@127.0.0.1:1/x",  # nothing listens there
+                                 "postgresql+psycopg://nobody:s3cret@127.0.0.1:5432/nowhere",  # no such role
+                                 "mysql+nosuchdriver://u:s3cret@x/y",  # unknown driver
+                                 "postgresql+psycopg://u:s3cret@127.0.0.1:port/x",  # a port that is no number
+                                 "postgresql+psycopg://u:s3@cret@127.0.0.1:1/x",  # an '@' not percent-encoded
+                                 "postgresql+psycopg://u:s3%25cret@127.0.0.1:1/x"])  # percent-encoded
+def test_a_bad_database_url_is_one_line_without_its_password(url):
+    for args in (["worker", "--db", url], ["study", "list", "--db", url], ["serve", "--db", url]):
+        line = one_line_error(*platform(*args)[::2])
+        for secret in ("s3cret", "cret", "s3%"):
+            assert secret not in line, line
+        assert "***" in line, line
+
+
+def test_messages_mask_the_passwords_of_urls():
+    from wqe.store.engine import mask_url, mask_urls
+
+    assert mask_url("postgresql+psycopg://u:p@ss@h:5/d?sslmode=require") == "postgresql+psycopg://u:***@h:5/d?sslmode=require"
+    assert mask_url("postgresql+psycopg://u@h/d") == "postgresql+psycopg://u@h/d"  # no password, nothing hidden
+    assert mask_url("sqlite:///a:b@c.db") == "sqlite:///a:b@c.db"  # a file name, not a password
+    assert mask_urls('dsn "postgresql://u:pw@h/d" and mysql://a:b@c') == 'dsn "postgresql://u:***@h/d" and mysql://a:***@c'
+
+
+# ------------------------------------------------------------------------------- a database of a newer schema
+def dump(url):
+    """Every row of the SQLite database at ``url``, as SQL text (to compare before and after)."""
+    import sqlite3
+
+    con = sqlite3.connect(url.removeprefix("sqlite:///"))
+    try:
+        return "\n".join(con.iterdump())
+    finally:
+        con.close()
+
+
+def test_a_database_of_a_newer_schema_is_left_alone_with_one_line(tmp_path):
+    from wqe.store.engine import VERSION_TABLE, head_revision
+
+    spec = write_spec(tmp_path)
+    newer, good = f"sqlite:///{tmp_path / 'newer.db'}", f"sqlite:///{tmp_path / 'good.db'}"
+    for url in (newer, good):
+        code, _, err = platform("study", "create", str(spec), "--name", "s", "--db", url)
+        assert code == 0, err
+    import sqlite3
+
+    con = sqlite3.connect(tmp_path / "newer.db")
+    con.execute(f"UPDATE {VERSION_TABLE} SET version_num = '9999_from_a_newer_wqe'")  # a revision wqe has never had
+    con.commit()
+    con.close()
+    before = dump(newer)
+    message = f"is at schema 9999_from_a_newer_wqe, newer than this wqe ({head_revision()}): upgrade wqe"
+    for args in (["study", "create", str(spec), "--name", "t", "--db", newer], ["study", "run", "s", "--db", newer],
+                 ["db", "upgrade", "--db", newer], ["study", "copy", "s", "--from", good, "--to", newer],
+                 ["study", "copy", "s", "--from", newer, "--to", f"sqlite:///{tmp_path / 'other.db'}"],
+                 ["study", "list", "--db", newer], ["study", "status", "s", "--db", newer],
+                 ["worker", "--db", newer], ["serve", "--db", newer]):
+        line = one_line_error(*platform(*args)[::2])
+        assert message in line and "db upgrade" not in line, (args, line)
+        assert dump(newer) == before, args  # nothing changed
+
+
+# ------------------------------------------------------------------------------------------ SQLite file paths
+def test_a_sqlite_path_with_uri_characters_opens_read_only_the_same_file(tmp_path):
+    from sqlalchemy import select, text
+    from sqlalchemy.exc import OperationalError
+
+    from wqe.store.engine import check_schema, make_engine
+    from wqe.store.models import Study
+
+    from urllib.parse import quote
+
+    folder = tmp_path / "a#b?c%d"
+    folder.mkdir()
+    spec = write_spec(tmp_path)
+    # Written as it is, the '?' would begin the URL's query and name another file: a one-line error.
+    line = one_line_error(*platform("study", "create", str(spec), "--db", f"sqlite:///{folder / 'wqe.db'}")[::2])
+    assert "%3F" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a#b?c%d", "tiny.toml"] and not any(folder.iterdir())
+    url = f"sqlite:///{quote(str(folder / 'wqe.db'))}"  # the path percent-encoded, as URLs are
+    code, _, err = platform("study", "create", str(spec), "--name", "s", "--db", url)
+    assert code == 0, err
+    assert (folder / "wqe.db").is_file()
+    def files():  # (SQLite's -wal and -shm files come and go beside the database)
+        return sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if not p.name.endswith(("-wal", "-shm")))
+
+    made = files()
+    engine = make_engine(url, read_only=True)  # what `platform serve` opens
+    check_schema(engine)
+    with engine.connect() as c:
+        assert list(c.scalars(select(Study.name))) == ["s"]
+        with pytest.raises(OperationalError, match="readonly"):
+            c.execute(text("DELETE FROM wqe_studies"))
+    engine.dispose()
+    assert files() == made  # no other file was made
+
+
+# ------------------------------------------------------------------------------------ NUL characters in the API
+def test_a_nul_in_an_api_path_or_query_is_a_404_or_422_on_postgresql(pg_url):
+    from fastapi.testclient import TestClient
+
+    from helpers import new_study, tiny_spec
+    from wqe.web.app import create_app
+
+    new_study(pg_url, tiny_spec(runs=1, steps=200), "s")
+    client = TestClient(create_app(pg_url), raise_server_exceptions=False)
+    assert client.get("/api/studies/s").status_code == 200
+    assert client.get("/api/studies/s/curves", params={"env": "pendulum", "group": "x"}).status_code == 200
+    for path in ("/api/studies/a%00b", "/api/studies/a%00b/curves", "/api/studies/s/tables/final%00.csv",
+                 "/api/studies/a%00b/runs", "/studies/a%00b"):
+        r = client.get(path)
+        assert r.status_code == 404, (path, r.status_code, r.text)
+    for params in ({"env": "a\x00b"}, {"group": "\x00"}, {"env": "pendulum", "group": "x\x00"}):
+        r = client.get("/api/studies/s/curves", params=params)
+        assert r.status_code == 422 and "NUL" in r.text, (params, r.status_code, r.text)
+    r = client.get("/api/studies/s/pairs", params={"a": "average", "b": "average", "env": "a\x00", "mode": "online"})
+    assert r.status_code == 422, r.text

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Annotated, Any, Iterator
 
 from fastapi import Depends, HTTPException, Path, Query, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.templating import Jinja2Templates
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -36,8 +37,20 @@ def not_found(what: str) -> HTTPException:
     return HTTPException(404, what)
 
 
+def refuse_nul(request: Request) -> None:
+    """A 404 for a NUL character in a path parameter (no name holds one), a 422 for one in a query parameter:
+    PostgreSQL refuses them in a query, which would be a 500."""
+    if any("\x00" in str(v) for v in request.path_params.values()):
+        raise not_found("no such name: it holds a NUL character")
+    bad = next((k for k, v in request.query_params.multi_items() if "\x00" in k + v), None)
+    if bad is not None:
+        raise RequestValidationError([{"type": "value_error", "loc": ("query", bad.replace("\x00", "")),
+                                       "msg": "a NUL character is not allowed", "input": None}])
+
+
 def get_session(request: Request) -> Iterator[Session]:
-    """One read-only session per request, from ``app.state.session_factory``."""
+    """One read-only session per request, from ``app.state.session_factory`` (after :func:`refuse_nul`)."""
+    refuse_nul(request)
     with request.app.state.session_factory() as session:
         yield session
 
