@@ -149,6 +149,17 @@ def test_messages_mask_the_passwords_of_urls():
     assert mask_urls('dsn "postgresql://u:pw@h/d" and mysql://a:b@c') == 'dsn "postgresql://u:***@h/d" and mysql://a:***@c'
 
 
+def test_a_driver_message_quoting_the_password_shows_it_masked():
+    # psycopg's errors may quote the connection string it was given; a short password blanks out no other word.
+    from sqlalchemy.engine import make_url
+
+    from wqe.store.engine import scrub
+
+    url = make_url("postgresql+psycopg://u:s3%2Fcret@h/d")
+    assert scrub("bad dsn: password=s3/cret host=h, or s3%2Fcret.", url) == "bad dsn: password=*** host=h, or ***."
+    assert scrub("password=e here", make_url("postgresql+psycopg://u:e@h/d")) == "password=*** here"
+
+
 # ------------------------------------------------------------------------------- a database of a newer schema
 def dump(url):
     """Every row of the SQLite database at ``url``, as SQL text (to compare before and after)."""

@@ -46,12 +46,13 @@ def mask_urls(text: str) -> str:
     return re.sub(r"([A-Za-z][\w+.-]*://[^\s:/@'\"]*):[^\s'\"]*@", r"\1:***@", text)
 
 
-def _scrub(message: str, url: URL) -> str:
-    # A driver may quote what it was given: the password itself, or percent-encoded, never reaches the message.
+def scrub(message: str, url: URL) -> str:
+    """``message`` (a driver's, which may quote what it was given) without ``url``'s password, plain or
+    percent-encoded, and with every URL's password masked."""
     message = mask_urls(message)
-    if url.password:
+    if url.password:  # (as a whole word only: a short password must not blank out the letters of the message)
         for secret in {str(url.password), quote(str(url.password), safe="")}:
-            message = message.replace(secret, "***")
+            message = re.sub(rf"(?<![A-Za-z0-9]){re.escape(secret)}(?![A-Za-z0-9])", "***", message)
     return message
 
 
@@ -92,7 +93,7 @@ def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
     try:
         engine = create_engine(parsed, **kwargs)
     except (NoSuchModuleError, ModuleNotFoundError, ImportError) as err:
-        raise StoreError(f"bad database URL {mask_url(url)!r}: {_scrub(str(err), parsed)}") from None
+        raise StoreError(f"bad database URL {mask_url(url)!r}: {scrub(str(err), parsed)}") from None
     if parsed.get_backend_name() == "sqlite":
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
@@ -159,7 +160,7 @@ def current_revision(engine: Engine) -> str | None:
     except Exception as err:  # noqa: BLE001 - any driver error becomes one line
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise StoreError(f"cannot open database {engine.url.render_as_string(hide_password=True)}: "
-                         f"{_scrub(first, engine.url)}") from None
+                         f"{scrub(first, engine.url)}") from None
 
 
 def _check_not_newer(engine: Engine, rev: str | None) -> None:

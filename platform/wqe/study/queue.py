@@ -233,7 +233,8 @@ def _pid_alive(pid: int) -> bool:
 
 def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | None = None,
          dead: set[str] | frozenset[str] = frozenset()) -> int:
-    """Return runs with an expired lease, or a dead worker on this host, to the queue; returns how many.
+    """Return runs with an expired lease, or a dead worker of this host and PID namespace, to the queue; returns
+    how many.
     ``dead``: worker ids known to be dead wherever they ran (an executor saw them die, e.g. a Ray actor)."""
     now = now or utcnow()
     count = 0
