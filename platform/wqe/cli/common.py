@@ -20,8 +20,10 @@ PACK_HELP = ("runs of one ensemble a worker trains together in lockstep in one p
 
 
 def fail(message: str, code: int = 2) -> NoReturn:
-    """Print a one-line error and exit with ``code``."""
-    typer.echo(f"error: {message}", err=True)
+    """Print a one-line error (any URL's password shown as ``***``) and exit with ``code``."""
+    from wqe.store.engine import mask_urls
+
+    typer.echo(f"error: {mask_urls(message)}", err=True)
     raise typer.Exit(code)
 
 
@@ -65,16 +67,20 @@ def members_from_toml(path: Path) -> list:
 
 
 def open_store(db: str | None, migrate: bool = False):  # noqa: ANN201
-    """An engine and session factory for ``db``; one-line errors for a bad URL or an unreachable database."""
+    """An engine and session factory for ``db``; one-line errors for a bad URL or an unreachable database, and
+    for a bad ``WQE_LEASE_SECONDS`` or ``WQE_MAX_ATTEMPTS`` (which importing the queue does not check)."""
+    from wqe.rl.config import ConfigError
     from wqe.store.engine import StoreError, check_schema, make_engine, sessions, upgrade
+    from wqe.study.queue import check_settings
 
     try:
+        check_settings()
         engine = make_engine(db)
         if migrate:
             upgrade(engine)
         else:
             check_schema(engine)
-    except StoreError as err:
+    except (StoreError, ConfigError) as err:
         fail(str(err))
     return engine, sessions(engine)
 

@@ -9,32 +9,105 @@ transaction (:func:`wqe.study.txn.transaction`) does.
 
 from __future__ import annotations
 
+import functools
 import os
 import socket
 import uuid
 from dataclasses import dataclass
 from datetime import datetime, timedelta
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from sqlalchemy import ColumnElement, update
 from sqlalchemy.orm import InstrumentedAttribute, Session
 
+from wqe.rl.config import ConfigError
 from wqe.store.models import Run, Tuner, utcnow
 
+#: The shortest run lease ``WQE_LEASE_SECONDS`` may ask for: a shorter one runs out over a slow heartbeat (a busy
+#: database, a checkpoint being written), and a run whose lease ran out is trained twice.
+MIN_LEASE_SECONDS = 10.0
+DEFAULT_LEASE_SECONDS = 120.0
+
+
+def env_number(name: str, default: float, minimum: float, integer: bool = False,
+               environ: Mapping[str, str] | None = None) -> float:
+    """The number in environment variable ``name`` (``default`` if unset), at least ``minimum``; a ConfigError
+    (one line, naming the variable) otherwise."""
+    raw = (os.environ if environ is None else environ).get(name, "").strip()
+    if not raw:
+        return default
+    kind = "a whole number" if integer else "a finite number"
+    try:
+        value = int(raw) if integer else float(raw)
+    except ValueError:
+        value = None
+    if value is None or not minimum <= value < float("inf"):  # (NaN fails the comparison too)
+        raise ConfigError(f"bad {name}={raw!r}: give {kind} of at least {minimum:g}")
+    return value
+
+
+def lease_seconds(environ: Mapping[str, str] | None = None) -> float:
+    """``WQE_LEASE_SECONDS`` (default 120, at least :data:`MIN_LEASE_SECONDS`), or a ConfigError."""
+    return env_number("WQE_LEASE_SECONDS", DEFAULT_LEASE_SECONDS, MIN_LEASE_SECONDS, environ=environ)
+
+
+def _or_default(read: Callable[[], float], default: float) -> float:
+    # Importing never fails on a bad variable: the command line checks them first (one line, naming it).
+    try:
+        return read()
+    except ConfigError:
+        return default
+
+
 #: Seconds a run's claim stays valid without renewal (``WQE_LEASE_SECONDS``; its heartbeat renews every quarter).
-LEASE_SECONDS = float(os.environ.get("WQE_LEASE_SECONDS", "120"))
+LEASE_SECONDS = _or_default(lease_seconds, DEFAULT_LEASE_SECONDS)
 #: Seconds a tuner stream's lease lasts: one advance takes well under a second; a holder that died lets go after it.
 STREAM_LEASE_S = 60.0
 
 
 _TOKENS: dict[int, str] = {}
+#: Stands for a part of :func:`host_tag` this system does not expose (no ``/proc``, e.g. macOS).
+UNKNOWN = "-"
+
+
+@functools.lru_cache(maxsize=1)
+def host_tag() -> str:
+    """What tells this machine and PID namespace apart from others of the same hostname: the first 8 characters
+    of the boot id and the PID namespace's inode, ``bootid8.inode`` (``-`` for a part without ``/proc``)."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id") as fh:
+            boot = fh.read().strip().replace("-", "")[:8] or UNKNOWN
+    except OSError:
+        boot = UNKNOWN
+    try:
+        ns = str(os.stat("/proc/self/ns/pid").st_ino)
+    except OSError:
+        ns = UNKNOWN
+    return f"{boot}.{ns}"
+
+
+def local_owner(pid: int) -> str:
+    """The owner id process ``pid`` of this host and PID namespace has: ``host:bootid8.inode:pid``."""
+    return f"{socket.gethostname()}:{host_tag()}:{pid}"
+
+
+def local_pid(owner: str | None) -> int | None:
+    """The pid of ``owner`` if it is a process of this host, boot and PID namespace (so that its death can be
+    seen here), else None: another container of the same hostname, another host, or an id of the old ``host:pid``
+    form, whose runs wait for their lease to expire."""
+    parts = (owner or "").rsplit(":", 2)
+    if len(parts) != 3 or not parts[2].isdigit() or parts[:2] != [socket.gethostname(), host_tag()]:
+        return None
+    return int(parts[2])
 
 
 def owner_id(unique: bool = False) -> str:
-    """This process's identity as a lease holder: ``host:pid`` (the reaper tells a dead local worker of this
-    host by it); with ``unique``, ``host:pid:token``, a token drawn once per process, for leases no reaper reads
-    (tuner streams): two containers can share a hostname and a pid, and must never renew each other's lease."""
-    base = f"{socket.gethostname()}:{os.getpid()}"
+    """This process's identity as a lease holder: ``host:bootid8.inode:pid`` (:func:`local_owner`; the reaper
+    tells a dead worker of this host and PID namespace by it); with ``unique``, ``...:pid:token``, a token drawn
+    once per process, for leases no reaper reads (tuner streams): two containers can share a hostname and a pid,
+    and must never renew each other's lease."""
+    base = local_owner(os.getpid())
     if not unique:
         return base
     token = _TOKENS.setdefault(os.getpid(), uuid.uuid4().hex[:8])  # a forked child draws its own

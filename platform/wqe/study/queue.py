@@ -11,23 +11,41 @@ from __future__ import annotations
 
 import logging
 import os
-import socket
 from dataclasses import dataclass
 from datetime import datetime
+from collections.abc import Mapping
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
-from wqe.rl.config import PER_RUN_FIELDS
+from wqe.rl.config import PER_RUN_FIELDS, ConfigError
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.errors import QueueError
-from wqe.study.lease import LEASE_SECONDS, RUN_LEASE
+from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, env_number, lease_seconds, local_pid
 from wqe.vocab import RunStatus
 
-__all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "claim", "claim_pack", "finish", "get_study",
-           "packable", "pending_count", "reap", "release", "renew", "resume_at"]
-MAX_ATTEMPTS = int(os.environ.get("WQE_MAX_ATTEMPTS", "3"))
+__all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "check_settings", "claim", "claim_pack", "finish",
+           "get_study", "packable", "pending_count", "reap", "release", "renew", "resume_at"]
+DEFAULT_MAX_ATTEMPTS = 3
+
+
+def max_attempts(environ: Mapping[str, str] | None = None) -> int:
+    """``WQE_MAX_ATTEMPTS``: a run's tries before it fails (default 3, at least 1), or a ConfigError."""
+    return int(env_number("WQE_MAX_ATTEMPTS", DEFAULT_MAX_ATTEMPTS, 1, integer=True, environ=environ))
+
+
+def check_settings(environ: Mapping[str, str] | None = None) -> None:
+    """Raise a ConfigError (one line, naming the variable) for a bad ``WQE_LEASE_SECONDS`` or ``WQE_MAX_ATTEMPTS``:
+    the command line calls it first, since importing falls back to the defaults."""
+    lease_seconds(environ)
+    max_attempts(environ)
+
+
+try:
+    MAX_ATTEMPTS = max_attempts()
+except ConfigError:  # importing never fails: check_settings says why, at the command line
+    MAX_ATTEMPTS = DEFAULT_MAX_ATTEMPTS
 #: Conditional-update rounds a claim tries before it gives up for now (only lost races use more than one).
 CLAIM_ROUNDS = 20
 log = logging.getLogger(__name__)
@@ -215,15 +233,15 @@ def _pid_alive(pid: int) -> bool:
 
 def reap(session: Session, max_attempts: int = MAX_ATTEMPTS, now: datetime | None = None,
          dead: set[str] | frozenset[str] = frozenset()) -> int:
-    """Return runs with an expired lease, or a dead worker on this host, to the queue; returns how many.
+    """Return runs with an expired lease, or a dead worker of this host and PID namespace, to the queue; returns
+    how many.
     ``dead``: worker ids known to be dead wherever they ran (an executor saw them die, e.g. a Ray actor)."""
     now = now or utcnow()
-    host = socket.gethostname()
     count = 0
     for run in session.scalars(select(Run).where(Run.status == RunStatus.running)).all():
         expires = run.lease_expires
-        w_host, _, w_pid = (run.worker or "").rpartition(":")
-        dead_local = run.worker in dead or (w_host == host and w_pid.isdigit() and not _pid_alive(int(w_pid)))
+        pid = local_pid(run.worker)  # None unless a process of this host and PID namespace: its death shows here
+        dead_local = run.worker in dead or (pid is not None and not _pid_alive(pid))
         if not (dead_local or expires is None or expires < now):
             continue
         reason = "its worker process died" if dead_local else "its lease expired"
