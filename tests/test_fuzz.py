@@ -64,7 +64,7 @@ defaults = { hidden1 = 4, hidden2 = 4, observation_steps = 50 }
 g = [{}, {}]
 """)
     work(url)
-    return TestClient(create_app(url), raise_server_exceptions=False)
+    return TestClient(create_app(url), base_url="http://localhost", raise_server_exceptions=False)
 
 
 ENDPOINTS = ["/api/studies/{s}", "/api/studies/{s}/tables", "/api/studies/{s}/curves", "/api/studies/{s}/weights",

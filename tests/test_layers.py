@@ -63,7 +63,7 @@ from wqe.store.engine import make_engine, upgrade
 upgrade(make_engine({url!r}))
 import wqe.analysis.tables, wqe.analysis.stats, wqe.study.status
 from wqe.web.app import create_app
-client = TestClient(create_app({url!r}))
+client = TestClient(create_app({url!r}), base_url="http://localhost")
 assert client.get("/api/studies").status_code == 200
 assert client.get("/").status_code == 200
 assert "torch" not in sys.modules

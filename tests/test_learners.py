@@ -182,7 +182,7 @@ trio = [{ algo = "ddpg" }, { algo = "td3" }, { algo = "sac" }]
         study = s.query(Study).one()
         cols, rows = export_table(s, study, "weights")
     assert "algo" in cols and [r["algo"] for r in rows[:3]] == ["ddpg", "td3", "sac"]
-    client = TestClient(create_app(url))
+    client = TestClient(create_app(url), base_url="http://localhost")
     run = client.get("/api/studies/algos/runs").json()[0]
     members = client.get(f"/api/runs/{run['id']}").json()["members"]
     assert [m["algo"] for m in members] == ["ddpg", "td3", "sac"] and members[1]["label"].startswith("td3 ")

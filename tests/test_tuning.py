@@ -468,14 +468,14 @@ def test_the_dashboard_serves_the_tuning_tables_and_draws_them(tuned, tmp_path):
     from wqe.web.app import create_app
 
     url, _ = tuned
-    api = TestClient(create_app(url)).get("/api/studies/tiny/tuning").json()
+    api = TestClient(create_app(url), base_url="http://localhost").get("/api/studies/tiny/tuning").json()
     assert api["columns"][:3] == ["env", "kind", "method"]
     as_csv = _export(url, "tiny", "tuning")
     assert len(api["rows"]) == len(as_csv) and len(api["trials"]) == len(_export(url, "tiny", "trials"))
     for got, want in zip(api["rows"], as_csv):
         assert got["kind"] == want["kind"] and got["method"] == want["method"]
         assert (got["mean"] is None and want["mean"] == "") or got["mean"] == pytest.approx(float(want["mean"]))
-    summary = TestClient(create_app(url)).get("/api/studies/tiny").json()["summary"]
+    summary = TestClient(create_app(url), base_url="http://localhost").get("/api/studies/tiny").json()["summary"]
     assert summary["kind"] == "tuning" and [t["finished"] for t in summary["tuners"]] == [2, 2]
     if not os.path.exists(CHROMIUM):
         if os.environ.get("CI") == "true":
@@ -491,14 +491,14 @@ def test_the_dashboard_serves_the_tuning_tables_and_draws_them(tuned, tmp_path):
         page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
         page.goto(f"{base}/studies/tiny")
         # Per tuner: a CI band, the best-so-far line and the retrained pick; per aggregation: band and marker.
-        page.wait_for_function("document.querySelectorAll('#tuning-plot .scatterlayer .trace').length == 10")
+        page.wait_for_function("() => document.querySelectorAll('#tuning-plot .scatterlayer .trace').length == 10")
         assert page.locator("#tuning-section").is_visible()
         assert page.locator("#trials tbody tr").count() == len(api["trials"])
         page.locator("#trials").evaluate("e => { e.closest('details').open = true; }")
         page.select_option("#trials-tuner", "tpe")
         assert page.locator("#trials tbody tr").count() == sum(t["tuner"] == "tpe" for t in api["trials"])
         page.select_option("#tuning-x", "compute_hours")
-        page.wait_for_function("document.querySelector('#tuning-plot .xtitle').textContent.includes('compute')")
+        page.wait_for_function("() => document.querySelector('#tuning-plot .xtitle').textContent.includes('compute')")
         browser.close()
     assert errors == []
 

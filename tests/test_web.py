@@ -57,7 +57,7 @@ def filled_db(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def client(filled_db):
-    return TestClient(create_app(filled_db))
+    return TestClient(create_app(filled_db), base_url="http://localhost")
 
 
 def test_studies_and_study_detail(client):
@@ -157,7 +157,7 @@ def test_names_are_escaped_in_pages(client):
 def test_dashboard_never_writes(filled_db, tmp_path):
     db = filled_db.replace("sqlite:///", "")
     before = Path(db).read_bytes()
-    c = TestClient(create_app(filled_db))
+    c = TestClient(create_app(filled_db), base_url="http://localhost")
     c.get("/api/studies")
     c.get(f"/api/studies/{Q}/tables")
     assert Path(db).read_bytes() == before
@@ -210,15 +210,19 @@ def test_real_browser(filled_db, tmp_path):
         page.on("pageerror", lambda e: errors.append(str(e)))
         dialogs = []
         page.on("dialog", lambda d: (dialogs.append(d.message), d.dismiss()))
+        # A Content-Security-Policy violation (an inline script, a third-party URL) is an error too.
+        page.add_init_script("document.addEventListener('securitypolicyviolation', (e) => "
+                             "console.error(`CSP violation: ${e.violatedDirective} ${e.blockedURI}`))")
 
-        page.goto(base + "/")
+        response = page.goto(base + "/")
+        assert "script-src 'self'" in response.headers["content-security-policy"]  # the pages load under the CSP
         page.wait_for_selector("#studies tbody tr")
         assert page.locator("#studies tbody tr td a").first.inner_text() == NAME  # shown as text
 
         page.goto(f"{base}/studies/{Q}")
-        page.wait_for_function("document.querySelectorAll('#curves-plot .scatterlayer .trace').length >= 4")
-        page.wait_for_function("document.querySelectorAll('#weights-plot .scatterlayer .trace').length == 2")
-        page.wait_for_function("document.querySelectorAll('.plots .barlayer .trace').length >= 2")
+        page.wait_for_function("() => document.querySelectorAll('#curves-plot .scatterlayer .trace').length >= 4")
+        page.wait_for_function("() => document.querySelectorAll('#weights-plot .scatterlayer .trace').length == 2")
+        page.wait_for_function("() => document.querySelectorAll('.plots .barlayer .trace').length >= 2")
         bars = page.locator(".plots .barlayer .trace").count()
         assert bars == 2  # one bar trace per aggregation
         assert page.locator("#title").inner_text() == f"Study {NAME}"
@@ -231,7 +235,7 @@ def test_real_browser(filled_db, tmp_path):
         assert sorted(float(rows[0][a]) for a in ("average", "softmax_tderror")) in ([0.0, 1.0], [0.0, 0.0])
 
         page.click("#runs tbody tr a")
-        page.wait_for_function("document.querySelectorAll('#returns-plot .scatterlayer .trace').length == 2")
+        page.wait_for_function("() => document.querySelectorAll('#returns-plot .scatterlayer .trace').length == 2")
         assert page.locator("#members tbody tr").count() == 2
         browser.close()
     assert errors == [] and dialogs == [], (errors, dialogs)
@@ -344,7 +348,7 @@ def states_db(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def states(states_db):
-    return TestClient(create_app(states_db))
+    return TestClient(create_app(states_db), base_url="http://localhost")
 
 
 def test_empty_study_says_nothing_is_finished(states):
@@ -468,9 +472,9 @@ def test_browser_says_what_is_missing(states_db, tmp_path):
         assert "Partly done: 2 of 4 cells have all their runs" in text
         assert "pendulum · g2 · average · online: 1 of 2 runs done (1 pending)" in text
         assert "pendulum · g2 · softmax_tderror · online: 0 of 2 runs done (1 running, 1 pending)" in text
-        page.wait_for_function("document.querySelectorAll('.plots .barlayer .trace').length == 2")
+        page.wait_for_function("() => document.querySelectorAll('.plots .barlayer .trace').length == 2")
         assert "pendulum · g2 · online" in note("regret-groups-plots")
-        page.wait_for_function("document.querySelectorAll('#regret-groups-online .hm').length == 1")
+        page.wait_for_function("() => document.querySelectorAll('#regret-groups-online .hm').length == 1")
         assert "Sums over the 1 of 2 env × group × mode cells" in note("regret")
         page.screenshot(path=str(tmp_path / "partial.png"), full_page=True)
 

@@ -26,10 +26,12 @@ Figures (each file ``NAME.svg`` and ``NAME.png``):
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any, Optional, Sequence
+from urllib.parse import quote
 
 from sqlalchemy.orm import Session
 
@@ -59,13 +61,24 @@ def _num(v: Any) -> str:
     return "" if v is None else str(v)
 
 
+def md_text(s: str) -> str:
+    """Text from a study (its name, description, group names) safe in a Markdown line: ``&``, ``<`` and ``>``
+    as entities (no stored HTML reaches a renderer that allows HTML), line breaks as spaces (no new heading,
+    list or table row), ``\\``, ``[`` and ``]`` escaped (no escape or link of its own)."""
+    s = s.replace("\\", "\\\\").replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+    return re.sub(r"\s*[\r\n]+\s*", " ", s).replace("[", "\\[").replace("]", "\\]")
+
+
+def md_cell(v: Any) -> str:
+    """A Markdown table cell: a number formatted (:func:`_num`), text through :func:`md_text`, ``|`` escaped."""
+    return md_text(_num(v)).replace("|", "\\|")
+
+
 def markdown_table(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> str:
     """Rows as a GitHub-flavoured Markdown table (numbers of 100 or more to one decimal, smaller ones to 4
-    significant digits, missing ones empty)."""
-    def cell(v: Any) -> str:
-        return _num(v).replace("|", "\\|")
-
-    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    significant digits, missing ones empty; text cells escaped by :func:`md_cell`)."""
+    cell = md_cell
+    lines = ["| " + " | ".join(map(cell, columns)) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
@@ -177,8 +190,8 @@ INDEX_TABLES = ("regret", "regret_env", "final", "paired", "robust", "regret_gro
 def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> str:
     """The report's ``README.md``: the study's state, the main tables inline, every figure."""
     st, c = report.status, report.status.runs
-    lines = [f"# Study {report.name}", "", f"{report.data.spec.description}", "",
-             f"Spec `{report.spec_name}`; created {report.created_at:%Y-%m-%d %H:%M} UTC; wqe {wqe.__version__}; "
+    lines = [f"# Study {md_text(report.name)}", "", md_text(report.data.spec.description), "",
+             f"Spec {md_text(report.spec_name)}; created {report.created_at:%Y-%m-%d %H:%M} UTC; wqe {wqe.__version__}; "
              f"{c['done']} of {c['total']} runs done, {c['failed']} failed"
              + (f", {c['pruned']} pruned" if c["pruned"] else "") + f"; {st.steps_done} of {st.steps_total} steps.",
              "", "Tables: `tables/NAME.csv` (columns in docs/studies.md) and `tables/NAME.md`. Figures: "
@@ -194,5 +207,5 @@ def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> st
     for caption, paths in figs:
         for p in paths:
             if p.suffix == ".png":
-                lines += [f"### {caption}", "", f"![{caption}](figures/{p.name})", ""]
+                lines += [f"### {md_text(caption)}", "", f"![{md_text(caption)}](figures/{quote(p.name)})", ""]
     return "\n".join(lines)

@@ -10,8 +10,13 @@ const wqe = (() => {
 
   const esc = (s) => String(s).replace(/&/g, "&amp;").replace(/</g, "&lt;").replace(/>/g, "&gt;");
   const fmt = (x, d = 1) => (x === null || x === undefined || Number.isNaN(x)) ? "-" : Number(x).toFixed(d);
-  const api = async (path) => {
+  const api = async (path, tries = 5) => {
     const r = await fetch(path);
+    // 503: the server is busy with heavy requests (CSV downloads, tables); wait as it says and try again.
+    if (r.status === 503 && tries > 1) {
+      await new Promise((done) => setTimeout(done, 1000 * (Number(r.headers.get("Retry-After")) || 2)));
+      return api(path, tries - 1);
+    }
     if (!r.ok) throw new Error(`${path}: ${r.status}`);
     return r.json();
   };
@@ -484,3 +489,11 @@ const wqe = (() => {
 
   return { studiesPage, studyPage, runPage, esc };
 })();
+
+// Each page names itself and its argument in <body data-...>: no inline script, so the CSP allows none.
+document.addEventListener("DOMContentLoaded", () => {
+  const page = document.body.dataset;
+  if (page.page === "studies") wqe.studiesPage();
+  else if (page.page === "study") wqe.studyPage(page.name);
+  else if (page.page === "run") wqe.runPage(Number(page.runId));
+});

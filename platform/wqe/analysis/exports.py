@@ -9,13 +9,16 @@ the records that table needs (:mod:`wqe.analysis.runs`).
 from __future__ import annotations
 
 import csv
+import io
 import math
-from typing import IO, Any, Sequence
+import re
+from typing import IO, Any, Iterable, Iterator, Sequence
 
 from sqlalchemy.orm import Session
 
 from wqe.analysis import tables, tuning
-from wqe.analysis.runs import DONE, StudyRecords, load_performances, load_study, run_performances
+from wqe.analysis.runs import (DONE, RunQuery, StudyRecords, iter_episodes, iter_points, load_ensembles,
+                               load_performances, load_runs, load_study, run_performances)
 from wqe.analysis.tables import (CREDIT_COLUMNS, CURVE_COLUMNS, FINAL_COLUMNS, PAIRED_COLUMNS, PAIRED_GROUP_COLUMNS,
                                  ROBUST_COLUMNS, SUMMARY_TABLES, WEIGHT_COLUMNS, regret_aggregations)
 from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
@@ -28,6 +31,15 @@ EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final"
 PERFORMANCE_TABLES = ("final", "regret", "regret_groups", "regret_env", "regret_groups_env", "paired",
                       "paired_groups", "robust")
 Table = tuple[list[str], list[dict[str, Any]]]
+#: The long tables (a row per test point or episode, per member): streamed from the store in chunks.
+STREAMED = ("curves", "weights")
+#: A text cell starting with one of these is a formula to a spreadsheet (OWASP's list, with the full-width forms
+#: that some spreadsheets fold to ASCII): it gets a leading single quote, so that it is shown as text.
+FORMULA_STARTS = frozenset("=+-@\t\r\uff1d\uff0b\uff0d\uff20")
+#: A plain decimal number: a text cell that is one (e.g. ``-3.5``) is no formula and stays as it is.
+NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+#: Rows per chunk of CSV text when a CSV is streamed.
+CSV_CHUNK_ROWS = 1000
 
 
 def table_columns(spec: StoredSpec, table: str) -> list[str]:
@@ -77,15 +89,68 @@ def export_table(session: Session, study: Study, table: str) -> Table:
     return export_rows(load_for(session, study, table), table)
 
 
+def streamed_rows(session: Session, study: Study, table: str, chunk: int = CSV_CHUNK_ROWS
+                  ) -> Iterator[dict[str, Any]]:
+    """The rows of a long table (``curves``, ``weights``), equal to :func:`export_table`'s and in its order,
+    reading the points and episodes ``chunk`` rows at a time: memory stays one chunk, not the study."""
+    runs = {r.id: r for r in load_runs(session, RunQuery(study.id))}  # small: one row per run
+    every = RunQuery(study.id)
+    if table == "weights":
+        algos = {e.id: tables.member_algos(e) for e in load_ensembles(session, study.id).values()}
+        for tp in iter_points(session, every, chunk):
+            if tp.run_id in runs:  # a run queued after the runs were read is not in the table, as in export_table
+                r = runs[tp.run_id]
+                yield from tables.weight_point_rows(r, algos.get(r.ensemble_id, []), tp)
+    elif table == "curves":
+        meta = {i: tables.run_meta(r) for i, r in runs.items()}
+        for tp in iter_points(session, every, chunk):
+            if tp.run_id in meta:
+                yield tables.curve_test_row(meta[tp.run_id], tp)
+        for er in iter_episodes(session, every, chunk):
+            if er.run_id in meta:
+                yield tables.curve_train_row(meta[er.run_id], er)
+    else:
+        raise KeyError(f"table {table!r} is not streamed: choose one of {', '.join(STREAMED)}")
+
+
 def study_tables(session: Session, study: Study,
                  names: Sequence[str] = SUMMARY_TABLES) -> dict[str, list[dict[str, Any]]]:
     """The named summary tables of a study (all of them by default), from its done runs' performances."""
     return tables.summary_tables(StoredSpec.of(study), load_performances(session, study), names)
 
 
-def write_csv(fh: IO[str], columns: list[str], rows: list[dict[str, Any]]) -> None:
-    """Rows as CSV with a header; non-finite numbers become empty cells."""
-    w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        w.writerow({k: ("" if isinstance(v, float) and not math.isfinite(v) else v) for k, v in r.items()})
+def csv_cell(v: Any) -> Any:
+    """One CSV cell: numbers as they are (non-finite ones empty), text that a spreadsheet would run as a
+    formula prefixed with a single quote (the one place every CSV writer neutralises its cells)."""
+    if v is None:
+        return ""
+    if isinstance(v, (bool, int)):
+        return v
+    if isinstance(v, float):
+        return v if math.isfinite(v) else ""
+    s = str(v)
+    if s and s[0] in FORMULA_STARTS and not NUMBER.fullmatch(s):
+        return "'" + s
+    return s
+
+
+def csv_chunks(columns: list[str], rows: Iterable[dict[str, Any]],
+               chunk_rows: int = CSV_CHUNK_ROWS) -> Iterator[str]:
+    """Rows as CSV text with a header, ``chunk_rows`` rows per chunk (a row's missing columns empty, extra keys
+    ignored, every cell through :func:`csv_cell`)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\r\n")  # csv.DictWriter's default line ending, as before
+    w.writerow([csv_cell(c) for c in columns])
+    for n, r in enumerate(rows, 1):
+        w.writerow([csv_cell(r.get(c)) for c in columns])
+        if n % chunk_rows == 0:
+            yield buf.getvalue()
+            buf.seek(0)
+            buf.truncate()
+    yield buf.getvalue()
+
+
+def write_csv(fh: IO[str], columns: list[str], rows: Iterable[dict[str, Any]]) -> None:
+    """Rows as CSV with a header; non-finite numbers become empty cells, formula-like text is neutralised."""
+    for chunk in csv_chunks(columns, rows):
+        fh.write(chunk)

@@ -7,7 +7,7 @@ compute from those records only, so a table can be tested on records built by ha
 
 - :class:`RunQuery`: which runs to read (a study's, optionally of some states, one ensemble or one cell).
 - :func:`load_runs`, :func:`load_points`, :func:`load_episodes`: runs, their test points, their training
-  episodes; :func:`load_ensembles`: the ensembles with their members' configs; :func:`load_trials`: a tuning
+  episodes (:func:`iter_points`, :func:`iter_episodes`: the same read in chunks, for streamed CSVs); :func:`load_ensembles`: the ensembles with their members' configs; :func:`load_trials`: a tuning
   study's trials and retrains.
 - :class:`StudyRecords` and :func:`load_study`: all of that for one study, loaded once (the report's input).
 - :class:`RunPerf` and :func:`run_performances`: each done run with its performance recomputed from its points.
@@ -16,9 +16,9 @@ compute from those records only, so a table can be tested on records built by ha
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Collection, Mapping, Optional, Sequence
+from typing import Any, Collection, Iterator, Mapping, Optional, Sequence
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session
 
 from wqe.measure import performance
@@ -140,24 +140,44 @@ def load_runs(session: Session, query: RunQuery) -> list[RunRecord]:
     return [RunRecord(*row) for row in rows]
 
 
+def points_select(query: RunQuery) -> Select[Any]:
+    """The test points of the runs the query selects, ordered by run id and test index."""
+    return (select(TestPoint.run_id, TestPoint.idx, TestPoint.step, TestPoint.episode, TestPoint.ret,
+                   TestPoint.weights, TestPoint.choices, TestPoint.mean_abs_td)
+            .join(Run, Run.id == TestPoint.run_id).where(*query.where()).order_by(TestPoint.run_id, TestPoint.idx))
+
+
+def episodes_select(query: RunQuery) -> Select[Any]:
+    """The training episodes of the runs the query selects, ordered by run id and episode."""
+    return (select(EpisodeReturn.run_id, EpisodeReturn.episode, EpisodeReturn.step, EpisodeReturn.ret)
+            .join(Run, Run.id == EpisodeReturn.run_id).where(*query.where())
+            .order_by(EpisodeReturn.run_id, EpisodeReturn.episode))
+
+
 def load_points(session: Session, query: RunQuery) -> dict[int, tuple[PointRecord, ...]]:
     """The test points of the runs the query selects, in test order, by run id (runs without points absent)."""
-    rows = session.execute(select(TestPoint.run_id, TestPoint.idx, TestPoint.step, TestPoint.episode, TestPoint.ret,
-                                  TestPoint.weights, TestPoint.choices, TestPoint.mean_abs_td)
-                           .join(Run, Run.id == TestPoint.run_id).where(*query.where())
-                           .order_by(TestPoint.run_id, TestPoint.idx))
     out: dict[int, list[PointRecord]] = {}
-    for row in rows:
+    for row in session.execute(points_select(query)):
         out.setdefault(row[0], []).append(PointRecord(*row))
     return {run_id: tuple(pts) for run_id, pts in out.items()}
 
 
 def load_episodes(session: Session, query: RunQuery) -> list[EpisodeRecord]:
     """The training episodes of the runs the query selects, by run id and episode."""
-    rows = session.execute(select(EpisodeReturn.run_id, EpisodeReturn.episode, EpisodeReturn.step, EpisodeReturn.ret)
-                           .join(Run, Run.id == EpisodeReturn.run_id).where(*query.where())
-                           .order_by(EpisodeReturn.run_id, EpisodeReturn.episode))
-    return [EpisodeRecord(*row) for row in rows]
+    return [EpisodeRecord(*row) for row in session.execute(episodes_select(query))]
+
+
+def iter_points(session: Session, query: RunQuery, chunk: int = 1000) -> Iterator[PointRecord]:
+    """:func:`load_points`' points one at a time, read from the store ``chunk`` rows at a time (a CSV stream
+    holds one chunk in memory, not the study)."""
+    for row in session.execute(points_select(query).execution_options(yield_per=chunk)):
+        yield PointRecord(*row)
+
+
+def iter_episodes(session: Session, query: RunQuery, chunk: int = 1000) -> Iterator[EpisodeRecord]:
+    """:func:`load_episodes`' episodes one at a time, read ``chunk`` rows at a time."""
+    for row in session.execute(episodes_select(query).execution_options(yield_per=chunk)):
+        yield EpisodeRecord(*row)
 
 
 def load_ensembles(session: Session, study_id: int) -> dict[int, EnsembleRecord]:

@@ -40,7 +40,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any, Iterator, Literal, Mapping, Optional, Sequence
 
-from wqe.analysis.runs import PointRecord, RunPerf, StudyRecords
+from wqe.analysis.runs import EnsembleRecord, EpisodeRecord, PointRecord, RunPerf, RunRecord, StudyRecords
 from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_difference, probability_of_improvement,
                                 relative_regret, stratified_bootstrap_ci)
 from wqe.measure import performance_window
@@ -309,28 +309,51 @@ def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str]
     return rows
 
 
+def run_meta(r: RunRecord) -> dict[str, Any]:
+    """A run's leading columns in the long-format tables (curves, weights)."""
+    return dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode, seed=r.seed)
+
+
+def curve_test_row(meta: dict[str, Any], tp: PointRecord) -> dict[str, Any]:
+    """One test point as a row of the curves table."""
+    return {**meta, "kind": "test", "episode": tp.episode, "step": tp.step, "return": tp.ret}
+
+
+def curve_train_row(meta: dict[str, Any], er: EpisodeRecord) -> dict[str, Any]:
+    """One training episode as a row of the curves table."""
+    return {**meta, "kind": "train", "episode": er.episode, "step": er.step, "return": er.ret}
+
+
 def curve_rows(data: StudyRecords) -> Iterator[dict[str, Any]]:
     """Long-format learning curves: every test point and every training episode of every run (the episodes
     are those loaded with ``data``)."""
-    meta = {r.id: dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode, seed=r.seed)
-            for r in data.runs}
+    meta = {r.id: run_meta(r) for r in data.runs}
     for r in data.runs:
         for tp in data.points_of(r.id):
-            yield {**meta[r.id], "kind": "test", "episode": tp.episode, "step": tp.step, "return": tp.ret}
+            yield curve_test_row(meta[r.id], tp)
     for er in data.episodes:
-        yield {**meta[er.run_id], "kind": "train", "episode": er.episode, "step": er.step, "return": er.ret}
+        yield curve_train_row(meta[er.run_id], er)
+
+
+def member_algos(ensemble: Optional[EnsembleRecord]) -> list[str]:
+    """Each member's learner, in member order (none for an ensemble not loaded)."""
+    return [c.get("algo", "ddpg") for c in ensemble.members] if ensemble else []
+
+
+def weight_point_rows(r: RunRecord, algos: Sequence[str], tp: PointRecord) -> Iterator[dict[str, Any]]:
+    """One test point of run ``r`` as rows of the weights table, one per member."""
+    for i, w in enumerate(tp.weights):
+        yield dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode,
+                   seed=r.seed, step=tp.step, member=i, algo=algos[i] if i < len(algos) else "ddpg",
+                   weight=w, choices=tp.choices[i], mean_abs_td=tp.mean_abs_td[i])
 
 
 def weight_rows(data: StudyRecords) -> Iterator[dict[str, Any]]:
     """Long-format W traces, action-choice counts and mean |TD| per member at every test point."""
     for r in data.runs:
-        ensemble = data.ensembles.get(r.ensemble_id)
-        algos = [c.get("algo", "ddpg") for c in ensemble.members] if ensemble else []  # each member's learner
+        algos = member_algos(data.ensembles.get(r.ensemble_id))
         for tp in data.points_of(r.id):
-            for i, w in enumerate(tp.weights):
-                yield dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode,
-                           seed=r.seed, step=tp.step, member=i, algo=algos[i] if i < len(algos) else "ddpg",
-                           weight=w, choices=tp.choices[i], mean_abs_td=tp.mean_abs_td[i])
+            yield from weight_point_rows(r, algos, tp)
 
 
 def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from typing import Optional
 
 import typer
@@ -44,21 +45,34 @@ def worker(
         raise typer.Exit(130)
 
 
+#: Extra host names the dashboard answers, comma-separated (added to ``--allowed-host``).
+ALLOWED_HOSTS_ENV = "WQE_ALLOWED_HOSTS"
+
+
 def serve(
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
     host: str = typer.Option("127.0.0.1", help="interface to bind (localhost unless told otherwise)"),
     port: int = typer.Option(8000, min=1, max=65535, help="port"),
+    allowed_host: list[str] = typer.Option(
+        [], "--allowed-host", help="a host name the dashboard answers besides the loopback names and --host "
+        f"(repeatable; also ${ALLOWED_HOSTS_ENV}, comma-separated): any other Host header gets a 400"),
 ) -> None:
     """Serve the dashboard (read-only on the database) at http://HOST:PORT."""
     import uvicorn
 
     from wqe.store.engine import StoreError, check_schema, make_engine
     from wqe.web.app import create_app
+    from wqe.web.guard import is_loopback
 
+    names = [host, *allowed_host, *(h.strip() for h in os.environ.get(ALLOWED_HOSTS_ENV, "").split(",") if h.strip())]
     try:
         check_schema(make_engine(db, read_only=True))
-        application = create_app(db)
+        application = create_app(db, allowed_hosts=names)
     except StoreError as err:
         fail(str(err))
-    typer.echo(f"wqe dashboard at http://{host}:{port}/ (API docs at /docs)")
+    if not is_loopback(host):
+        typer.echo(f"warning: serving on {host}, not loopback: anyone who can reach this port reads every study "
+                   "in the database (no login); it answers only the loopback names and --allowed-host names",
+                   err=True)
+    typer.echo(f"wqe dashboard at http://{host}:{port}/ (OpenAPI at /openapi.json)")
     uvicorn.run(application, host=host, port=port, log_level="warning")

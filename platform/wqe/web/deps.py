@@ -31,6 +31,21 @@ NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {
     "content": {"application/json": {"schema": S.NotFound.model_json_schema()}}}}
 
 
+#: The 503 a heavy route documents: too many heavy requests at once (see :class:`wqe.web.guard.HeavyGate`).
+BUSY: dict[int | str, dict[str, Any]] = {503: {
+    "description": "busy: too many heavy requests at once; retry after the Retry-After header's seconds",
+    "content": {"application/json": {"schema": S.Busy.model_json_schema()}}}}
+
+
+def heavy_slot(request: Request) -> Iterator[None]:
+    """A slot of the app's :class:`wqe.web.guard.HeavyGate` for this request (a 503 when none is free)."""
+    yield from request.app.state.heavy.hold()
+
+
+#: The dependency of every heavy route.
+HEAVY = [Depends(heavy_slot)]
+
+
 def not_found(what: str) -> HTTPException:
     """A 404 whose body is :class:`wqe.web.schemas.NotFound`."""
     return HTTPException(404, what)

@@ -15,6 +15,12 @@ class NotFound(BaseModel):
     detail: str
 
 
+class Busy(BaseModel):
+    """The body of a 503: too many heavy requests at once, and when to retry."""
+
+    detail: str
+
+
 class Counts(BaseModel):
     """Runs per state."""
 

@@ -6,13 +6,12 @@ this module only renames fields and turns non-finite floats into null (JSON has 
 
 from __future__ import annotations
 
-import io
 import math
-from typing import Any, Optional
+from typing import Any, Iterable, Optional
 
-from fastapi.responses import Response
+from fastapi.responses import StreamingResponse
 
-from wqe.analysis.exports import write_csv
+from wqe.analysis.exports import csv_chunks
 from wqe.analysis.stats import Estimate
 from wqe.rl.config import MemberConfig
 from wqe.store.models import Ensemble, Run
@@ -65,8 +64,8 @@ def member_infos(ens: Ensemble) -> list[S.MemberInfo]:
     return out
 
 
-class CSVResponse(Response):
-    """A CSV download; its media type is what the OpenAPI document declares for the CSV endpoints."""
+class CSVResponse(StreamingResponse):
+    """A CSV download, streamed; its media type is what the OpenAPI document declares for the CSV endpoints."""
 
     media_type = "text/csv"
 
@@ -77,9 +76,8 @@ CSV_CONTENT: dict[int | str, dict[str, Any]] = {
           "content": {"text/csv": {"schema": {"type": "string"}}}}}
 
 
-def csv_response(rows: list[dict[str, Any]], columns: list[str], filename: str) -> CSVResponse:
-    """Rows as a CSV attachment (non-finite numbers as empty cells)."""
-    buf = io.StringIO()
-    write_csv(buf, columns, rows)
+def csv_response(rows: Iterable[dict[str, Any]], columns: list[str], filename: str) -> CSVResponse:
+    """Rows as a CSV attachment streamed in chunks as ``rows`` yields them (the CSV writer of the exports:
+    non-finite numbers as empty cells, formula-like text neutralised)."""
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in filename)
-    return CSVResponse(buf.getvalue(), headers={"Content-Disposition": f'attachment; filename="{safe}"'})
+    return CSVResponse(csv_chunks(columns, rows), headers={"Content-Disposition": f'attachment; filename="{safe}"'})

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 from wqe.store.models import Ensemble, EpisodeReturn, Run, Study, TestPoint
 from wqe.vocab import RunStatus
 from wqe.web import schemas as S  # noqa: N812
-from wqe.web.deps import DB_INT, NOT_FOUND, RunDep, SessionDep, StudyDep
+from wqe.web.deps import BUSY, DB_INT, HEAVY, NOT_FOUND, RunDep, SessionDep, StudyDep
 from wqe.web.serialize import CSV_CONTENT, CSVResponse, csv_response, finite, member_infos, run_row
 
 router = APIRouter(tags=["runs"])
@@ -51,7 +51,8 @@ def list_runs(study: StudyDep, session: SessionDep, status: Optional[RunStatus] 
     return study_runs(session, study, status)
 
 
-@router.get("/api/studies/{name}/runs.csv", response_class=CSVResponse, responses={**CSV_CONTENT, **NOT_FOUND})
+@router.get("/api/studies/{name}/runs.csv", response_class=CSVResponse,
+            responses={**CSV_CONTENT, **NOT_FOUND, **BUSY}, dependencies=HEAVY)
 def runs_csv(study: StudyDep, session: SessionDep) -> CSVResponse:
     """The runs table as CSV (failed runs carry their error)."""
     return csv_response([r.model_dump(mode="json") for r in study_runs(session, study)], RUN_COLUMNS,
@@ -75,7 +76,8 @@ def run_points(run: RunDep, session: SessionDep,
     return run_series(session, run, after_test, after_episode)
 
 
-@router.get("/api/runs/{run_id}/points.csv", response_class=CSVResponse, responses={**CSV_CONTENT, **NOT_FOUND})
+@router.get("/api/runs/{run_id}/points.csv", response_class=CSVResponse,
+            responses={**CSV_CONTENT, **NOT_FOUND, **BUSY}, dependencies=HEAVY)
 def run_points_csv(run: RunDep, session: SessionDep) -> CSVResponse:
     """A run's test points as CSV (W, choices and |TD| per member as columns)."""
     p = run_series(session, run)

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from typing import Annotated, Optional
 
-from fastapi import APIRouter, Path, Query
+from fastapi import APIRouter, Path, Query, Request
 from sqlalchemy import func, select
-from sqlalchemy.orm import selectinload
+from sqlalchemy.orm import Session, selectinload
 
 from wqe.analysis import exports, series, tuning
 from wqe.analysis.runs import RunQuery, load_performances, load_points, load_runs
@@ -20,7 +20,7 @@ from wqe.stored_spec import StoredSpec
 from wqe.study.status import counts, coverage, study_status
 from wqe.vocab import Aggregation, Mode
 from wqe.web import schemas as S  # noqa: N812
-from wqe.web.deps import (DB_INT, MAX_POINTS, NOT_FOUND, MaxPoints, SessionDep, StudyDep, ensemble_of,
+from wqe.web.deps import (BUSY, DB_INT, HEAVY, MAX_POINTS, NOT_FOUND, MaxPoints, SessionDep, StudyDep, ensemble_of,
                           not_found)
 from wqe.web.serialize import (CSV_CONTENT, CSVResponse, csv_response, finite, finite_rows, interval, member_infos,
                                summary)
@@ -49,22 +49,36 @@ def get_study(study: StudyDep, session: SessionDep) -> S.StudyDetail:
                          failed=[S.FailedRun(**vars(f)) for f in status.failed])
 
 
-@router.get("/{name}/version", response_model=S.StudyVersion, responses=NOT_FOUND, tags=["studies"])
-def study_version(study: StudyDep, session: SessionDep) -> S.StudyVersion:
-    """Poll this cursor; refetch the study's aggregates only when it changes."""
+def version_cursor(session: Session, study: Study) -> str:
+    """The study's version cursor: its runs per state, their steps and their test points; it changes whenever
+    a run moves, progresses, tests or finishes."""
     progress = session.scalar(select(func.coalesce(func.sum(Run.progress_step), 0)).where(Run.study_id == study.id))
     states = ",".join(f"{k}{v}" for k, v in sorted(counts(session, study.id).items()))
     points = session.scalar(select(func.count()).select_from(TestPoint).join(Run, Run.id == TestPoint.run_id)
                             .where(Run.study_id == study.id))
-    return S.StudyVersion(version=f"{states};{progress};{points}")
+    return f"{states};{progress};{points}"
 
 
-@router.get("/{name}/tables", response_model=S.Tables, responses=NOT_FOUND, tags=["analysis"])
-def get_tables(study: StudyDep, session: SessionDep) -> S.Tables:
-    """The final, regret, regret_groups, paired and robust tables, with their columns (non-finite numbers null)."""
-    tabs, spec = exports.study_tables(session, study), StoredSpec.of(study)
-    return S.Tables(columns={k: exports.table_columns(spec, k) for k in tabs},
-                    **{k: finite_rows(rows) for k, rows in tabs.items()})
+@router.get("/{name}/version", response_model=S.StudyVersion, responses=NOT_FOUND, tags=["studies"])
+def study_version(study: StudyDep, session: SessionDep) -> S.StudyVersion:
+    """Poll this cursor; refetch the study's aggregates only when it changes."""
+    return S.StudyVersion(version=version_cursor(session, study))
+
+
+@router.get("/{name}/tables", response_model=S.Tables, responses={**NOT_FOUND, **BUSY}, tags=["analysis"],
+            dependencies=HEAVY)
+def get_tables(request: Request, study: StudyDep, session: SessionDep) -> S.Tables:
+    """The final, regret, regret_groups, paired and robust tables, with their columns (non-finite numbers null);
+    computed once per version of the study (they change only when its runs do)."""
+    def compute() -> S.Tables:
+        tabs, spec = exports.study_tables(session, study), StoredSpec.of(study)
+        return S.Tables(columns={k: exports.table_columns(spec, k) for k in tabs},
+                        **{k: finite_rows(rows) for k, rows in tabs.items()})
+
+    # The study's id, name and creation time with the cursor: a study deleted and made anew under the same name
+    # (and perhaps the same id) is another key.
+    key = (study.id, study.name, study.created_at, version_cursor(session, study))
+    return request.app.state.tables_cache.get(key, compute)
 
 
 @router.get("/{name}/tuning", response_model=S.TuningTables, responses=NOT_FOUND, tags=["analysis"])
@@ -78,8 +92,8 @@ def get_tuning(study: StudyDep, session: SessionDep) -> S.TuningTables:
                           trial_columns=trial_columns, trials=finite_rows(trials))
 
 
-@router.get("/{name}/tables/{table}.csv", response_class=CSVResponse, responses={**CSV_CONTENT, **NOT_FOUND},
-            tags=["analysis"])
+@router.get("/{name}/tables/{table}.csv", response_class=CSVResponse,
+            responses={**CSV_CONTENT, **NOT_FOUND, **BUSY}, tags=["analysis"], dependencies=HEAVY)
 def table_csv(study: StudyDep, session: SessionDep,
               # Declared as an enum, checked here: an unknown table is a missing resource (404), like a study.
               table: Annotated[str, Path(description=f"one of {', '.join(exports.EXPORTS)}",
@@ -87,7 +101,10 @@ def table_csv(study: StudyDep, session: SessionDep,
     """One analysis table as a CSV download (columns: docs/studies.md)."""
     if table not in exports.EXPORTS:
         raise not_found(f"no table {table!r}: choose one of {', '.join(exports.EXPORTS)}")
-    cols, rows = exports.export_table(session, study, table)
+    if table in exports.STREAMED:  # the long tables: read from the store in chunks as the response is sent
+        cols, rows = exports.table_columns(StoredSpec.of(study), table), exports.streamed_rows(session, study, table)
+    else:
+        cols, rows = exports.export_table(session, study, table)
     return csv_response(rows, cols, f"{study.name}-{table}.csv")
 
 
