@@ -1,4 +1,4 @@
-"""Typed response models of the dashboard's JSON API (they are what /docs shows)."""
+"""Typed response models of the dashboard's JSON API (they are what /openapi.json describes)."""
 
 from __future__ import annotations
 
