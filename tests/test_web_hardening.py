@@ -171,6 +171,32 @@ def test_long_csvs_are_streamed_and_equal_the_whole_build(hostile_db, monkeypatc
     assert body == whole.getvalue().encode() and len(rows) > 10
 
 
+@pytest.mark.parametrize("backend", ["sqlite_url", "pg_url"])
+def test_streamed_rows_in_small_chunks_on_both_stores(backend, request):
+    # Points inserted by hand (3 runs x 4 points x 2 members) and read 3 rows at a time: several of yield_per's
+    # batches (a server-side cursor on PostgreSQL), the same rows in the same order as the whole build.
+    from wqe.study.queue import get_study
+
+    url = request.getfixturevalue(backend)
+    new_study(url, SPEC.replace("runs = 2", "runs = 1"), "chunks")
+    with sessions(make_engine(url))() as s:
+        runs = s.scalars(select(Run).order_by(Run.id)).all()[:3]
+        for k, run in enumerate(runs):
+            run.status = "done"
+            s.add_all(TestPoint(run_id=run.id, idx=i, step=10 * i, episode=i, ret=-100.0 - i - k,
+                                weights=[0.25 + 0.125 * (i % 2), 0.75 - 0.125 * (i % 2)], choices=[i, 10 - i],
+                                mean_abs_td=[1.5, -0.0]) for i in range(4))
+        s.commit()
+    with sessions(make_engine(url, read_only=True))() as s:
+        study = get_study(s, "chunks")
+        for table in exports.STREAMED:
+            cols, whole = exports.export_table(s, study, table)
+            streamed = list(exports.streamed_rows(s, study, table, chunk=3))
+            assert streamed == whole and len(whole) >= (24 if table == "weights" else 12)
+            assert "".join(exports.csv_chunks(cols, streamed, chunk_rows=5)) == \
+                "".join(exports.csv_chunks(cols, whole, chunk_rows=10**6))
+
+
 def test_tables_are_computed_once_per_version(copy_db, monkeypatch):
     calls = []
     real = exports.study_tables
@@ -212,6 +238,46 @@ def test_busy_heavy_routes_get_503_with_retry_after(hostile_db):
     finally:
         app.state.heavy.slots.release()
     assert client.get(heavy[0]).status_code == 200
+
+
+def test_a_streamed_csv_holds_its_slot_until_sent(hostile_db):
+    # Driven as raw ASGI: while the body is being sent, the one slot is taken (a second request would get a 503).
+    import asyncio
+
+    app = create_app(hostile_db, heavy_limit=1)
+    path = f"/api/studies/{Q}/tables/weights.csv"
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET", "scheme": "http",
+             "path": urllib.parse.unquote(path), "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"host", b"localhost")], "client": ("127.0.0.1", 1), "server": ("localhost", 80)}
+    held, body = [], []
+
+    async def main():
+        done, requested = asyncio.Event(), []
+
+        async def receive():
+            if not requested:
+                requested.append(1)
+                return {"type": "http.request", "body": b"", "more_body": False}
+            await done.wait()  # the client stays until the response is complete
+            return {"type": "http.disconnect"}
+
+        async def send(message):
+            if message["type"] != "http.response.body":
+                return
+            body.append(message.get("body", b""))
+            if message.get("more_body"):
+                free = app.state.heavy.slots.acquire(blocking=False)
+                held.append(not free)
+                if free:
+                    app.state.heavy.slots.release()
+            else:
+                done.set()
+
+        await app(scope, receive, send)
+
+    asyncio.run(main())
+    assert held and all(held) and b"".join(body).startswith(b"run_id,")
+    assert app.state.heavy.slots.acquire(blocking=False)  # and released once sent
 
 
 # ------------------------------------------------------------------------------------------ item 8: Host
