@@ -54,7 +54,7 @@ def serve(
     host: str = typer.Option("127.0.0.1", help="interface to bind (localhost unless told otherwise)"),
     port: int = typer.Option(8000, min=1, max=65535, help="port"),
     allowed_host: list[str] = typer.Option(
-        [], "--allowed-host", help="a host name the dashboard answers besides the loopback names and --host "
+        [], "--allowed-host", metavar="NAME", help="a host name the dashboard answers besides the loopback names and --host "
         f"(repeatable; also ${ALLOWED_HOSTS_ENV}, comma-separated): any other Host header gets a 400"),
 ) -> None:
     """Serve the dashboard (read-only on the database) at http://HOST:PORT."""
