@@ -1,4 +1,4 @@
-"""Typed response models of the dashboard's JSON API (they are what /docs shows)."""
+"""Typed response models of the dashboard's JSON API (they are what /openapi.json describes)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,12 @@ from wqe.vocab import RunStatus
 
 class NotFound(BaseModel):
     """The body of a 404: which study, run, ensemble or table does not exist."""
+
+    detail: str
+
+
+class Busy(BaseModel):
+    """The body of a 503: too many heavy requests at once, and when to retry."""
 
     detail: str
 
