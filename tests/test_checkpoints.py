@@ -47,6 +47,9 @@ pair = [{{ learning_rate = 1e-3 }}, {{ activation = "softmax", reward_scale = 1.
 """
 
 
+KEY = b"k" * 32  # a test key (a study's is 32 random bytes kept in the database)
+
+
 def same(a, b):
     """Curves, W trace, action counts, |TD| and performance identical (repr: NaN equals NaN)."""
     return repr(a.episodes) == repr(b.episodes) and repr(a.tests) == repr(b.tests) and a.performance == b.performance
@@ -89,29 +92,29 @@ def test_checkpoint_file_is_checked_and_written_atomically(tmp_path, monkeypatch
 
     path = tmp_path / "run-1.ckpt"
     state = {"identity": "x", "step": 7, "t": torch.arange(5.0), "a": np.ones(3)}
-    n = ck.write(path, state)
+    n = ck.write(path, state, key=KEY)
     assert n == path.stat().st_size
-    back = ck.read(path)
+    back = ck.read(path, key=KEY)
     assert back["step"] == 7 and torch.equal(back["t"], state["t"]) and np.array_equal(back["a"], state["a"])
 
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0x01  # one bit flipped in the payload
     path.write_bytes(bytes(data))
-    with pytest.raises(ck.CheckpointError, match="corrupt: its checksum does not match"):
-        ck.read(path)
+    with pytest.raises(ck.CheckpointError, match="corrupt or forged: its HMAC does not match"):
+        ck.read(path, key=KEY)
     path.write_bytes(bytes(data[: len(data) // 3]))  # cut short
     with pytest.raises(ck.CheckpointError, match="corrupt"):
-        ck.read(path)
+        ck.read(path, key=KEY)
     path.write_bytes(b"PK\x03\x04 something else")
     with pytest.raises(ck.CheckpointError, match="not a wqe checkpoint"):
-        ck.read(path)
+        ck.read(path, key=KEY)
     with caplog.at_level(logging.WARNING):
-        assert ck.RunCheckpoint(path, "run 1").load() is None
+        assert ck.RunCheckpoint(path, "run 1", key=KEY).load() is None
     assert "run 1: checkpoint" in caplog.text and "restarting it from step 0" in caplog.text
-    assert ck.RunCheckpoint(tmp_path / "none.ckpt").load() is None  # no checkpoint: no warning needed
+    assert ck.RunCheckpoint(tmp_path / "none.ckpt", key=KEY).load() is None  # no checkpoint: no warning needed
 
     # A write that dies before its rename leaves the old checkpoint whole and no temporary file behind.
-    ck.write(path, state)
+    ck.write(path, state, key=KEY)
     before = path.read_bytes()
 
     def die(*args):
@@ -119,13 +122,134 @@ def test_checkpoint_file_is_checked_and_written_atomically(tmp_path, monkeypatch
 
     monkeypatch.setattr(ck.os, "replace", die)
     with pytest.raises(OSError):
-        ck.write(path, {**state, "step": 8})
+        ck.write(path, {**state, "step": 8}, key=KEY)
     assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["run-1.ckpt"]
     monkeypatch.undo()
     # Another run's checkpoint (a shared folder, a changed spec) is not resumed.
     with caplog.at_level(logging.WARNING):
-        assert ck.RunCheckpoint(path, "run 1").load(identity="y") is None
+        assert ck.RunCheckpoint(path, "run 1", key=KEY).load(identity="y") is None
     assert "another run configuration" in caplog.text
+
+
+class Evil:
+    """A pickle that runs code when loaded: it writes the marker file named in ``MARKER``."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (exec, (f"open({self.marker!r}, 'w').write('ran')",))
+
+
+def forged_payload(marker):
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save({"format": 1, "identity": "x", "step": 5, "evil": Evil(marker)}, buf)
+    return buf.getvalue()
+
+
+def test_checkpoints_are_authenticated_before_loading(tmp_path, monkeypatch, caplog):
+    import hashlib
+    import hmac
+    import json
+
+    marker = tmp_path / "marker"
+    folder = tmp_path / "root" / "study-1"
+    path = folder / "run-1.ckpt"
+    genuine = ck.RunCheckpoint(path, "run 1", key=KEY, scope="study-1", run=1)
+    state = {"format": 1, "identity": "x", "step": 5}
+    genuine.save(state)
+    # Folders are created for this user alone; the file too.
+    assert [p.stat().st_mode & 0o777 for p in (folder.parent, folder, path)] == [0o700, 0o700, 0o600]
+    assert genuine.load("x") == state and ck.header(path)["step"] == 5 and "kkkk" not in repr(genuine)
+
+    payload = forged_payload(marker)
+    head = json.dumps({"format": 2, "scope": "study-1", "run": 1, "identity": "x", "step": 5,
+                       "payload": len(payload)}).encode() + b"\n"
+    old_style = b"WQE-CHECKPOINT 1\n" + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
+    sha_only = ck.MAGIC + head + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload
+    other_key = ck.MAGIC + head + hmac.new(b"guess", ck.MAGIC + head + payload, hashlib.sha256).hexdigest().encode() \
+        + b"\n" + payload
+    for forged, why in ((old_style, "older format"), (sha_only, "HMAC does not match"),
+                        (other_key, "HMAC does not match")):
+        path.write_bytes(forged)
+        with pytest.raises(ck.CheckpointError, match=why):
+            ck.read(path, key=KEY, expect={"scope": "study-1", "run": 1})
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            assert genuine.load("x") is None
+        assert why in caplog.text and "restarting it from step 0" in caplog.text
+        assert not marker.exists()  # never unpickled
+
+    # A file of another run (another run id, study or identity) is refused without reading its payload: cut
+    # short, it is still "another run", and nothing is unpickled.
+    def no_unpickling(*args, **kwargs):
+        raise AssertionError("a foreign checkpoint was unpickled")
+
+    for scope, run, identity in (("study-1", 2, "x"), ("study-9", 1, "x"), ("study-1", 1, "y")):
+        ck.RunCheckpoint(path, key=KEY, scope=scope, run=run).save({**state, "identity": identity})
+        path.write_bytes(path.read_bytes()[:-10])
+        monkeypatch.setattr(ck.torch, "load", no_unpickling)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            assert genuine.load("x") is None
+        assert "belongs to another run configuration" in caplog.text
+        monkeypatch.undo()
+
+    # A file or folder another user may write (or owns) is refused; the genuine file loads again once private.
+    genuine.save(state)
+    for target, mode, what in ((path, 0o620, "file"), (folder, 0o770, "folder"), (folder, 0o757, "folder")):
+        target.chmod(mode)
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            assert genuine.load("x") is None
+        assert f"checkpoint {what} {target} is writable by other users" in caplog.text
+        target.chmod(0o600 if target == path else 0o700)
+    assert genuine.load("x") == state
+    real = os.getuid()
+    monkeypatch.setattr(ck.os, "getuid", lambda: real + 1)
+    with pytest.raises(ck.CheckpointError, match="owned by another user"):
+        ck.read(path, key=KEY)
+    monkeypatch.undo()
+    assert genuine.load("x") == state
+
+
+def test_a_forged_checkpoint_in_the_folder_restarts_its_run_clean(sqlite_url, tmp_path, caplog, monkeypatch):
+    # The attack as it would go: the folder's name follows from /api/studies, a file is written there naming the
+    # run, and the run is reclaimed. The file is refused (it has no valid HMAC) and its run trains from step 0.
+    import json
+
+    from wqe.rl.config import MemberConfig
+    from wqe.rl.state import run_identity
+    from wqe.store.models import Member
+
+    monkeypatch.delenv("WQE_CHECKPOINT_KEY", raising=False)
+    marker = tmp_path / "marker"
+    sid = helpers.new_study(sqlite_url, SPEC.format(env="pendulum", steps=200, extra=""))
+    with sessions(make_engine(sqlite_url))() as s:
+        study = s.get(Study, sid)
+        assert len(study.checkpoint_key) == 32
+        scope = worker.checkpoint_scope(study.name, study.created_at)
+        runs = s.scalars(select(Run).where(Run.study_id == sid).order_by(Run.id)).all()
+        members = [MemberConfig(**m.config) for m in s.scalars(
+            select(Member).where(Member.ensemble_id == runs[0].ensemble_id).order_by(Member.position))]
+        targets = [(r.id, run_identity(TrainConfig(**r.config), members)) for r in runs]
+    folder = tmp_path / "ckpt"
+    (folder / scope).mkdir(parents=True)
+    payload = forged_payload(marker)
+    for run_id, identity in targets:
+        head = json.dumps({"format": 2, "scope": scope, "run": run_id, "identity": identity, "step": 100,
+                           "payload": len(payload)}).encode() + b"\n"
+        (folder / scope / f"run-{run_id}.ckpt").write_bytes(ck.MAGIC + head + b"0" * 64 + b"\n" + payload)
+    with caplog.at_level(logging.WARNING):
+        assert worker.work(sqlite_url, [sid], pack=2, checkpoints=worker.CheckpointSettings(str(folder), 600.0)) == 2
+    assert not marker.exists()
+    assert caplog.text.count("is corrupt or forged: its HMAC does not match") == 2
+    with sessions(make_engine(sqlite_url))() as s:
+        assert {r.status for r in s.scalars(select(Run).where(Run.study_id == sid))} == {"done"}
 
 
 # ----------------------------------------------------------------------------------------- in-process
@@ -208,7 +332,7 @@ def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_af
     try:
         deadline = time.time() + 600
         # Both runs of the pack have saved, well into training (the random phase is 100 steps).
-        while len(files := sorted(folders["a"].rglob("run-*.ckpt"))) < 2 or ck.read(files[0])["step"] < kill_after:
+        while len(files := sorted(folders["a"].rglob("run-*.ckpt"))) < 2 or ck.header(files[0])["step"] < kill_after:
             assert p.poll() is None, p.communicate()[1]
             assert time.time() < deadline, "no checkpoint was written"
             time.sleep(0.1)
@@ -221,21 +345,24 @@ def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_af
             p.kill()
     killed_at = time.time()
     files = sorted(folders["a"].rglob("run-*.ckpt"))
-    seconds, step = killed_at - max(f.stat().st_mtime for f in files), ck.read(files[0])["step"]
+    seconds, step = killed_at - max(f.stat().st_mtime for f in files), ck.header(files[0])["step"]
     with sessions(make_engine(url))() as s:  # the killed attempt left points past its checkpoint behind
         a_runs = s.scalars(select(Run.id).where(Run.study_id == ids["a"]).order_by(Run.id)).all()
         b_runs = s.scalars(select(Run.id).where(Run.study_id == ids["b"]).order_by(Run.id)).all()
         stored = s.scalar(select(func.max(EpisodeReturn.step)).where(EpisodeReturn.run_id.in_(a_runs)))
-        b_study = s.get(Study, ids["b"])
-        scope_b = folders["b"] / worker.checkpoint_scope(b_study.name, b_study.created_at)
-    scope_b.mkdir(parents=True)
+        a_key, b_study = s.get(Study, ids["a"]).checkpoint_key, s.get(Study, ids["b"])
+        scope_b = worker.checkpoint_scope(b_study.name, b_study.created_at)
     for k, (ra, rb, fa) in enumerate(zip(a_runs, b_runs, files)):
         assert fa.name == f"run-{ra}.ckpt"
-        data = bytearray(fa.read_bytes())
+        # Signed again as b's (a's file itself is refused there: test_checkpoints_are_authenticated_before_loading).
+        fb = ck.RunCheckpoint(folders["b"] / scope_b / f"run-{rb}.ckpt", key=b_study.checkpoint_key, scope=scope_b,
+                              run=rb)
+        fb.save(ck.read(fa, key=a_key))
         if k == 0:  # corrupted
+            data = bytearray(fb.path.read_bytes())
             data[len(data) // 2] ^= 0xFF
+            fb.path.write_bytes(bytes(data))
         # else whole, and b's run has the same config: but b's database lacks the points it covers
-        (scope_b / f"run-{rb}.ckpt").write_bytes(bytes(data))
     with caplog.at_level(logging.INFO):
         for name in ("a", "b"):
             worker.work(url, [ids[name]], pack=1, checkpoints=worker.CheckpointSettings(str(folders[name]), 1.0))
@@ -243,7 +370,7 @@ def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_af
     assert all(r[0] == "done" for r in ref) and len(ref) == 2
     assert a == ref and b == ref  # curves, W traces, action counts, |TD| and performance, bit for bit
     assert caplog.text.count("resumes from its checkpoint at step") == 2
-    assert caplog.text.count("is corrupt: its checksum does not match") == 1
+    assert caplog.text.count("is corrupt or forged: its HMAC does not match") == 1
     assert caplog.text.count("is ahead of the points the database holds; restarting it from step 0") == 1
     assert not list(folders["a"].glob("*")) and not list(folders["b"].glob("*"))  # removed when done
     record(capsys, f"kill -9 with checkpoints ({env}): worker of a 2-run pack killed {seconds:.1f} s after its "
@@ -304,6 +431,10 @@ def test_checkpoint_settings(tmp_path, monkeypatch):
     assert worker.checkpoint_settings(url) == worker.CheckpointSettings(str(tmp_path / "shared"), 30.0)
     assert worker.checkpoint_settings(url, str(tmp_path / "x"), 5).folder == str(tmp_path / "x")
     assert worker.checkpoint_settings(url, every_s=0).folder is None  # 0: off
+    monkeypatch.delenv("WQE_CHECKPOINT_KEY", raising=False)
+    assert worker.checkpoint_key(b"own") == b"own"  # a study's own key, unless one key is set for all
+    monkeypatch.setenv("WQE_CHECKPOINT_KEY", "one key for every study")
+    assert worker.checkpoint_key(b"own") == b"one key for every study"
     monkeypatch.setenv("WQE_CHECKPOINT_SECONDS", "soon")
     with pytest.raises(ConfigError, match="not a number of seconds"):
         worker.checkpoint_settings(url)

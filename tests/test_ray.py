@@ -146,4 +146,4 @@ def test_stop_gives_the_runs_back_checkpointed(local_ray, sqlite_url, tmp_path):
         states = dict(s.execute(select(Run.status, func.count()).group_by(Run.status)).all())
     assert states == {"pending": 4}  # given back, not left running for the reaper
     files = list(folder.rglob("run-*.ckpt"))
-    assert len(files) == 4 and all(ck.read(f)["step"] > 0 for f in files)  # saved where they stopped
+    assert len(files) == 4 and all(ck.header(f)["step"] > 0 for f in files)  # saved where they stopped

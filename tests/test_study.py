@@ -140,7 +140,7 @@ def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
             assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "running")) == 0
         # ... after saving a checkpoint of each run it held, at the step it stopped in: nothing is lost.
         saved = {int(f.stem.split("-")[1]) for f in folder.rglob("run-*.ckpt")}
-        assert saved and all(ck.read(f)["step"] > 0 for f in folder.rglob("run-*.ckpt"))
+        assert saved and all(ck.header(f)["step"] > 0 for f in folder.rglob("run-*.ckpt"))
     out = cli("--log-level", "info", "study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     if sig == signal.SIGINT:

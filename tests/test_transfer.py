@@ -55,6 +55,13 @@ def test_copy_sqlite_to_postgres_and_back_keeps_everything(tmp_path, pg_url):
     assert second.returncode == 0, second.stderr
     original, pg, final = exports(src), exports(pg_url), exports(back)
     assert original == pg == final  # every export table, byte for byte, and every run's state
+    # The study's checkpoint key travels with it (docs/studies.md, Trust model): a checkpoint the source's workers
+    # wrote stays valid for the copy's (same study folder: name and creation time travel too).
+    stored = []
+    for url in (src, pg_url, back):
+        with sessions(make_engine(url))() as s:
+            stored.append(s.execute(select(Study.checkpoint_key, Study.created_at).where(Study.name == "s")).one())
+    assert len(stored[0][0]) == 32 and stored[0] == stored[1] == stored[2]
     assert len(original[0]["curves"].splitlines()) > n_points // 2 and original[1][0][3] in ("failed", "pending", "done")
     with sessions(make_engine(back))() as s:
         assert s.scalar(select(func.count()).select_from(TestPoint)) + \

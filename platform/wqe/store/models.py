@@ -6,10 +6,12 @@ deletes the old attempt's rows, and the primary key rejects a duplicate within a
 
 from __future__ import annotations
 
+import secrets
 from datetime import datetime, timezone
 from typing import Any, Optional
 
-from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, text
+from sqlalchemy import (JSON, Boolean, DateTime, Float, ForeignKey, Index, Integer, LargeBinary, String, Text, TypeDecorator,
+                        text)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from wqe.vocab import RunStatus
@@ -29,6 +31,11 @@ class UTCDateTime(TypeDecorator):
     def process_result_value(self, value: Optional[datetime], dialect: Any) -> Optional[datetime]:
         """Attach UTC to a naive value read back."""
         return value.replace(tzinfo=timezone.utc) if value is not None and value.tzinfo is None else value
+
+
+def checkpoint_key() -> bytes:
+    """A new study's checkpoint key: 32 random bytes (HMAC-SHA256 of its runs' checkpoint files)."""
+    return secrets.token_bytes(32)
 
 
 def utcnow() -> datetime:
@@ -54,6 +61,9 @@ class Study(Base):
     spec: Mapped[dict[str, Any]] = mapped_column(JSON)
     overrides: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    #: The key its runs' checkpoint files are authenticated with (``wqe.rl.checkpoint``): it lives here, not in
+    #: the checkpoint folder, so a file written into the folder by anyone else is refused unread. Never shown.
+    checkpoint_key: Mapped[Optional[bytes]] = mapped_column(LargeBinary(), nullable=True, default=checkpoint_key)
     ensembles: Mapped[list["Ensemble"]] = relationship(back_populates="study", cascade="all, delete-orphan")
 
 

@@ -9,11 +9,11 @@ of worker processes is an executor: :mod:`wqe.study.pool`.
 from wqe.study.errors import LeaseLost
 from wqe.study.worker.loop import Worker, work
 from wqe.study.worker.pack import train_claimed
-from wqe.study.worker.settings import (CheckpointSettings, checkpoint_scope, checkpoint_settings,
+from wqe.study.worker.settings import (CheckpointSettings, checkpoint_key, checkpoint_scope, checkpoint_settings,
                                        default_checkpoint_folder)
 from wqe.study.worker.signals import ctrl_c_checkpoints, interrupts_deferred
 from wqe.study.worker.writer import FLUSH_SECONDS, RunGuard, StoreWriter
 
 __all__ = ["FLUSH_SECONDS", "CheckpointSettings", "LeaseLost", "RunGuard", "StoreWriter", "Worker",
-           "checkpoint_scope", "checkpoint_settings", "ctrl_c_checkpoints", "default_checkpoint_folder",
+           "checkpoint_key", "checkpoint_scope", "checkpoint_settings", "ctrl_c_checkpoints", "default_checkpoint_folder",
            "interrupts_deferred", "train_claimed", "work"]

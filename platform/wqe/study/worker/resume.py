@@ -53,15 +53,16 @@ def usable(f: RunCheckpoint | None, cfg: TrainConfig, members: list[MemberConfig
 
 
 def load_pack(session_factory: Callable[[], Session], claims: list[queue.Claim]
-              ) -> tuple[list[TrainConfig], list[list[MemberConfig]], list[str]]:
+              ) -> tuple[list[TrainConfig], list[list[MemberConfig]], list[tuple[str, bytes | None]]]:
     """The claimed runs' configs and members (each ensemble's members load once; a pack may hold several), and
-    each run's checkpoint scope (its study, as created: a recreated database never meets old checkpoints)."""
+    each run's checkpoint scope (its study, as created: a recreated database never meets old checkpoints) and
+    its study's checkpoint key."""
     cfgs, members, scopes, by_ensemble = [], [], [], {}
     with session_factory() as s:
         for c in claims:
             run = s.get(Run, c.run_id)
             study = s.get(Study, run.study_id)
-            scopes.append(checkpoint_scope(study.name, study.created_at))
+            scopes.append((checkpoint_scope(study.name, study.created_at), study.checkpoint_key))
             if run.ensemble_id not in by_ensemble:
                 by_ensemble[run.ensemble_id] = [MemberConfig(**m.config) for m in s.scalars(
                     select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
@@ -90,8 +91,8 @@ def prepare(session_factory: Callable[[], Session], claims: list[queue.Claim], w
     no longer ours is left out."""
     cfgs, members, scopes = load_pack(session_factory, claims)
     by_step: dict[int, Part] = {}
-    for c, cfg, ms, scope in zip(claims, cfgs, members, scopes):
-        f = checkpoints.file(c.run_id, scope)
+    for c, cfg, ms, (scope, key) in zip(claims, cfgs, members, scopes):
+        f = checkpoints.file(c.run_id, scope, key)
         state = usable(f, cfg, ms)
         kept = _covered(state)
         # Points an earlier attempt stored past the checkpoint (or all, without one) go; the rest stay.

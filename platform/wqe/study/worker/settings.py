@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -14,6 +15,8 @@ from wqe.rl.checkpoint import RunCheckpoint
 from wqe.rl.config import ConfigError
 from wqe.store.engine import database_url
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class CheckpointSettings:
@@ -22,11 +25,28 @@ class CheckpointSettings:
     folder: str | None
     every_s: float
 
-    def file(self, run_id: int, scope: str) -> RunCheckpoint | None:
-        """Run ``run_id``'s checkpoint file in its study's subfolder ``scope`` (None when checkpoints are off)."""
+    def file(self, run_id: int, scope: str, key: bytes | None) -> RunCheckpoint | None:
+        """Run ``run_id``'s checkpoint file in its study's subfolder ``scope``, authenticated with its study's
+        ``key`` (:func:`checkpoint_key`); None when checkpoints are off, or there is no key."""
         if self.folder is None:
             return None
-        return RunCheckpoint(Path(self.folder) / scope / f"run-{run_id}.ckpt", label=f"run {run_id}")
+        key = checkpoint_key(key)
+        if key is None:
+            log.warning("run %d: its study has no checkpoint key (set %s): it keeps no checkpoint", run_id, KEY_VAR)
+            return None
+        return RunCheckpoint(Path(self.folder) / scope / f"run-{run_id}.ckpt", label=f"run {run_id}", key=key,
+                             scope=scope, run=run_id)
+
+
+#: A key for every study's checkpoints instead of each study's own (every worker host must set the same).
+KEY_VAR = "WQE_CHECKPOINT_KEY"
+
+
+def checkpoint_key(stored: bytes | None) -> bytes | None:
+    """The key a study's checkpoint files are authenticated with: ``$WQE_CHECKPOINT_KEY`` if set, else the
+    study's own (``wqe_studies.checkpoint_key``). Never logged."""
+    override = os.environ.get(KEY_VAR)
+    return override.encode() if override else stored
 
 
 def checkpoint_scope(study: str, created_at: datetime) -> str:
