@@ -197,8 +197,8 @@ pair = [{ learning_rate = 1e-3 }, { activation = "softmax" }]
         return subprocess.run([sys.executable, "-m", "wqe.cli", *args, "--db", db], capture_output=True, text=True,
                               cwd=tmp_path, env=SUBPROCESS_ENV, timeout=600)
 
-    assert cli("study", "create", "mine.toml").returncode == 0
-    run = cli("study", "run", "mine", "--workers", "1", "--pack", "4")
+    assert cli("study", "create", "mine.toml", "--allow-env-modules").returncode == 0
+    run = cli("study", "run", "mine", "--workers", "1", "--pack", "4", "--env-module", "my_tasks")
     assert run.returncode == 0, run.stderr[-2000:]
     status = json.loads(cli("study", "status", "mine", "--json").stdout)
     # Flaky raises only where a first-reset seed is 1 mod 4: the runs of seed 0 and 1 (both aggregations)
@@ -253,7 +253,7 @@ def test_a_task_without_presets_gets_a_generic_group():
     # in a spec, modern's noise follows the task's action box: half-ranges 1 and 2 here, so sigma 0.2 * 1.5
     spec = parse_spec(f'envs = ["{TASK}"]\nenv_modules = {MODULE!r}\n'.replace("'", '"') +
                       'aggregations = ["average"]\nmodes = ["online"]\nsteps = 100\n'
-                      '[members]\nsource = "presets"\ngroups = ["modern", "paper-good"]\n')
+                      '[members]\nsource = "presets"\ngroups = ["modern", "paper-good"]\n', allow_env_modules=True)
     plans = expand(spec)[0]
     assert [p.group for p in plans] == ["modern", "paper-good"]
     assert [m.ou_sigma for m in plans[0].members] == pytest.approx([0.3] * 3)

@@ -451,3 +451,22 @@ def test_checkpoint_settings(tmp_path, monkeypatch):
     out = subprocess.run([sys.executable, "-m", "wqe.cli", "worker", "--db", url, "--checkpoint-every", "-1"],
                          env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+def test_the_migration_gives_existing_studies_keys_of_their_own(tmp_path):
+    from alembic import command
+    from sqlalchemy import text
+
+    from wqe.store.engine import _alembic_config, check_schema, upgrade
+
+    engine = make_engine(f"sqlite:///{tmp_path / 'old.db'}")
+    command.upgrade(_alembic_config(engine), "0003")
+    with engine.begin() as conn:
+        for name in ("a", "b"):
+            conn.execute(text("INSERT INTO wqe_studies (name, spec_name, spec_text, spec, overrides, created_at) "
+                              "VALUES (:n, 'x', '', '{}', '{}', '2026-01-01 00:00:00')"), {"n": name})
+    upgrade(engine)
+    check_schema(engine)
+    with sessions(engine)() as s:
+        keys = s.scalars(select(Study.checkpoint_key).order_by(Study.id)).all()
+    assert len(keys) == 2 and all(len(k) == 32 for k in keys) and keys[0] != keys[1]

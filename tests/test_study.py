@@ -167,7 +167,8 @@ BAD_SPECS = [
      "has no preset groups"),
     ("a discrete task", 'envs = ["CartPole-v1"]\n[members]\nsource = "presets"\ngroups = ["paper-good"]\n',
      "has a Discrete action space"),
-    ("a missing env module", 'env_modules = ["no_such_mod"]\nenvs = ["Mine-v0"]\n', "could not be imported"),
+    ("an env module not allowed", 'env_modules = ["no_such_mod"]\nenvs = ["Mine-v0"]\n[members]\nsource = "presets"\n'
+     'groups = ["paper-good"]\n', "--allow-env-modules"),
 ]
 BASE = {"envs": None, "aggregations": 'aggregations = ["average"]\n', "modes": 'modes = ["online"]\n',
         "steps": "steps = 100\n", "members": '[members]\nsource = "presets"\ngroups = ["3good"]\n'}

@@ -15,8 +15,24 @@ CKPT_EVERY_HELP = ("seconds between a run's checkpoints (default: $WQE_CHECKPOIN
                    "interrupted run resumes from its last one, bit for bit")
 CKPT_DIR_HELP = ("folder of the runs' checkpoints (default: $WQE_CHECKPOINT_DIR, else beside the SQLite file; on a "
                  "cluster, a path every worker host shares)")
+ALLOW_MODULES_HELP = ("import the env modules the spec names (env_modules, module:EnvId) that are not wqe's own: "
+                      "they run as code, so only for a spec you trust")
+ENV_MODULE_HELP = ("a module (outside wqe) whose tasks the workers may import, repeatable (also $WQE_ENV_MODULES=a,b); "
+                   "a run that names any other fails without importing it")
 PACK_HELP = ("runs of one ensemble a worker trains together in lockstep in one process (1: one at a time); "
              "each run needs its own replay buffer, e.g. 168 MB for 1M HalfCheetah steps")
+
+
+def allow_worker_modules(modules: list[str]) -> None:
+    """Let this command's workers import ``modules`` (added to ``$WQE_ENV_MODULES``, which the worker processes
+    it starts inherit)."""
+    import os
+
+    from wqe.envs import ENV_MODULES_VAR
+
+    if modules:
+        listed = [m for m in os.environ.get(ENV_MODULES_VAR, "").split(",") if m.strip()]
+        os.environ[ENV_MODULES_VAR] = ",".join(dict.fromkeys([*listed, *modules]))
 
 
 def fail(message: str, code: int = 2) -> NoReturn:

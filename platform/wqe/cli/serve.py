@@ -6,8 +6,8 @@ from typing import Optional
 
 import typer
 
-from wqe.cli.common import (CKPT_DIR_HELP, CKPT_EVERY_HELP, DB_HELP, PACK_HELP, checkpoint_options, fail,
-                            find_study, open_store, worker_count)
+from wqe.cli.common import (CKPT_DIR_HELP, CKPT_EVERY_HELP, DB_HELP, ENV_MODULE_HELP, PACK_HELP,
+                            allow_worker_modules, checkpoint_options, fail, find_study, open_store, worker_count)
 
 
 def worker(
@@ -20,12 +20,14 @@ def worker(
     pack: int = typer.Option(8, min=1, help=PACK_HELP),
     checkpoint_every: Optional[float] = typer.Option(None, min=0, help=CKPT_EVERY_HELP),
     checkpoint_dir: Optional[str] = typer.Option(None, help=CKPT_DIR_HELP),
+    env_module: list[str] = typer.Option([], "--env-module", help=ENV_MODULE_HELP),
 ) -> None:
     """Join the queue of a database from any host and train runs until it is empty."""
     from wqe.store.engine import database_url
     from wqe.study.pool import run_pool
     from wqe.study.worker import work
 
+    allow_worker_modules(env_module)
     _, session_factory = open_store(db)
     checkpoints = checkpoint_options(db, checkpoint_dir, checkpoint_every)
     ids = [find_study(session_factory, study).id] if study else None

@@ -9,8 +9,8 @@ from typing import Literal, Optional
 
 import typer
 
-from wqe.cli.common import (CKPT_DIR_HELP, CKPT_EVERY_HELP, DB_HELP, PACK_HELP, checkpoint_options, fail,
-                            find_study, open_store, worker_count)
+from wqe.cli.common import (ALLOW_MODULES_HELP, CKPT_DIR_HELP, CKPT_EVERY_HELP, DB_HELP, ENV_MODULE_HELP, PACK_HELP,
+                            allow_worker_modules, checkpoint_options, fail, find_study, open_store, worker_count)
 from wqe.cli.render import live_table, print_status, status_dict
 
 study_app = typer.Typer(no_args_is_help=True, help="Create, run, inspect and export hyperparameter studies.")
@@ -33,6 +33,7 @@ def study_create(
     steps: Optional[int] = typer.Option(None, min=1, help="override steps per run (every env)"),
     runs: Optional[int] = typer.Option(None, min=1, help="override runs per cell (every env)"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    allow_env_modules: bool = typer.Option(False, help=ALLOW_MODULES_HELP),
 ) -> None:
     """Expand a study spec into ensembles and runs and store them (sampling random ensembles)."""
     from wqe.study.create import create_study, load_spec
@@ -41,7 +42,7 @@ def study_create(
     from wqe.study.status import counts
 
     try:
-        path, text, parsed = load_spec(spec, steps=steps, runs=runs)
+        path, text, parsed = load_spec(spec, steps=steps, runs=runs, allow_env_modules=allow_env_modules)
     except SpecError as err:
         fail(str(err))
     overrides = {k: v for k, v in (("steps", steps), ("runs", runs), ("name", name)) if v is not None}
@@ -72,6 +73,7 @@ def study_run(
     gpus_per_worker: float = typer.Option(0.0, min=0, help="GPUs (a fraction shares one) each Ray worker asks "
                                           "for; above 0 the workers train on cuda (--executor ray)"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    env_module: list[str] = typer.Option([], "--env-module", help=ENV_MODULE_HELP),
 ) -> None:
     """Train a study's unfinished runs with a pool of workers (local processes or Ray actors), showing live
     progress."""
@@ -79,6 +81,7 @@ def study_run(
     from wqe.study.launch import local_executor, prepare_run
     from wqe.study.remaining import pack_size
 
+    allow_worker_modules(env_module)
     _, session_factory = open_store(db, migrate=True)
     study = find_study(session_factory, name)
     checkpoints = checkpoint_options(db, checkpoint_dir, checkpoint_every)

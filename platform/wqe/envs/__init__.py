@@ -19,8 +19,9 @@ import difflib
 import importlib
 import os
 import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -74,22 +75,94 @@ def register_envs() -> None:
 register_envs()
 
 
+#: The modules workers may import besides wqe's own: ``WQE_ENV_MODULES=a,b`` (``--env-module`` adds to it).
+ENV_MODULES_VAR = "WQE_ENV_MODULES"
+# None: any module a caller names is imported (a command line's own --env-module); a set: only these and wqe's
+# own (a worker, whose modules are named by the database: see only_modules).
+_allowed: frozenset[str] | None = None
+
+
+def internal(module: str) -> bool:
+    """Whether a module is part of wqe itself (always allowed: it ships with the code that imports it)."""
+    return module == "wqe" or module.startswith("wqe.")
+
+
+def env_key(name: str) -> str:
+    """The key :func:`resolve_env` gives a task, computed without importing anything."""
+    env_id = RENAMED.get(name, ALIASES.get(name, name))
+    return ENVS[env_id].key if env_id in ENVS else env_id
+
+
+def named_modules(envs: Sequence[str], modules: Sequence[str] = ()) -> list[str]:
+    """Every module that resolving ``envs`` would import: ``modules`` and each ``module:EnvId``'s module."""
+    out = list(modules)
+    for name in envs:
+        module = RENAMED.get(name, ALIASES.get(name, name)).rpartition(":")[0]
+        if module:
+            out.append(module)
+    return list(dict.fromkeys(out))
+
+
+def allowed_modules(extra: Sequence[str] = ()) -> frozenset[str]:
+    """The modules this worker may import besides wqe's: ``extra`` and ``$WQE_ENV_MODULES``."""
+    listed = [m.strip() for m in os.environ.get(ENV_MODULES_VAR, "").split(",")]
+    return frozenset(m for m in [*extra, *listed] if m)
+
+
+@contextmanager
+def only_modules(allowed: Iterable[str]) -> Iterator[None]:
+    """While inside, importing a task's module other than wqe's and ``allowed`` is an EnvError (a worker:
+    the module names come from the database, which is not the worker's to trust)."""
+    global _allowed
+    before, _allowed = _allowed, frozenset(allowed)
+    try:
+        yield
+    finally:
+        _allowed = before
+
+
+def check_allowed(modules: Sequence[str]) -> None:
+    """EnvError (one line) naming the first module that :func:`only_modules` does not allow; nothing imported."""
+    if _allowed is None:
+        return
+    for name in modules:
+        if not internal(name) and name not in _allowed:
+            raise EnvError(f"env module {name!r} is not allowed on this worker: start it with --env-module {name} "
+                           f"(or {ENV_MODULES_VAR}={name}) if you trust that module")
+
+
 def import_env_modules(modules: Sequence[str]) -> None:
-    """Import the modules that register a user's tasks; the working folder is searched last, as ``python -m``
-    would search it first (the ``platform`` command does not put it on ``sys.path``)."""
+    """Import the modules that register a user's tasks (each one allowed: :func:`check_allowed`). A module not
+    found on ``sys.path`` is looked for in the working folder, as ``python -m`` would (the ``platform``
+    command does not put it on ``sys.path``); the folder is on ``sys.path`` only during that import."""
+    check_allowed(modules)
     for name in modules:
         try:
-            importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name != name.split(".")[0] or os.getcwd() in sys.path:
-                raise EnvError(f"env module {name!r} could not be imported: {err}") from None
-            sys.path.append(os.getcwd())
             try:
                 importlib.import_module(name)
-            except ModuleNotFoundError as err2:
-                raise EnvError(f"env module {name!r} could not be imported: {err2}") from None
+            except ModuleNotFoundError as err:
+                if err.name != name.split(".")[0] or os.getcwd() in sys.path:
+                    raise EnvError(f"env module {name!r} could not be imported: {err}") from None
+                with _cwd_on_path():
+                    importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            raise EnvError(f"env module {name!r} could not be imported: {err}") from None
+        except EnvError:
+            raise
         except Exception as err:  # noqa: BLE001 - a user's module may raise anything at import
             raise EnvError(f"env module {name!r} raised on import: {type(err).__name__}: {first_line(err)}") from None
+
+
+@contextmanager
+def _cwd_on_path() -> Iterator[None]:
+    # The working folder on sys.path for one import only: it stays off the search path of everything else.
+    cwd = os.getcwd()
+    sys.path.append(cwd)
+    try:
+        yield
+    finally:
+        if cwd in sys.path:
+            sys.path.remove(cwd)
 
 
 def first_line(err: BaseException) -> str:
@@ -103,10 +176,8 @@ def resolve_env(name: str, modules: Sequence[str] = ()) -> EnvInfo:
     env_id = RENAMED.get(name, ALIASES.get(name, name))
     if env_id in ENVS:
         return ENVS[env_id]
-    import_env_modules(modules)
-    module, _, bare = env_id.rpartition(":")
-    if module:
-        import_env_modules([module])
+    bare = env_id.rpartition(":")[2]
+    import_env_modules(named_modules([env_id], modules))
     spec = gym.registry.get(bare)
     if spec is None:
         close = difflib.get_close_matches(bare, list(gym.registry) + list(ALIASES), n=3, cutoff=0.5)

@@ -53,11 +53,14 @@ def create_study(session: Session, name: str, spec_name: str, spec_text: str, sp
     return study
 
 
-def load_spec(spec: str, steps: int | None = None, runs: int | None = None) -> tuple[Path, str, StudySpec]:
+def load_spec(spec: str, steps: int | None = None, runs: int | None = None,
+              allow_env_modules: bool = False) -> tuple[Path, str, StudySpec]:
     """A spec by name (``studies/NAME.toml``) or path: its file, its text, and the parsed spec with the
-    overrides applied and every task checked; SpecError (one line) if anything is wrong."""
+    overrides applied and every task checked; SpecError (one line) if anything is wrong. Its env modules
+    outside wqe are imported only with ``allow_env_modules`` (after everything else is checked)."""
     path = find_spec(spec)
     text = path.read_text()
-    parsed = apply_overrides(parse_spec(text, str(path)), steps=steps, runs=runs)
+    parsed = apply_overrides(parse_spec(text, str(path), allow_env_modules), steps=steps, runs=runs,
+                             allow_env_modules=allow_env_modules)
     check_envs(parsed, str(path))
     return path, text, parsed

@@ -140,7 +140,8 @@ class RayExecutor(Executor):
                         workers - fits)
         self.workers = workers if workers is not None else fits
         # Settings that must agree across the cluster; each node keeps its other WQE_* variables.
-        env = {k: os.environ[k] for k in ("WQE_LOG_LEVEL", "WQE_LEASE_SECONDS", "WQE_MAX_ATTEMPTS") if k in os.environ}
+        env = {k: os.environ[k] for k in ("WQE_LOG_LEVEL", "WQE_LEASE_SECONDS", "WQE_MAX_ATTEMPTS", "WQE_ENV_MODULES")
+               if k in os.environ}
         self.actor_class = ray.remote(RayWorker).options(
             num_cpus=cpus_per_worker, num_gpus=gpus_per_worker, max_restarts=0, max_task_retries=0,
             max_concurrency=2, runtime_env={"env_vars": env} if env else None)

@@ -19,7 +19,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 
-from wqe.envs import action_half_range, resolve_env
+from wqe.envs import action_half_range, env_key, internal, named_modules, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
@@ -183,7 +183,12 @@ class StudySpec(_Strict):
     @field_validator("envs")
     @classmethod
     def _envs(cls, v: list[str], info: ValidationInfo) -> list[str]:
-        keys = [resolve_env(e, info.data.get("env_modules", ())).key for e in v]
+        modules = info.data.get("env_modules", ())
+        if info.context and info.context.get("imports") is False:  # checked without importing anything:
+            # a task that needs no module is looked up, one that needs a module only named
+            keys = [env_key(e) if named_modules([e], modules) else resolve_env(e).key for e in v]
+        else:
+            keys = [resolve_env(e, modules).key for e in v]
         if len(set(keys)) != len(keys):
             raise ValueError("each env may appear only once")
         return keys
@@ -264,19 +269,37 @@ class StudySpec(_Strict):
         return self.steps[env] if isinstance(self.steps, dict) else self.steps
 
 
-def parse_spec(text: str, where: str = "study spec") -> StudySpec:
-    """Parse and validate TOML text; any problem is a SpecError with one line."""
+def parse_spec(text: str, where: str = "study spec", allow_env_modules: bool = False) -> StudySpec:
+    """Parse and validate TOML text; any problem is a SpecError with one line (:func:`validate_spec`)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise SpecError(f"{where}: not valid TOML: {err}") from None
-    return validate_spec(data, where)
+    return validate_spec(data, where, allow_env_modules)
 
 
-def validate_spec(data: dict[str, Any], where: str = "study spec") -> StudySpec:
-    """Validate a spec dict (already parsed), including every inline member."""
+def validate_spec(data: dict[str, Any], where: str = "study spec", allow_env_modules: bool = False,
+                  imports: bool = True) -> StudySpec:
+    """Validate a spec dict (already parsed), including every inline member. Everything is checked before any
+    task's module is imported; a module outside wqe is imported only with ``allow_env_modules`` (a spec is
+    code: docs/studies.md, Trust model). ``imports=False``: nothing is imported and the tasks are not looked
+    up (a stored spec, checked when it was created)."""
+    spec = _validate(data, where, {"imports": False})
+    if not imports:
+        return spec
+    foreign = [m for m in named_modules(spec.envs, spec.env_modules) if not internal(m)]
+    if foreign and not allow_env_modules:
+        raise SpecError(f"{where}: the spec names env module(s) {', '.join(map(repr, foreign))}, which run as code "
+                        "when imported: pass --allow-env-modules if you trust them")
+    return _validate(data, where, None)
+
+
+def _validate(data: dict[str, Any], where: str, context: dict[str, Any] | None) -> StudySpec:
+    # The spec validated (``context`` {"imports": False}: its tasks not looked up), then its inline members.
+    if not isinstance(data, dict):
+        raise SpecError(f"{where}: a spec is a table of fields, not {type(data).__name__}")
     try:
-        spec = StudySpec(**data)
+        spec = StudySpec.model_validate(data, context=context)
     except ValidationError as err:
         raise SpecError(describe_validation_error(err, where)) from None
     except TypeError as err:
@@ -310,7 +333,8 @@ def check_envs(spec: StudySpec, where: str = "study spec") -> None:
             raise SpecError(f"{where}: {err}") from None
 
 
-def apply_overrides(spec: StudySpec, steps: int | None = None, runs: int | None = None) -> StudySpec:
+def apply_overrides(spec: StudySpec, steps: int | None = None, runs: int | None = None,
+                    allow_env_modules: bool = False) -> StudySpec:
     """A copy of ``spec`` with ``--steps``/``--runs`` applied to every env."""
     update: dict[str, Any] = {}
     if steps is not None:
@@ -319,7 +343,7 @@ def apply_overrides(spec: StudySpec, steps: int | None = None, runs: int | None 
         update["runs"] = runs
     if not update:
         return spec
-    return validate_spec({**spec.model_dump(), **update}, "overrides")
+    return validate_spec({**spec.model_dump(), **update}, "overrides", allow_env_modules)
 
 
 @dataclass

@@ -115,7 +115,7 @@ def advance(session_factory: Callable[[], Session], study_ids: Sequence[int] | N
                 continue
             try:
                 if study_id not in specs:
-                    specs[study_id] = validate_spec(s.get(Study, study_id).spec, "stored tuning spec")
+                    specs[study_id] = validate_spec(s.get(Study, study_id).spec, "stored tuning spec", imports=False)
                 created += _advance_stream(s, tuner_id, specs[study_id])
             except LeaseLost as err:
                 log.warning("%s; its new holder goes on", err)

@@ -92,7 +92,7 @@ def watches_for(session: Session, run_ids: Sequence[int], earlier: dict[int, Seq
     specs: dict[int, StudySpec] = {}
     for run_id, trial_id, number, params, tuner, name, study_id in rows:
         if study_id not in specs:
-            specs[study_id] = validate_spec(session.get(Study, study_id).spec, "stored tuning spec")
+            specs[study_id] = validate_spec(session.get(Study, study_id).spec, "stored tuning spec", imports=False)
         spec = specs[study_id]
         with_pruner = adapter.split_tuner(tuner)[1] is not None and trial_id is not None
         pruner = adapter.make_pruner(tuner, spec) if with_pruner else None

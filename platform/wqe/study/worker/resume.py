@@ -10,6 +10,7 @@ from pydantic import ValidationError
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from wqe.envs import check_allowed, named_modules
 from wqe.rl.checkpoint import RunCheckpoint
 from wqe.rl.config import ConfigError, MemberConfig, TrainConfig, describe_validation_error
 from wqe.store.models import Member, Run, Study
@@ -67,6 +68,8 @@ def load_pack(session_factory: Callable[[], Session], claims: list[queue.Claim]
                 by_ensemble[run.ensemble_id] = [MemberConfig(**m.config) for m in s.scalars(
                     select(Member).where(Member.ensemble_id == run.ensemble_id).order_by(Member.position))]
             members.append(by_ensemble[run.ensemble_id])
+            # The database names the task's modules: refused unless this worker allows them, before any import.
+            check_allowed(named_modules([run.config.get("env", "")], run.config.get("env_modules", ())))
             try:
                 cfgs.append(TrainConfig(**run.config))
             except ValidationError as err:  # e.g. a task this worker cannot import
