@@ -141,7 +141,7 @@ def test_stop_gives_the_runs_back_checkpointed(local_ray, sqlite_url, tmp_path):
         states = dict(s.execute(select(Run.status, func.count()).group_by(Run.status)).all())
     assert states == {"pending": 4}  # given back, not left running for the reaper
     files = list(folder.rglob("run-*.ckpt"))
-    assert len(files) == 4 and all(ck.read(f)["step"] > 0 for f in files)  # saved where they stopped
+    assert len(files) == 4 and all(ck.header(f)["step"] > 0 for f in files)  # saved where they stopped
 
 
 @pytest.mark.slow
@@ -167,7 +167,7 @@ def test_sigterm_to_the_ray_driver_stops_its_actors_gracefully(tmp_path, uninter
     assert proc.returncode == 130, (tmp_path / "stderr.txt").read_text()
     assert running_count(url) == 0
     files = list(folder.rglob("run-*.ckpt"))
-    assert files and all(ck.read(f)["step"] > 0 for f in files)
+    assert files and all(ck.header(f)["step"] > 0 for f in files)
     again = subprocess.run([sys.executable, "-m", "wqe.cli", *stop_command("study run", url)], cwd=tmp_path,
                            env=SUBPROCESS_ENV, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stderr

@@ -140,7 +140,7 @@ def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
             assert s.scalar(select(func.count()).select_from(Run).where(Run.status == "running")) == 0
         # ... after saving a checkpoint of each run it held, at the step it stopped in: nothing is lost.
         saved = {int(f.stem.split("-")[1]) for f in folder.rglob("run-*.ckpt")}
-        assert saved and all(ck.read(f)["step"] > 0 for f in folder.rglob("run-*.ckpt"))
+        assert saved and all(ck.header(f)["step"] > 0 for f in folder.rglob("run-*.ckpt"))
     out = cli("--log-level", "info", "study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     if sig == signal.SIGINT:
@@ -167,7 +167,8 @@ BAD_SPECS = [
      "has no preset groups"),
     ("a discrete task", 'envs = ["CartPole-v1"]\n[members]\nsource = "presets"\ngroups = ["paper-good"]\n',
      "has a Discrete action space"),
-    ("a missing env module", 'env_modules = ["no_such_mod"]\nenvs = ["Mine-v0"]\n', "could not be imported"),
+    ("an env module not allowed", 'env_modules = ["no_such_mod"]\nenvs = ["Mine-v0"]\n[members]\nsource = "presets"\n'
+     'groups = ["paper-good"]\n', "--allow-env-modules"),
 ]
 BASE = {"envs": None, "aggregations": 'aggregations = ["average"]\n', "modes": 'modes = ["online"]\n',
         "steps": "steps = 100\n", "members": '[members]\nsource = "presets"\ngroups = ["3good"]\n'}
