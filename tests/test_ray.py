@@ -212,7 +212,7 @@ def test_a_lost_node_s_runs_resume_from_their_checkpoints(pg_url, tmp_path, monk
                 held = s.execute(select(Run.id, Run.worker).where(Run.status == "running")).all()
             victims = [(r, w) for r, w in held if w in on_node]
             files = {int(f.stem.split("-")[1]): f for f in folder.rglob("run-*.ckpt")}
-            if victims and all(r in files and ck.read(files[r])["step"] > 0 for r, _ in victims):
+            if victims and all(r in files and ck.header(files[r])["step"] > 0 for r, _ in victims):
                 lost.update({r: w for r, w in victims})
                 cluster.remove_node(node)
 

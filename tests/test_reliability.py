@@ -513,7 +513,7 @@ def test_a_stop_signal_to_the_parent_alone_stops_every_worker_gracefully(tmp_pat
     assert proc.returncode == 130, (tmp_path / "stderr.txt").read_text()
     assert running_count(url) == 0  # given back at once, not left for the lease to run out
     files = list(folder.rglob("run-*.ckpt"))
-    assert files and all(ck.read(f)["step"] > 0 for f in files)
+    assert files and all(ck.header(f)["step"] > 0 for f in files)
     again = subprocess.run([sys.executable, "-m", "wqe.cli", "--log-level", "info", *stop_command("study run", url)],
                            cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=900)
     assert again.returncode == 0, again.stderr
