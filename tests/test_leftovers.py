@@ -89,3 +89,28 @@ def test_gc_removes_what_no_live_run_owns_and_nothing_else(tmp_path):
     assert (root / "other" / f"run-{failed}.ckpt").exists()
     again = gc(url)
     assert again.stdout.strip() == f"{root}: removed 0 checkpoint files (0 bytes) and 0 study folders"
+
+
+def test_gc_keeps_unknown_studies_in_a_folder_given_by_hand(tmp_path):
+    # A folder named by --checkpoint-dir (or WQE_CHECKPOINT_DIR) may be shared by several databases: a study
+    # folder this database does not hold may be another database's live study, kept unless --remove-unknown.
+    url = f"sqlite:///{tmp_path / 'wqe.db'}"
+    helpers.new_study(url, tiny_spec(runs=1, steps=100), name="mine")
+    S = sessions(make_engine(url))
+    shared = tmp_path / "shared"
+    mine, theirs = shared / scope_of(S, "mine"), shared / "study-0123456789abcdef"
+    with S() as s:
+        run_id = s.scalars(select(Run.id)).first()
+        s.execute(Run.__table__.update().where(Run.id == run_id).values(status="done"))
+        s.commit()
+    for folder in (mine, theirs):
+        folder.mkdir(parents=True)
+        (folder / f"run-{run_id}.ckpt").write_bytes(b"x" * 10)
+    kept = gc(url, "--checkpoint-dir", str(shared))
+    assert kept.returncode == 0, kept.stderr
+    assert not (mine / f"run-{run_id}.ckpt").exists()  # this database's done run: removed
+    assert (theirs / f"run-{run_id}.ckpt").exists()  # another database's, maybe live: kept
+    removed = gc(url, "--checkpoint-dir", str(shared), "--remove-unknown")
+    assert removed.returncode == 0, removed.stderr
+    assert not theirs.exists() and mine.is_dir()  # "mine" still has pending runs: its folder stays
+    assert removed.stdout.strip().splitlines()[-1] == f"{shared}: removed 1 checkpoint files (10 bytes) and 1 study folders"

@@ -31,19 +31,24 @@ def db_gc(
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
     checkpoint_dir: Optional[str] = typer.Option(None, help=CKPT_DIR_HELP),
     dry_run: bool = typer.Option(False, "--dry-run", help="list what would be removed, remove nothing"),
-    keep_unknown: bool = typer.Option(False, help="keep the folders of studies this database does not hold (a "
-                                      "checkpoint folder shared by several databases)"),
+    keep_unknown: Optional[bool] = typer.Option(
+        None, "--keep-unknown/--remove-unknown",
+        help="keep (or remove) the folders of studies this database does not hold; default: remove them only in "
+             "the database's own default folder, keep them in one given by --checkpoint-dir or WQE_CHECKPOINT_DIR "
+             "(several databases may share it)"),
 ) -> None:
     """Remove the checkpoint files no pending or running run owns (failed runs', deleted or recreated studies'),
     one line each, then a summary."""
     from wqe.store.engine import database_url
     from wqe.study.leftovers import collect
-    from wqe.study.worker.settings import checkpoint_folder
+    from wqe.study.worker.settings import checkpoint_folder, default_checkpoint_folder
 
     _, session_factory = open_store(db)
     folder = checkpoint_folder(database_url(db), checkpoint_dir)
     if folder is None:
         fail("this database has no checkpoint folder (an in-memory SQLite): give --checkpoint-dir")
+    if keep_unknown is None:  # a folder named by hand may be shared: another database's studies are not ours
+        keep_unknown = folder != default_checkpoint_folder(database_url(db))
     try:
         removed = collect(session_factory, folder, dry_run=dry_run, keep_unknown=keep_unknown)
     except OSError as err:
