@@ -138,7 +138,7 @@ def test_the_dashboard_role_may_read_everything_and_write_nothing(pg_url):
         reader.dispose()
         # What the dashboard does, as that role: its schema check and its API.
         check_schema(make_engine(reader_url.render_as_string(hide_password=False), read_only=True))
-        client = TestClient(create_app(reader_url.render_as_string(hide_password=False)))
+        client = TestClient(create_app(reader_url.render_as_string(hide_password=False)), base_url="http://localhost")
         assert [s["name"] for s in client.get("/api/studies").json()] == ["s"]
         with owner.connect() as c:
             assert c.execute(text("SELECT count(*) FROM early")).scalar() == 1

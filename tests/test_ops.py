@@ -241,7 +241,7 @@ def test_a_nul_in_an_api_path_or_query_is_a_404_or_422_on_postgresql(pg_url):
     from wqe.web.app import create_app
 
     new_study(pg_url, tiny_spec(runs=1, steps=200), "s")
-    client = TestClient(create_app(pg_url), raise_server_exceptions=False)
+    client = TestClient(create_app(pg_url), raise_server_exceptions=False, base_url="http://localhost")
     assert client.get("/api/studies/s").status_code == 200
     assert client.get("/api/studies/s/curves", params={"env": "pendulum", "group": "x"}).status_code == 200
     for path in ("/api/studies/a%00b", "/api/studies/a%00b/curves", "/api/studies/s/tables/final%00.csv",
