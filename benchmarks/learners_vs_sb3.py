@@ -77,8 +77,8 @@ def sb3_return(algo: str, env_id: str, steps: int, seed: int) -> float | None:
 def wqe_return(algo: str, env_id: str, steps: int, seed: int) -> float:
     """wqe's greedy mean return of one member with the same hyperparameters, on the same evaluation seeds."""
     env = make_env(env_id)
-    half = float(np.mean((env.action_space.high - env.action_space.low) / 2))
-    member = MemberConfig(algo=algo, ou_sigma=0.1 * half)  # the algorithm's defaults (rl/config.py ALGO_DEFAULTS)
+    # the algorithm's defaults (rl/config.py ALGO_DEFAULTS), its exploration noise 0.1 of the action half-range
+    member = MemberConfig(algo=algo)
     holder: dict = {}
 
     class Keep:  # the pack's members after training, for a greedy evaluation on SB3's seeds

@@ -186,3 +186,60 @@ trio = [{ algo = "ddpg" }, { algo = "td3" }, { algo = "sac" }]
     run = client.get("/api/studies/algos/runs").json()[0]
     members = client.get(f"/api/runs/{run['id']}").json()["members"]
     assert [m["algo"] for m in members] == ["ddpg", "td3", "sac"] and members[1]["label"].startswith("td3 ")
+
+
+def test_each_learners_default_exploration_is_in_its_units(monkeypatch):
+    # TD3's (and SAC's, in an ensemble's mean) default exploration is Gaussian 0.1 of the action half-range per
+    # dimension: the TD3 paper's 0.1 on a +-1 box, CleanRL's exploration_noise * action_scale. DDPG's OU sigma
+    # stays the paper's Table 1 value, 1 in action units. RandomStop's box [0, 2] x [-1, 3] has half-ranges
+    # (1, 2), so a TD3 member explores with sigma (0.1, 0.2), a DDPG member with (1, 1).
+    from wqe.rl.config import train_config
+    from wqe.rl.replay import OUNoise
+    from wqe.rl.trainer import train
+
+    seen = []
+    sample = OUNoise.sample
+
+    def spy(self, theta=None, sigma=None):
+        seen.append(tuple(np.broadcast_to(self.sigma if sigma is None else sigma, (2,)).tolist()))
+        return sample(self, theta, sigma)
+
+    monkeypatch.setattr(OUNoise, "sample", spy)
+    tiny = dict(hidden1=8, hidden2=8, minibatch=8, replay_steps=8, observation_steps=10)
+    td3, sac, ddpg = MemberConfig(algo="td3", **tiny), MemberConfig(algo="sac", **tiny), MemberConfig(**tiny)
+    cases = [([td3], "online", {(0.1, 0.2)}), ([ddpg], "online", {(1.0, 1.0)}),
+             ([td3, sac, ddpg], "online", {((0.1 + 0.1 + 1.0) / 3, (0.2 + 0.2 + 1.0) / 3)}),  # the members' mean
+             ([td3, ddpg], "alternate", {(0.1, 0.2), (1.0, 1.0)})]  # the acting member's own
+    for members, mode, expected in cases:
+        seen.clear()
+        cfg = train_config(env="WqeTest/RandomStop-v0", env_modules=("wqe_test_tasks",), steps=80, seed=0,
+                           mode=mode)
+        train(cfg, members, device="cpu")
+        rounded = {tuple(round(x, 12) for x in row) for row in seen}  # the mean's last bit is the sum's order's
+        assert len(seen) > 20 and rounded == {tuple(round(x, 12) for x in row) for row in expected}, (mode, rounded)
+
+
+def test_a_members_noise_units_follow_what_it_sets_and_stored_members_keep_theirs():
+    from wqe.rl.presets import group
+
+    pendulum = np.array([3.0])  # the swing-up's +-3 V box
+    assert MemberConfig(algo="td3").exploration_sigma(pendulum) == pytest.approx([0.3])
+    assert MemberConfig(algo="sac").exploration_sigma(pendulum) == pytest.approx([0.3])
+    assert MemberConfig().exploration_sigma(pendulum) == 1.0  # DDPG: the paper's sigma 1 in action units
+    # an ou_sigma set without units is in action units, as the field always was
+    assert MemberConfig(algo="td3", ou_sigma=0.3).exploration_sigma(pendulum) == 0.3
+    assert MemberConfig(algo="td3", ou_sigma=0.2, noise_units="half_range").exploration_sigma(pendulum) == \
+        pytest.approx([0.6])
+    # A TD3 member stored before noise_units existed: its full dump, ou_sigma 0.1 and no units. It keeps
+    # training what it stored (0.1 V), and dumps back as it was stored.
+    stored = MemberConfig(algo="td3").model_dump(mode="json")
+    del stored["noise_units"]
+    old = MemberConfig(**stored)
+    assert old.noise_units == "action" and old.exploration_sigma(pendulum) == 0.1
+    assert old.model_dump(mode="json") == stored
+    # a DDPG member's dump has no new key, so its stored rows and run identities (checkpoints) are unchanged
+    assert "noise_units" not in MemberConfig().model_dump() and MemberConfig(**MemberConfig().model_dump()) == \
+        MemberConfig()
+    # the mixed preset's TD3 and SAC members take the defaults, scaled once by the box, not twice
+    mixed = group("pendulum", "mixed", 3.0)
+    assert [m.exploration_sigma(pendulum) for m in mixed[2:]] == [pytest.approx([0.3])] * 2

@@ -59,4 +59,5 @@ def _task_groups(env: str, env_modules: tuple[str, ...], seed: int, size: int) -
         label = f"random, {size} members drawn from Table 1 with seed {seed}" if name == "random" else name
         typer.echo(f"{key} {label}{'  (platform train default)' if name == default else ''}:")
         for m in members_for(key, name, seed, size, half)[1]:
-            typer.echo(f"    [{m.role or '-':>4}] {m.short()} tau{m.tau:g} ou_sigma{m.ou_sigma:g}")
+            units = "" if m.noise_units == "action" else " half-ranges"  # TD3's and SAC's default
+            typer.echo(f"    [{m.role or '-':>4}] {m.short()} tau{m.tau:g} ou_sigma{m.ou_sigma:g}{units}")

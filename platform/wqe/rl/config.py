@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 
 from wqe.vocab import Mode, Strategy
 
@@ -61,7 +61,11 @@ class MemberConfig(BaseModel):
     memory_size: int = Field(1_000_000, ge=1, description="replay memory capacity (transitions)")
     observation_steps: int = Field(1000, ge=0, description="random-policy transitions before training")
     ou_theta: float = Field(0.15, ge=0.0, le=1.0, description="OU mean reversion per step")
-    ou_sigma: float = Field(1.0, ge=0.0, description="OU noise scale, in action units")
+    ou_sigma: float = Field(1.0, ge=0.0, description="OU noise scale, in the units of noise_units")
+    noise_units: Literal["action", "half_range"] = Field(
+        "action", description="ou_sigma's units: action units (the paper's, DDPG's default), or the action "
+        "half-range per dimension (TD3's and SAC's default); a member that sets ou_sigma without noise_units "
+        "is in action units")
     policy_delay: int = Field(2, ge=1, description="td3: critic updates per actor update")
     target_noise: float = Field(0.2, ge=0.0, description="td3: std of the target policy smoothing noise, in action "
                                 "half-ranges")
@@ -83,13 +87,30 @@ class MemberConfig(BaseModel):
             data.setdefault("lr_actor", lr)
             data.setdefault("lr_critic", lr)
         if isinstance(data, dict) and data.get("algo") in ALGO_DEFAULTS:  # the algorithm's own defaults
-            data = {**ALGO_DEFAULTS[data["algo"]], **data}
+            defaults = ALGO_DEFAULTS[data["algo"]]
+            if "ou_sigma" in data:  # a sigma given without its units is in action units, as it always was
+                defaults = {k: v for k, v in defaults.items() if k != "noise_units"}
+            data = {**defaults, **data}
         return data
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: Any) -> dict[str, Any]:
+        # noise_units is written only when it is not action units, so every member dumped before the field
+        # existed (stored member rows, run identities, checkpoints) reads back and hashes as it did.
+        out = handler(self)
+        if out.get("noise_units") == "action":
+            del out["noise_units"]
+        return out
 
     @property
     def twin(self) -> bool:
         """Whether the member has two critics (TD3, SAC)."""
         return self.algo != "ddpg"
+
+    def exploration_sigma(self, half_range: Any) -> Any:
+        """``ou_sigma`` in action units for a box of ``half_range`` (per dimension): unchanged in action units,
+        times the half-range in half-range units."""
+        return self.ou_sigma * half_range if self.noise_units == "half_range" else self.ou_sigma
 
     @property
     def architecture(self) -> tuple[int, int, str]:
@@ -107,15 +128,20 @@ class MemberConfig(BaseModel):
 #: (Fujimoto et al. 2018) and the SAC paper (Haarnoja et al. 2018, with the automatic entropy coefficient of its
 #: second version) as CleanRL's td3/sac_continuous_action.py and SB3 set them: 256-256 ReLU layers, Adam 3e-4,
 #: tau 0.005, batch 256, one gradient update per environment step, reward scale 1. TD3 updates its targets with
-#: its delayed actor (interval = policy_delay = 2); SAC after every update. Exploration: TD3's Gaussian noise 0.1
-#: is OU with theta 1 (``x <- sigma N(0, 1)``, independent per step), in action units of a +-1 box; SAC acting
-#: alone samples its policy and adds none, and the same Gaussian 0.1 is what it brings to an ensemble's mean
-#: noise in online mode (docs/method.md, "TD3 and SAC members"). ``observation_steps`` stays wqe's 1000.
+#: its delayed actor (interval = policy_delay = 2); SAC after every update. Exploration: TD3's Gaussian noise
+#: 0.1 of the action half-range (the paper's 0.1 on a +-1 box, CleanRL's ``exploration_noise * action_scale``)
+#: is OU with theta 1 (``x <- sigma N(0, 1)``, independent per step) with sigma 0.1 in half-range units; SAC
+#: acting alone samples its policy and adds none, and the same Gaussian is what it brings to an ensemble's mean
+#: noise in online mode (docs/method.md, "Exploration noise and its units"). The pair ou_sigma / noise_units
+#: is taken together: a member that sets ou_sigma alone has it in action units. ``observation_steps`` stays
+#: wqe's 1000.
 ALGO_DEFAULTS: dict[str, dict[str, Any]] = {
     "td3": dict(hidden1=256, hidden2=256, lr_actor=3e-4, lr_critic=3e-4, tau=0.005, interval=2, policy_delay=2,
-                minibatch=256, replay_steps=256, reward_scale=1.0, ou_theta=1.0, ou_sigma=0.1),
+                minibatch=256, replay_steps=256, reward_scale=1.0, ou_theta=1.0, ou_sigma=0.1,
+                noise_units="half_range"),
     "sac": dict(hidden1=256, hidden2=256, lr_actor=3e-4, lr_critic=3e-4, lr_alpha=3e-4, tau=0.005, interval=1,
-                minibatch=256, replay_steps=256, reward_scale=1.0, ou_theta=1.0, ou_sigma=0.1),
+                minibatch=256, replay_steps=256, reward_scale=1.0, ou_theta=1.0, ou_sigma=0.1,
+                noise_units="half_range"),
 }
 
 

@@ -131,7 +131,7 @@ def paper_good() -> list[MemberConfig]:
 
 def group(env_key: str, name: str, action_half_range: float = 1.0) -> list[MemberConfig]:
     """The members of preset group ``name`` (GROUP_NAMES, or the generic ``modern`` and ``paper-good``) for env
-    ``env_key``; ``action_half_range`` scales the noise of ``modern``'s members and ``mixed``'s TD3 and SAC."""
+    ``env_key``; ``action_half_range`` scales the noise of ``modern``'s members (DDPG, in action units)."""
     if name == "paper-good":
         return paper_good()
     if name == "modern":
@@ -151,9 +151,10 @@ def group(env_key: str, name: str, action_half_range: float = 1.0) -> list[Membe
         return [parse_member(good, replay, batch, role="good")]
     if name == "mixed":  # the paper's future work: 1good1bad's two DDPG members, plus a TD3 and a SAC member
         return [parse_member(good, replay, batch, role="good"), parse_member(g["bad1"][0], replay, batch, role="bad"),
-                # Gaussian 0.1 of the action half-range, as CleanRL scales TD3's exploration noise
-                MemberConfig(algo="td3", ou_sigma=0.1 * action_half_range, label="td3 (its paper's defaults)"),
-                MemberConfig(algo="sac", ou_sigma=0.1 * action_half_range, label="sac (its paper's defaults)")]
+                # their defaults explore with Gaussian 0.1 of the action half-range (ALGO_DEFAULTS), as CleanRL
+                # scales TD3's exploration noise: the trainer scales it by the task's box, so nothing here does
+                MemberConfig(algo="td3", label="td3 (its paper's defaults)"),
+                MemberConfig(algo="sac", label="sac (its paper's defaults)")]
     bads = _bad_members(g, name)
     return [parse_member(good, replay, batch, role="good")] + [parse_member(t, replay, batch, role="bad") for t in bads]
 

@@ -19,7 +19,9 @@ Choices where the paper is silent (docs/method.md lists them with what the autho
 - The first ``observation_steps`` transitions (the largest over members) come from a uniformly random policy
   and nothing trains before them. Afterwards exploration is OU noise added to the acting action, then clipped
   to the action bounds before the env step and before storing. The OU parameters are the acting member's in
-  alternate mode and the members' mean in online mode (every preset gives them all theta 0.15, sigma 1).
+  alternate mode and the members' mean in online mode (every paper preset gives them all theta 0.15, sigma 1),
+  sigma in action units (a member with ``noise_units = "half_range"``, TD3's and SAC's default, is scaled by the
+  action half-range per dimension first).
 - Alternate mode: member ``k = e mod n`` acts for the whole training episode number ``e`` of its run
   (0-based, test episodes excluded, so every member gets equal turns, unlike the authors' code).
 - Online mode: the ensemble acts (Eq. 9), except that with probability ``member_epsilon`` per training step
@@ -233,7 +235,8 @@ class PackRun:
         self.n = self.pack.n
         self.buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
         self.replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
-        noises = [OUNoise(act_dim, float(np.mean([m.ou_theta for m in ms])), float(np.mean([m.ou_sigma for m in ms])),
+        self.half = (self.high - self.low) / 2  # the action half-range per dimension: what scales relative noise
+        noises = [OUNoise(act_dim, float(np.mean([m.ou_theta for m in ms])), self._mean_sigma(ms),
                           np.random.default_rng(s)) for ms, s in zip(members, s_noise)]
         self.streams = [RunStreams(g, np.random.default_rng(p), nz, np.random.default_rng(e))
                         for g, p, nz, e in zip(self.replay_gens, s_policy, noises, s_eps)]
@@ -286,9 +289,16 @@ class PackRun:
                 k[i] = self.streams[i].epsilon.integers(self.n)
         return k
 
+    def _mean_sigma(self, ms: Sequence[MemberConfig]) -> float | np.ndarray:
+        # Online mode's OU sigma: the members' mean, in action units. With every member in action units it is
+        # the scalar mean it always was (bit for bit); otherwise per action dimension.
+        if all(m.noise_units == "action" for m in ms):
+            return float(np.mean([m.ou_sigma for m in ms]))
+        return np.mean([np.broadcast_to(m.exploration_sigma(self.half), self.half.shape) for m in ms], axis=0)
+
     def _exploration(self, actor: np.ndarray) -> np.ndarray:
-        # OU noise with the members' mean parameters (online) or the acting member's (alternate).
-        noise = np.stack([s.noise.sample() if on else s.noise.sample(ms[k].ou_theta, ms[k].ou_sigma)
+        # OU noise with the members' mean parameters (online) or the acting member's (alternate), in action units.
+        noise = np.stack([s.noise.sample() if on else s.noise.sample(ms[k].ou_theta, ms[k].exploration_sigma(self.half))
                           for s, on, ms, k in zip(self.streams, self.online, self.members, actor)])
         # A SAC member acting alone explores by sampling its policy: no noise on top (docs/method.md).
         sampled = np.array([not on and ms[k].algo == "sac" for on, ms, k in zip(self.online, self.members, actor)])
