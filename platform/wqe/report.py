@@ -77,9 +77,8 @@ def md_cell(v: Any) -> str:
 def markdown_table(columns: Sequence[str], rows: Sequence[dict[str, Any]]) -> str:
     """Rows as a GitHub-flavoured Markdown table (numbers of 100 or more to one decimal, smaller ones to 4
     significant digits, missing ones empty; text cells escaped by :func:`md_cell`)."""
-    cell = md_cell
-    lines = ["| " + " | ".join(map(cell, columns)) + " |", "|" + "---|" * len(columns)]
-    lines += ["| " + " | ".join(cell(r.get(c)) for c in columns) + " |" for r in rows]
+    lines = ["| " + " | ".join(map(md_cell, columns)) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(md_cell(r.get(c)) for c in columns) + " |" for r in rows]
     return "\n".join(lines) + "\n"
 
 

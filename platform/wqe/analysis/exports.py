@@ -93,16 +93,15 @@ def streamed_rows(session: Session, study: Study, table: str, chunk: int = CSV_C
                   ) -> Iterator[dict[str, Any]]:
     """The rows of a long table (``curves``, ``weights``), equal to :func:`export_table`'s and in its order,
     reading the points and episodes ``chunk`` rows at a time: memory stays one chunk, not the study."""
-    runs = {r.id: r for r in load_runs(session, RunQuery(study.id))}  # small: one row per run
     every = RunQuery(study.id)
+    runs = {r.id: r for r in load_runs(session, every)}  # small: one row per run
+    meta = {i: tables.run_meta(r) for i, r in runs.items()}
     if table == "weights":
         algos = {e.id: tables.member_algos(e) for e in load_ensembles(session, study.id).values()}
         for tp in iter_points(session, every, chunk):
             if tp.run_id in runs:  # a run queued after the runs were read is not in the table, as in export_table
-                r = runs[tp.run_id]
-                yield from tables.weight_point_rows(r, algos.get(r.ensemble_id, []), tp)
+                yield from tables.weight_point_rows(meta[tp.run_id], algos.get(runs[tp.run_id].ensemble_id, []), tp)
     elif table == "curves":
-        meta = {i: tables.run_meta(r) for i, r in runs.items()}
         for tp in iter_points(session, every, chunk):
             if tp.run_id in meta:
                 yield tables.curve_test_row(meta[tp.run_id], tp)

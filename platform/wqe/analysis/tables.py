@@ -340,20 +340,20 @@ def member_algos(ensemble: Optional[EnsembleRecord]) -> list[str]:
     return [c.get("algo", "ddpg") for c in ensemble.members] if ensemble else []
 
 
-def weight_point_rows(r: RunRecord, algos: Sequence[str], tp: PointRecord) -> Iterator[dict[str, Any]]:
-    """One test point of run ``r`` as rows of the weights table, one per member."""
+def weight_point_rows(meta: dict[str, Any], algos: Sequence[str], tp: PointRecord) -> Iterator[dict[str, Any]]:
+    """One test point of a run (its :func:`run_meta` columns ``meta``) as rows of the weights table, one per
+    member."""
     for i, w in enumerate(tp.weights):
-        yield dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode,
-                   seed=r.seed, step=tp.step, member=i, algo=algos[i] if i < len(algos) else "ddpg",
-                   weight=w, choices=tp.choices[i], mean_abs_td=tp.mean_abs_td[i])
+        yield {**meta, "step": tp.step, "member": i, "algo": algos[i] if i < len(algos) else "ddpg",
+               "weight": w, "choices": tp.choices[i], "mean_abs_td": tp.mean_abs_td[i]}
 
 
 def weight_rows(data: StudyRecords) -> Iterator[dict[str, Any]]:
     """Long-format W traces, action-choice counts and mean |TD| per member at every test point."""
     for r in data.runs:
-        algos = member_algos(data.ensembles.get(r.ensemble_id))
+        meta, algos = run_meta(r), member_algos(data.ensembles.get(r.ensemble_id))
         for tp in data.points_of(r.id):
-            yield from weight_point_rows(r, algos, tp)
+            yield from weight_point_rows(meta, algos, tp)
 
 
 def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:

@@ -44,11 +44,12 @@ def db_gc(
     from wqe.study.worker.settings import checkpoint_folder, default_checkpoint_folder
 
     _, session_factory = open_store(db)
-    folder = checkpoint_folder(database_url(db), checkpoint_dir)
+    url = database_url(db)
+    folder = checkpoint_folder(url, checkpoint_dir)
     if folder is None:
         fail("this database has no checkpoint folder (an in-memory SQLite): give --checkpoint-dir")
     if keep_unknown is None:  # a folder named by hand may be shared: another database's studies are not ours
-        keep_unknown = folder != default_checkpoint_folder(database_url(db))
+        keep_unknown = folder != default_checkpoint_folder(url)
     try:
         removed = collect(session_factory, folder, dry_run=dry_run, keep_unknown=keep_unknown)
     except OSError as err:

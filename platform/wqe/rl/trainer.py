@@ -236,6 +236,8 @@ class PackRun:
         self.buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
         self.replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
         self.half = (self.high - self.low) / 2  # the action half-range per dimension: what scales relative noise
+        # Each member's exploration sigma in action units, computed once (alternate mode samples it every step).
+        self.sigmas = [[m.exploration_sigma(self.half) for m in ms] for ms in members]
         noises = [OUNoise(act_dim, float(np.mean([m.ou_theta for m in ms])), self._mean_sigma(ms),
                           np.random.default_rng(s)) for ms, s in zip(members, s_noise)]
         self.streams = [RunStreams(g, np.random.default_rng(p), nz, np.random.default_rng(e))
@@ -298,8 +300,8 @@ class PackRun:
 
     def _exploration(self, actor: np.ndarray) -> np.ndarray:
         # OU noise with the members' mean parameters (online) or the acting member's (alternate), in action units.
-        noise = np.stack([s.noise.sample() if on else s.noise.sample(ms[k].ou_theta, ms[k].exploration_sigma(self.half))
-                          for s, on, ms, k in zip(self.streams, self.online, self.members, actor)])
+        noise = np.stack([s.noise.sample() if on else s.noise.sample(ms[k].ou_theta, sig[k])
+                          for s, on, ms, sig, k in zip(self.streams, self.online, self.members, self.sigmas, actor)])
         # A SAC member acting alone explores by sampling its policy: no noise on top (docs/method.md).
         sampled = np.array([not on and ms[k].algo == "sac" for on, ms, k in zip(self.online, self.members, actor)])
         return np.where(sampled[:, None], 0.0, noise)

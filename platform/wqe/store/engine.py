@@ -208,8 +208,8 @@ def upgrade(engine: Engine) -> None:
 def check_schema(engine: Engine) -> None:
     """Raise StoreError unless the schema is at this code's revision (workers never migrate)."""
     rev, head = current_revision(engine), head_revision()
-    _check_not_newer(engine, rev)
     if rev != head:
+        _check_not_newer(engine, rev)  # the head is known by definition: only another revision may be newer
         what = "has no wqe schema" if rev is None else f"is at schema {rev}, this wqe expects {head}"
         raise StoreError(f"database {engine.url.render_as_string(hide_password=True)} {what}: "
                          "run 'platform study create' or 'platform db upgrade' first")

@@ -52,8 +52,9 @@ def lease_seconds(environ: Mapping[str, str] | None = None) -> float:
     return env_number("WQE_LEASE_SECONDS", DEFAULT_LEASE_SECONDS, MIN_LEASE_SECONDS, environ=environ)
 
 
-def _or_default(read: Callable[[], float], default: float) -> float:
-    # Importing never fails on a bad variable: the command line checks them first (one line, naming it).
+def or_default(read: Callable[[], float], default: float) -> float:
+    """``read()``, or ``default`` if the variable it reads is bad: importing never fails on one (the command line
+    checks them first, one line naming it)."""
     try:
         return read()
     except ConfigError:
@@ -61,7 +62,7 @@ def _or_default(read: Callable[[], float], default: float) -> float:
 
 
 #: Seconds a run's claim stays valid without renewal (``WQE_LEASE_SECONDS``; its heartbeat renews every quarter).
-LEASE_SECONDS = _or_default(lease_seconds, DEFAULT_LEASE_SECONDS)
+LEASE_SECONDS = or_default(lease_seconds, DEFAULT_LEASE_SECONDS)
 #: Seconds a tuner stream's lease lasts: one advance takes well under a second; a holder that died lets go after it.
 STREAM_LEASE_S = 60.0
 

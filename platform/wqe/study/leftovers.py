@@ -60,7 +60,7 @@ def _scan(root: Path) -> dict[str, tuple[list[tuple[Path, int]], bool]]:
 
 def _owners(session: Session) -> tuple[set[str], dict[str, set[int]]]:
     # The scopes of the studies in the database, and each scope's live (pending or running) run ids.
-    scopes = {s.id: checkpoint_scope(s.name, s.created_at) for s in session.scalars(select(Study))}
+    scopes = {i: checkpoint_scope(n, c) for i, n, c in session.execute(select(Study.id, Study.name, Study.created_at))}
     live: dict[str, set[int]] = {}
     for run_id, study_id in session.execute(select(Run.id, Run.study_id).where(
             Run.status.in_([RunStatus.pending, RunStatus.running]))):
@@ -84,7 +84,6 @@ def collect(session_factory: Callable[[], Session], folder: str | os.PathLike, d
         if scope not in known and keep_unknown:
             continue
         owned = live.get(scope, set())
-        kept = [p for p, run_id in files if run_id in owned]
         for path, run_id in sorted(files):
             if run_id in owned:
                 continue
@@ -96,7 +95,7 @@ def collect(session_factory: Callable[[], Session], folder: str | os.PathLike, d
                 continue  # its run ended and removed it meanwhile
             removed.append(Leftover(path, size))
         # A study with live runs keeps its folder: a worker may be about to write into it.
-        if not other and not kept and not owned:
+        if not other and not owned:
             try:
                 if not dry_run:
                     (root / scope).rmdir()

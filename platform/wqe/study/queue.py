@@ -19,10 +19,10 @@ from typing import Any
 from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
-from wqe.rl.config import PER_RUN_FIELDS, ConfigError
+from wqe.rl.config import PER_RUN_FIELDS
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.errors import QueueError
-from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, env_number, lease_seconds, local_pid
+from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, env_number, lease_seconds, local_pid, or_default
 from wqe.vocab import RunStatus
 
 __all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "check_settings", "claim", "claim_pack", "finish",
@@ -42,10 +42,7 @@ def check_settings(environ: Mapping[str, str] | None = None) -> None:
     max_attempts(environ)
 
 
-try:
-    MAX_ATTEMPTS = max_attempts()
-except ConfigError:  # importing never fails: check_settings says why, at the command line
-    MAX_ATTEMPTS = DEFAULT_MAX_ATTEMPTS
+MAX_ATTEMPTS = or_default(max_attempts, DEFAULT_MAX_ATTEMPTS)  # check_settings says why, at the command line
 #: Conditional-update rounds a claim tries before it gives up for now (only lost races use more than one).
 CLAIM_ROUNDS = 20
 log = logging.getLogger(__name__)

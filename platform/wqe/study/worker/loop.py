@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Sequence
 
 from wqe.envs import allowed_modules, only_modules
 from wqe.store.engine import check_schema, make_engine, sessions
@@ -127,14 +126,14 @@ class Worker:
 
 def work(url: str | None, study_ids: list[int] | None = None, forever: bool = False, device: str = "cpu",
          poll_s: float = 5.0, pack: int = 1, checkpoints: CheckpointSettings | None = None,
-         stop: threading.Event | None = None, env_modules: Sequence[str] = ()) -> int:
+         stop: threading.Event | None = None) -> int:
     """Claim and train runs (``pack`` compatible ones at a time, in lockstep) until the queue is empty (or
     forever); returns how many runs this worker ended. Ctrl-C, or ``stop`` set from another thread, gives the
     runs in hand back to the queue after checkpointing them (``checkpoints``: default
-    :func:`checkpoint_settings`), and raises KeyboardInterrupt. The worker imports only wqe's own task modules,
-    ``env_modules`` and those of ``$WQE_ENV_MODULES``: a run naming another fails without importing it."""
+    :func:`checkpoint_settings`), and raises KeyboardInterrupt. The worker imports only wqe's own task modules
+    and those of ``$WQE_ENV_MODULES``: a run naming another fails without importing it."""
     import torch
 
     torch.set_num_threads(1)
-    with only_modules(allowed_modules(env_modules)):  # the database names modules; this side says which may load
+    with only_modules(allowed_modules()):  # the database names modules; this side says which may load
         return Worker(url, study_ids, device, pack, checkpoints or checkpoint_settings(url), stop).run(forever, poll_s)
