@@ -106,6 +106,26 @@ def test_learns_pendulum_swingup():
     assert late > -3000 and late > untrained + 1500, [round(t.ret) for t in res.tests]
 
 
+@pytest.mark.slow
+def test_a_td3_member_alone_learns_the_swingup_on_several_seeds():
+    # Issue 29 item 16: TD3's exploration is 0.1 of the action half-range (0.3 V on the pendulum's +-3 V box),
+    # not 0.1 V. Same thresholds as test_learns_pendulum_swingup (hanging at rest: -4935 per episode; above
+    # -3000 needs the pole upright for much of the episode), for a TD3 member alone on each of three seeds,
+    # trained as one pack (a pack's runs are independent: test_pack.py).
+    from wqe.rl.config import MemberConfig
+    from wqe.rl.trainer import train_runs
+
+    td3 = MemberConfig(algo="td3", hidden1=64, hidden2=64, lr_actor=1e-3, lr_critic=1e-3, reward_scale=0.1)
+    assert td3.noise_units == "half_range" and td3.ou_sigma == 0.1
+    cfgs = [train_config(env="pendulum", aggregation="average", steps=10000, seed=s, test_interval=5)
+            for s in (0, 1, 2)]
+    for res in train_runs(cfgs, [[td3]] * 3, device="cpu"):
+        rets = [round(t.ret) for t in res.tests]
+        untrained, late = res.tests[0].ret, float(np.mean([t.ret for t in res.tests[-5:]]))
+        assert res.error is None and untrained < -4000, rets
+        assert late > -3000 and late > untrained + 1500, rets
+
+
 def test_training_leaves_the_callers_denormal_setting_alone():
     from wqe.rl.trainer import denormals_flushed
 
