@@ -28,7 +28,8 @@ def one_line_error(code, err):
 @pytest.mark.parametrize("name,value", [("WQE_LEASE_SECONDS", "abc"), ("WQE_LEASE_SECONDS", "-5"),
                                         ("WQE_LEASE_SECONDS", "3"), ("WQE_LEASE_SECONDS", "nan"),
                                         ("WQE_MAX_ATTEMPTS", "abc"), ("WQE_MAX_ATTEMPTS", "0"),
-                                        ("WQE_MAX_ATTEMPTS", "1.5")])
+                                        ("WQE_MAX_ATTEMPTS", "1.5"), ("WQE_STOP_GRACE_SECONDS", "abc"),
+                                        ("WQE_STOP_GRACE_SECONDS", "-1")])
 def test_a_bad_lease_or_attempts_variable_is_one_line_naming_it(tmp_path, name, value):
     url = f"sqlite:///{tmp_path / 'wqe.db'}"
     commands = [["study", "list"], ["worker"], ["db", "upgrade"]] if value == "abc" else [["study", "list"]]
@@ -41,7 +42,7 @@ def test_a_bad_lease_or_attempts_variable_is_one_line_naming_it(tmp_path, name, 
 def test_good_lease_and_attempts_variables_are_read():
     from wqe.rl.config import ConfigError
     from wqe.study import queue
-    from wqe.study.lease import lease_seconds
+    from wqe.study.lease import lease_seconds, stop_grace_seconds
 
     assert lease_seconds({}) == 120.0 and lease_seconds({"WQE_LEASE_SECONDS": " 10 "}) == 10.0
     assert queue.max_attempts({}) == 3 and queue.max_attempts({"WQE_MAX_ATTEMPTS": "1"}) == 1
@@ -50,9 +51,13 @@ def test_good_lease_and_attempts_variables_are_read():
     with pytest.raises(ConfigError, match="WQE_LEASE_SECONDS='inf'"):
         lease_seconds({"WQE_LEASE_SECONDS": "inf"})
     # Importing with a bad variable does not crash (the command line says why); a good one is used as is.
-    code = "import wqe.study.queue as q; print(q.LEASE_SECONDS, q.MAX_ATTEMPTS)"
-    for env, shown in (({"WQE_LEASE_SECONDS": "abc", "WQE_MAX_ATTEMPTS": "x"}, "120.0 3"),
-                       ({"WQE_LEASE_SECONDS": "30", "WQE_MAX_ATTEMPTS": "5"}, "30.0 5")):
+    assert stop_grace_seconds({}) == 30.0 and stop_grace_seconds({"WQE_STOP_GRACE_SECONDS": "0"}) == 0.0
+    code = ("import wqe.study.queue as q, wqe.study.pool as p; import wqe.study.ray_executor; "
+            "print(q.LEASE_SECONDS, q.MAX_ATTEMPTS, p.STOP_GRACE_S)")
+    for env, shown in (({"WQE_LEASE_SECONDS": "abc", "WQE_MAX_ATTEMPTS": "x", "WQE_STOP_GRACE_SECONDS": "y"},
+                        "120.0 3 30.0"),
+                       ({"WQE_LEASE_SECONDS": "30", "WQE_MAX_ATTEMPTS": "5", "WQE_STOP_GRACE_SECONDS": "7"},
+                        "30.0 5 7.0")):
         out = subprocess.run([sys.executable, "-c", code], env={**SUBPROCESS_ENV, **env}, capture_output=True,
                              text=True, timeout=120)
         assert out.returncode == 0 and out.stdout.split() == shown.split(), out.stderr

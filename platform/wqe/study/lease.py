@@ -52,6 +52,15 @@ def lease_seconds(environ: Mapping[str, str] | None = None) -> float:
     return env_number("WQE_LEASE_SECONDS", DEFAULT_LEASE_SECONDS, MIN_LEASE_SECONDS, environ=environ)
 
 
+#: Seconds a stopped pool waits for its workers to checkpoint and give their runs back, unless told otherwise.
+DEFAULT_STOP_GRACE_SECONDS = 30.0
+
+
+def stop_grace_seconds(environ: Mapping[str, str] | None = None) -> float:
+    """``WQE_STOP_GRACE_SECONDS`` (default 30, at least 0), or a ConfigError."""
+    return env_number("WQE_STOP_GRACE_SECONDS", DEFAULT_STOP_GRACE_SECONDS, 0.0, environ=environ)
+
+
 def or_default(read: Callable[[], float], default: float) -> float:
     """``read()``, or ``default`` if the variable it reads is bad: importing never fails on one (the command line
     checks them first, one line naming it)."""

@@ -14,7 +14,7 @@ from wqe.logs import configure_from_env
 from wqe.store.engine import make_engine, sessions
 from wqe.study import queue, remaining
 from wqe.study.executors import Executor
-from wqe.study.lease import LEASE_SECONDS
+from wqe.study.lease import DEFAULT_STOP_GRACE_SECONDS, LEASE_SECONDS, or_default, stop_grace_seconds
 from wqe.study.txn import transaction
 from wqe.study.worker import CheckpointSettings, work
 from wqe.study.worker.signals import STOP_NOW, stop_signals_as_ctrl_c
@@ -22,7 +22,7 @@ from wqe.study.worker.signals import STOP_NOW, stop_signals_as_ctrl_c
 #: A worker process stopped by Ctrl-C exits with this code (the shell's 128 + SIGINT).
 INTERRUPTED = 130
 #: Seconds the pool waits for stopped workers to checkpoint and give their runs back (``WQE_STOP_GRACE_SECONDS``).
-STOP_GRACE_S = float(os.environ.get("WQE_STOP_GRACE_SECONDS", "30"))
+STOP_GRACE_S = or_default(stop_grace_seconds, DEFAULT_STOP_GRACE_SECONDS)  # check_settings says why a bad one
 #: Seconds it waits for workers stopped at once to give their runs back, before it kills them.
 STOP_NOW_GRACE_S = 10.0
 log = logging.getLogger(__name__)

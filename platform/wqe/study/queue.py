@@ -22,7 +22,8 @@ from sqlalchemy.orm import Session
 from wqe.rl.config import PER_RUN_FIELDS
 from wqe.store.models import EpisodeReturn, Member, Run, Study, TestPoint, utcnow
 from wqe.study.errors import QueueError
-from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, env_number, lease_seconds, local_pid, or_default
+from wqe.study.lease import (LEASE_SECONDS, RUN_LEASE, env_number, lease_seconds, local_pid, or_default,
+                             stop_grace_seconds)
 from wqe.vocab import RunStatus
 
 __all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "check_settings", "claim", "claim_pack", "finish",
@@ -36,10 +37,11 @@ def max_attempts(environ: Mapping[str, str] | None = None) -> int:
 
 
 def check_settings(environ: Mapping[str, str] | None = None) -> None:
-    """Raise a ConfigError (one line, naming the variable) for a bad ``WQE_LEASE_SECONDS`` or ``WQE_MAX_ATTEMPTS``:
-    the command line calls it first, since importing falls back to the defaults."""
+    """Raise a ConfigError (one line, naming the variable) for a bad ``WQE_LEASE_SECONDS``, ``WQE_MAX_ATTEMPTS`` or
+    ``WQE_STOP_GRACE_SECONDS``: the command line calls it first, since importing falls back to the defaults."""
     lease_seconds(environ)
     max_attempts(environ)
+    stop_grace_seconds(environ)
 
 
 MAX_ATTEMPTS = or_default(max_attempts, DEFAULT_MAX_ATTEMPTS)  # check_settings says why, at the command line
