@@ -83,7 +83,7 @@ def test_paired_table_rows_are_paired_comparison():
         c = paired_comparison(perfs(), "swimmer", "online", "softmax_tderror", "average", unit)
         assert row == dict(env="swimmer", mode="online", a="softmax_tderror", b="average", unit=unit, n=n,
                            mean_a=c.est_a.mean, mean_b=c.est_b.mean, mean_diff=c.diff.mean, ci_low=c.diff.ci_low,
-                           ci_high=c.diff.ci_high)
+                           ci_high=c.diff.ci_high, sd_diff=c.sd_diff, p_value=c.p_value, p_holm=c.p_value)
 
 
 def final_rows(cells):

@@ -70,16 +70,19 @@ def test_env_units_change_nothing_where_every_reward_scale_is_one(tmp_path):
             assert trace[("two-scales", "softmax_tderror@env", i)] != trace[("two-scales", "softmax_tderror", i)]
         study = get_study(s, "u")
         # Eq. 11 compares the spec's set (Table 2's); the env-unit variant has tables of its own.
-        from wqe.analysis.tables import regret_table
+        from wqe.analysis.runs import load_performances
+        from wqe.analysis.regret import regret_stat_columns, regret_table
 
         cols, regret = export_table(s, study, "regret")
         env_cols, regret_env = export_table(s, study, "regret_env")
         _, final = export_table(s, study, "final")
-        assert cols == ["mode", "average", "softmax_tderror"]
-        assert env_cols == ["mode", "average", "softmax_tderror@env"]
-        assert regret == regret_table(final, ["online"], ["average", "softmax_tderror"])
-        assert regret_env == regret_table(final, ["online"], ["average", "softmax_tderror@env"])
-        assert all(sorted(r[c] for c in cols[1:]) in ([0.0, 2.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0])
+        perfs = load_performances(s, study)
+        assert cols == ["mode", "average", "softmax_tderror", *regret_stat_columns(["average", "softmax_tderror"])]
+        assert env_cols == ["mode", "average", "softmax_tderror@env",
+                            *regret_stat_columns(["average", "softmax_tderror@env"])]
+        assert regret == regret_table(final, ["online"], ["average", "softmax_tderror"], perfs)
+        assert regret_env == regret_table(final, ["online"], ["average", "softmax_tderror@env"], perfs)
+        assert all(sorted(r[c] for c in cols[1:3]) in ([0.0, 2.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0])
                    for r in regret)  # 2 cells, each 0 for its best and 1 for its worst
         assert export_table(s, get_study(s, "u"), "regret_groups_env")[1]
         _, paired = export_table(s, study, "paired")

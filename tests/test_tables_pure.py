@@ -87,14 +87,31 @@ def test_final_regret_and_paired_from_records_hand_computed():
                      ("three", "average"): 21.0, ("three", "softmax_tderror"): 25.0}
     # Eq. 11 per cell: three: average (25 - 21) / 4 = 1, softmax 0; one-scale: average 0, softmax (1 - 0) / 1 = 1
     (regret,) = tabs["regret"]
-    assert regret == {"mode": "online", "average": 1.0, "softmax_tderror": 1.0}
+    assert {k: regret[k] for k in ("mode", "average", "softmax_tderror")} == {"mode": "online", "average": 1.0,
+                                                                              "softmax_tderror": 1.0}
+    # The bootstrap: one-scale always has average 0, softmax 1. In three, resampled means are softmax 15 / 25 / 35
+    # and average 12 / 21 / 30 with chances 1/4, 1/2, 1/4 (never tied): softmax is ahead with chance
+    # 1/16 + 1/2 x 3/4 + 1/4 = 11/16. So the sums are average 1, softmax 1 (11/16: a tie, split) or average 0,
+    # softmax 2 (5/16): average's p_lowest 5/16 + 11/32 = 21/32, softmax's 11/32; intervals [0, 1] and [1, 2].
+    assert {k: regret[k] for k in ("average_ci_low", "average_ci_high", "softmax_tderror_ci_low",
+                                   "softmax_tderror_ci_high")} == {"average_ci_low": 0.0, "average_ci_high": 1.0,
+                                                                  "softmax_tderror_ci_low": 1.0,
+                                                                  "softmax_tderror_ci_high": 2.0}
+    # sd of the split indicator: sqrt(5/16 + 11/64 - (21/32)^2) / sqrt(2000) = 0.0052; 0.03 is 5.8 of them
+    assert regret["average_p_lowest"] == pytest.approx(21 / 32, abs=0.03)
+    assert regret["average_p_lowest"] + regret["softmax_tderror_p_lowest"] == pytest.approx(1.0)
     # paired by run (fixed groups): d = average - softmax = [1, 1, -3, -5] over (group, replicate); mean -1.5,
     # deviations 2.5 2.5 -1.5 -3.5, squares 27, var 9, sd 3, se 1.5, half 3.182446 x 1.5 = 4.773669
     (pair,) = tabs["paired"]
     assert (pair["a"], pair["b"], pair["unit"], pair["n"]) == ("average", "softmax_tderror", "run", 4)
     assert (pair["mean_a"], pair["mean_b"], pair["mean_diff"]) == pytest.approx((11.0, 12.5, -1.5))
     assert (pair["ci_low"], pair["ci_high"]) == pytest.approx((-6.273669, 3.273669), abs=1e-5)
-    assert export_rows(data, "regret") == (["mode", "average", "softmax_tderror"], tabs["regret"])
+    # t = -1.5 / 1.5 = -1 on 3 df: t3's cdf is 1/2 + (x / (1 + t^2 / 3) + atan x) / pi with x = t / sqrt 3, so
+    # P(|T| > 1) = 1 - 2 (0.4330127 + pi / 6) / pi = 0.3910022; one row: Holm changes nothing
+    assert (pair["sd_diff"], pair["p_value"], pair["p_holm"]) == pytest.approx((3.0, 0.3910022, 0.3910022), abs=1e-6)
+    assert export_rows(data, "regret") == (["mode", "average", "softmax_tderror", "average_ci_low", "average_ci_high",
+                                            "average_p_lowest", "softmax_tderror_ci_low", "softmax_tderror_ci_high",
+                                            "softmax_tderror_p_lowest"], tabs["regret"])
 
 
 def test_tuning_tables_from_records_hand_computed():
@@ -147,7 +164,7 @@ def test_the_computing_modules_never_load():
                 out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
         return out
 
-    for name in ("tables", "tuning", "series", "stats"):
+    for name in ("tables", "tuning", "series", "stats", "regret", "power"):
         bad = {m for m in imports(name) if m.split(".")[0] == "sqlalchemy" or m.split(".")[:2] == ["wqe", "store"]}
         assert not bad, f"analysis/{name}.py imports {bad}"
     assert not {m for m in imports("tables") if m.startswith("wqe.analysis.tuning")}

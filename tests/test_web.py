@@ -231,8 +231,15 @@ def test_real_browser(filled_db, tmp_path):
         with page.expect_download() as dl:
             page.click("#regret-csv")
         rows = list(csv.DictReader(open(dl.value.path())))
-        assert [r["mode"] for r in rows] == ["online"] and set(rows[0]) == {"mode", "average", "softmax_tderror"}
+        stats = {f"{a}_{s}" for a in ("average", "softmax_tderror") for s in ("ci_low", "ci_high", "p_lowest")}
+        assert [r["mode"] for r in rows] == ["online"] and set(rows[0]) == {"mode", "average", "softmax_tderror", *stats}
         assert sorted(float(rows[0][a]) for a in ("average", "softmax_tderror")) in ([0.0, 1.0], [0.0, 0.0])
+        assert float(rows[0]["average_p_lowest"]) + float(rows[0]["softmax_tderror_p_lowest"]) == pytest.approx(1.0)
+        # The heatmap has one column per aggregation, not one per bootstrap statistic; no best single, no
+        # equivalence section.
+        page.wait_for_function("() => document.querySelectorAll('#regret-groups-online .hm').length == 1")
+        assert page.evaluate("() => document.querySelector('#regret-groups-online').data[0].x.length") == 2
+        assert page.locator("#equivalence-section").is_hidden()
 
         page.click("#runs tbody tr a")
         page.wait_for_function("() => document.querySelectorAll('#returns-plot .scatterlayer .trace').length == 2")
@@ -360,8 +367,11 @@ def test_empty_study_says_nothing_is_finished(states):
         ("g2", "softmax_tderror", 2, 0, 2)]
     t = states.get("/api/studies/empty/tables").json()
     assert t["final"] == [] and t["paired"] == [] and t["regret_groups"] == []
-    assert t["regret"] == [{"mode": "online", "average": None, "softmax_tderror": None}]  # unknown, not 0
-    assert t["columns"]["regret_groups"] == ["env", "group", "mode", "average", "softmax_tderror"]
+    stats = [f"{a}_{s}" for a in ("average", "softmax_tderror") for s in ("ci_low", "ci_high", "p_lowest")]
+    assert t["regret"] == [{"mode": "online", "average": None, "softmax_tderror": None,
+                            **dict.fromkeys(stats)}]  # unknown, not 0
+    assert t["columns"]["regret_groups"] == ["env", "group", "mode", "average", "softmax_tderror", *stats]
+    assert t["equivalence"] == []
     assert all(c["runs"] == 0 and c["step"] == [] for c in states.get("/api/studies/empty/curves").json())
     ens = d["ensembles"][0]["id"]
     w = states.get("/api/studies/empty/weights", params={"ensemble_id": ens, "aggregation": "average",
@@ -389,10 +399,15 @@ def test_partial_study_says_which_cells_have_how_many_runs(states):
     assert final[("g2", "average")]["n"] == 1 and final[("g2", "average")]["ci_low"] is None
     assert ("g2", "softmax_tderror") not in final  # no finished run
     # Eq. 11 in g1: max 6 (softmax_tderror), min 2 (average): average |(6 - 2) / (6 - 2)| = 1; g2 lacks one
+    # The bootstrap: g1's resampled means are average 1, 2 or 3 and softmax_tderror 5, 6 or 7, so every replicate
+    # ranks them as the runs do: intervals [1, 1] and [0, 0], softmax_tderror lowest in all of them.
+    g1 = {"average_ci_low": 1.0, "average_ci_high": 1.0, "average_p_lowest": 0.0, "softmax_tderror_ci_low": 0.0,
+          "softmax_tderror_ci_high": 0.0, "softmax_tderror_p_lowest": 1.0}
     assert t["regret_groups"] == [
-        {"env": "pendulum", "group": "g1", "mode": "online", "average": 1.0, "softmax_tderror": 0.0},
-        {"env": "pendulum", "group": "g2", "mode": "online", "average": None, "softmax_tderror": None}]
-    assert t["regret"] == [{"mode": "online", "average": 1.0, "softmax_tderror": 0.0}]
+        {"env": "pendulum", "group": "g1", "mode": "online", "average": 1.0, "softmax_tderror": 0.0, **g1},
+        {"env": "pendulum", "group": "g2", "mode": "online", "average": None, "softmax_tderror": None,
+         **dict.fromkeys(g1)}]
+    assert t["regret"] == [{"mode": "online", "average": 1.0, "softmax_tderror": 0.0, **g1}]
     # paired by run (inline groups): g1's seeds 0 and 1: 1 - 5 = -4, 3 - 7 = -4
     assert [(r["unit"], r["n"], r["mean_diff"], r["ci_low"], r["ci_high"]) for r in t["paired"]] == [
         ("run", 2, -4.0, -4.0, -4.0)]
@@ -400,8 +415,10 @@ def test_partial_study_says_which_cells_have_how_many_runs(states):
     assert curves == {("g1", "average"): 2, ("g1", "softmax_tderror"): 2, ("g2", "average"): 1,
                       ("g2", "softmax_tderror"): 1}  # the running run's first test counts
     rows = list(csv.DictReader(io.StringIO(states.get("/api/studies/partial/tables/regret_groups.csv").text)))
-    assert rows == [{"env": "pendulum", "group": "g1", "mode": "online", "average": "1.0", "softmax_tderror": "0.0"},
-                    {"env": "pendulum", "group": "g2", "mode": "online", "average": "", "softmax_tderror": ""}]
+    assert rows == [{"env": "pendulum", "group": "g1", "mode": "online", "average": "1.0", "softmax_tderror": "0.0",
+                     **{k: str(v) for k, v in g1.items()}},
+                    {"env": "pendulum", "group": "g2", "mode": "online", "average": "", "softmax_tderror": "",
+                     **dict.fromkeys(g1, "")}]
 
 
 def test_pairs_endpoint_is_the_paired_table(states, client):

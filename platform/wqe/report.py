@@ -107,10 +107,11 @@ def write_report(session: Session, study: Study, out: Path) -> list[Path]:
 
 
 def report_tables(data: StudyRecords) -> dict[str, Table]:
-    """The tables a report holds: the summary tables, and those the study's design has (env-unit regret,
-    pairs within groups, credit, tuning)."""
+    """The tables a report holds: the summary tables, and those the study's design has (equivalence with a best
+    single member, env-unit regret, pairs within groups, credit, tuning)."""
     spec, aggs = data.spec, data.spec.aggregation_labels()
-    names = list(SUMMARY_TABLES) + (["regret_env", "regret_groups_env"] if spec.has_env_td else []) + \
+    names = [n for n in SUMMARY_TABLES if n != "equivalence" or spec.best_single] + \
+        (["regret_env", "regret_groups_env"] if spec.has_env_td else []) + \
         (["paired_groups"] if pair_unit(spec) == "run" else []) + \
         (["credit"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in aggs) else []) + \
         (["tuning", "trials"] if spec.is_tuning else [])
@@ -175,15 +176,23 @@ def write_loaded_report(report: ReportInput, out: Path) -> list[Path]:
     return written
 
 
-CAPTIONS = {"regret": "Average relative regret (Eq. 11, Table 2)", "final": "Final performance (95% CI)",
+CAPTIONS = {"regret": "Average relative regret (Eq. 11, Table 2), with each sum's bootstrap 95% CI and p_lowest, "
+                      "its chance of the lowest regret when runs are resampled within cells",
+            "final": "Final performance (95% CI)",
             "regret_env": "Average relative regret, weighted aggregations with TD errors in env units",
-            "paired": "Paired differences", "robust": "IQM and probability of improvement",
-            "regret_groups": "Regret per env and group", "tuning": "Tuning curves and comparisons",
+            "paired": "Paired differences (p_value: paired t-test; p_holm: Holm over the table's rows)",
+            "paired_groups": "Paired differences within each group (p_holm: Holm over the table's rows)",
+            "equivalence": "Each ensemble against the best single member: Welch difference, TOST at the margin "
+                           "(equivalent: the 90% CI inside +-margin; else better or worse: the 95% CI excludes 0; else "
+                           "inconclusive)",
+            "robust": "IQM and probability of improvement",
+            "regret_groups": "Regret per env and group (bootstrap 95% CI and p_lowest per cell)",
+            "tuning": "Tuning curves and comparisons",
             "trials": "Tuning trials",
             "credit": "Where W puts the credit: final W and test-action shares of the good members and of the "
                       "smallest reward scale"}
 #: The tables the index shows inline, in this order (the others are linked).
-INDEX_TABLES = ("regret", "regret_env", "final", "paired", "robust", "regret_groups", "credit", "tuning")
+INDEX_TABLES = ("regret", "regret_env", "final", "paired", "equivalence", "robust", "regret_groups", "credit", "tuning")
 
 
 def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> str:
@@ -199,7 +208,7 @@ def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> st
         if name in tabs:
             lines += [f"## {CAPTIONS[name]}", "", markdown_table(*tabs[name]), ""]
     if "paired_groups" in tabs:
-        lines += ["Paired differences within each group: [tables/paired_groups.md](tables/paired_groups.md).", ""]
+        lines += [f"{CAPTIONS['paired_groups']}: [tables/paired_groups.md](tables/paired_groups.md).", ""]
     if "trials" in tabs:
         lines += ["Trials with their hyperparameters: [tables/trials.csv](tables/trials.csv).", ""]
     lines += ["## Figures", ""]

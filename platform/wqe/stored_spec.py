@@ -31,6 +31,12 @@ def _per_env(value: Any, envs: tuple[str, ...]) -> Mapping[str, int]:
     return MappingProxyType({e: int(n) for e, n in per_env.items()})
 
 
+def _margins(value: Any, envs: tuple[str, ...]) -> Mapping[str, Optional[float]]:
+    """``equivalence_margin`` per env: one number for every env, a table per env, or none (None each)."""
+    per_env = dict(value) if isinstance(value, Mapping) else {e: value for e in envs}
+    return MappingProxyType({e: None if per_env.get(e) is None else float(per_env[e]) for e in envs})
+
+
 @dataclass(frozen=True)
 class StoredTuning:
     """A tuning study's ``[tuning]`` table (:class:`wqe.study.spec.TuningSpec`)."""
@@ -68,6 +74,9 @@ class StoredSpec:
     metric_window: int
     td_units: tuple[str, ...]
     best_single: bool
+    #: The equivalence test's margin per env in return units; None: the default (a fraction of the best single's
+    #: mean, :data:`wqe.analysis.tables.EQUIVALENCE_FRACTION`).
+    equivalence_margin: Mapping[str, Optional[float]]
     tuning: Optional[StoredTuning]
 
     @classmethod
@@ -81,6 +90,7 @@ class StoredSpec:
                    metric_window=int(d.get("metric_window", METRIC_WINDOW)),
                    td_units=(units,) if isinstance(units, str) else tuple(units),
                    best_single=bool(d.get("best_single", False)),
+                   equivalence_margin=_margins(d.get("equivalence_margin"), envs),
                    tuning=StoredTuning.from_dict(d["tuning"]) if d.get("tuning") else None)
 
     @classmethod

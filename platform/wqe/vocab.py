@@ -31,6 +31,8 @@ MODES: tuple[str, ...] = get_args(Mode)
 #: Group names: a random study's drawn ensembles are ``random-K``; a tuning study's trials are in group
 #: ``tune-TUNER`` and the retrains of each stream's pick in ``best-TUNER``.
 RANDOM_PREFIX = "random-"
+#: The group of the final table's rows that pool every random ensemble of an env (the paper's Swimmer numbers).
+RANDOM_POOL = "random"
 TRIAL_PREFIX, BEST_PREFIX = "tune-", "best-"
 TUNING_PREFIXES: tuple[str, ...] = (TRIAL_PREFIX, BEST_PREFIX)
 #: A tuning run's role (``tuning_runs.role``): a trial Optuna asked for, or a retrain of a stream's best trial.

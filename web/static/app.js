@@ -45,6 +45,8 @@ const wqe = (() => {
     for (const r of rows) body.appendChild(row(columns.map((c) => format ? format(c, r[c]) : r[c])));
     table.appendChild(body);
   };
+  // A regret table's point columns (one per aggregation), without each one's bootstrap interval and p_lowest.
+  const pointColumns = (cols) => cols.filter((c) => !/_(ci_low|ci_high|p_lowest)$/.test(c));
   const num = (c, v) => (typeof v === "number" && !Number.isInteger(v)) ? fmt(v, 3) : (v === null ? "-" : v);
   const setOptions = (select, values, keep) => {
     const old = select.value;
@@ -122,11 +124,12 @@ const wqe = (() => {
     const detail = await api(base);
     document.getElementById("title").textContent = `Study ${detail.summary.name}`;
     document.getElementById("description").textContent = detail.summary.description;
-    for (const t of ["regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups", "robust",
-      "credit", "curves", "weights", "tuning", "trials"])
+    for (const t of ["regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups",
+      "equivalence", "robust", "credit", "curves", "weights", "tuning", "trials"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;
     // A study running both TD units also has Table 2 with the weighted aggregations in env units.
     document.getElementById("env-td-links").hidden = !detail.aggregations.some((a) => a.endsWith("@env"));
+    document.getElementById("equivalence-section").hidden = !detail.spec.best_single;
     document.getElementById("runs-csv").href = `${base}/runs.csv`;
     const state = { detail, running: true };
     const cells = () => state.detail.cells;
@@ -210,7 +213,7 @@ const wqe = (() => {
       const none = all.done === 0 ? noRunsYet(all) : null;
       // Regret (Table 2) counts a cell once every aggregation has finished runs in it (Eq. 11 compares the
       // spec's aggregations: its columns, not the env-unit TD variants).
-      const regretAggs = t.columns.regret.slice(1);
+      const regretAggs = pointColumns(t.columns.regret.slice(1));
       const complete = (r) => regretAggs.every((a) => r[a] !== null && r[a] !== undefined);
       const regretNote = none
         ? `${none} Regret needs every aggregation's finished runs in an env × group cell.`
@@ -227,6 +230,10 @@ const wqe = (() => {
       const noPairs = none || (t.paired.length ? null
         : "No pairs yet: a pair needs finished runs of both aggregations on the same ensemble and seed.");
       if (!note($("paired"), noPairs, true)) fillTable($("paired"), t.columns.paired, t.paired, num);
+      const noEquivalence = none || (t.equivalence.length ? null
+        : "No comparison yet: it needs finished runs of the best single member and of an ensemble cell.");
+      if (!note($("equivalence"), noEquivalence, true))
+        fillTable($("equivalence"), t.columns.equivalence, t.equivalence, num);
       renderFinalPlots(t.final, all);
     };
 
@@ -236,7 +243,7 @@ const wqe = (() => {
       const box = $("regret-groups-plots");
       const rows = t.regret_groups;
       // analysis.tables.regret_groups_table: a row is all numbers, or all null while the cell misses an aggregation.
-      const regretAggs = t.columns.regret_groups.slice(3);
+      const regretAggs = pointColumns(t.columns.regret_groups.slice(3));
       const complete = (r) => regretAggs.every((a) => r[a] !== null && r[a] !== undefined);
       const msg = none ? `${none} Each row needs finished runs of every aggregation in its env × group.`
         : !rows.some(complete) ? "No env × group cell has finished runs of every aggregation yet." : null;

@@ -19,17 +19,19 @@ from sqlalchemy.orm import Session
 from wqe.analysis import tables, tuning
 from wqe.analysis.runs import (DONE, RunQuery, StudyRecords, iter_episodes, iter_points, load_ensembles,
                                load_performances, load_runs, load_study, run_performances)
-from wqe.analysis.tables import (CREDIT_COLUMNS, CURVE_COLUMNS, FINAL_COLUMNS, PAIRED_COLUMNS, PAIRED_GROUP_COLUMNS,
-                                 ROBUST_COLUMNS, SUMMARY_TABLES, WEIGHT_COLUMNS, regret_aggregations)
+from wqe.analysis.regret import regret_stat_columns
+from wqe.analysis.tables import (CREDIT_COLUMNS, CURVE_COLUMNS, EQUIVALENCE_COLUMNS, FINAL_COLUMNS, PAIRED_COLUMNS,
+                                 PAIRED_GROUP_COLUMNS, ROBUST_COLUMNS, SUMMARY_TABLES, WEIGHT_COLUMNS,
+                                 regret_aggregations)
 from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
 from wqe.store.models import Study
 from wqe.stored_spec import StoredSpec
 
-EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups", "robust",
-           "credit", "curves", "weights", "tuning", "trials")
+EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups",
+           "equivalence", "robust", "credit", "curves", "weights", "tuning", "trials")
 #: The tables computed from the done runs' performances alone (:func:`wqe.analysis.tables.summary_tables`).
 PERFORMANCE_TABLES = ("final", "regret", "regret_groups", "regret_env", "regret_groups_env", "paired",
-                      "paired_groups", "robust")
+                      "paired_groups", "equivalence", "robust")
 Table = tuple[list[str], list[dict[str, Any]]]
 #: The long tables (a row per test point or episode, per member): streamed from the store in chunks.
 STREAMED = ("curves", "weights")
@@ -43,10 +45,12 @@ CSV_CHUNK_ROWS = 1000
 
 
 def table_columns(spec: StoredSpec, table: str) -> list[str]:
-    """The columns of one exportable table of a study (regret tables have one per aggregation)."""
+    """The columns of one exportable table of a study (regret tables have one per aggregation, then each one's
+    bootstrap interval and p_lowest)."""
     plain, env = regret_aggregations(spec), regret_aggregations(spec, True)
+    plain, env = [*plain, *regret_stat_columns(plain)], [*env, *regret_stat_columns(env)]
     columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS,
-               "paired_groups": PAIRED_GROUP_COLUMNS, "credit": CREDIT_COLUMNS,
+               "paired_groups": PAIRED_GROUP_COLUMNS, "equivalence": EQUIVALENCE_COLUMNS, "credit": CREDIT_COLUMNS,
                "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
                "regret": ["mode", *plain], "regret_groups": ["env", "group", "mode", *plain],
                "regret_env": ["mode", *env], "regret_groups_env": ["env", "group", "mode", *env]}

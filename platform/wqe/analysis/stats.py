@@ -4,7 +4,13 @@
   with few runs the t quantile is honest where 1.96 is not).
 - :func:`cell_regret`: Eq. 11's relative regret within each (env, group) cell; :func:`relative_regret`
   sums it over envs and groups (Table 2).
-- :func:`paired_difference`: mean and CI of per-ensemble differences between two aggregations.
+- :func:`paired_difference`: mean and CI of per-ensemble differences between two aggregations;
+  :func:`t_test_p`: the two-sided p-value of the paired t-test behind that interval; :func:`holm`:
+  Holm-Bonferroni adjusted p-values over one family.
+- :func:`tost_welch`: an ensemble against the best single member, Welch's unpaired difference with Schuirmann's
+  two one-sided tests (TOST) at an equivalence margin, and a verdict.
+- :func:`regret_replicates`: Eq. 11 per cell under a bootstrap of runs within each aggregation's cell;
+  :func:`lowest_share`: each aggregation's share of the replicates where it has the lowest regret.
 - :func:`iqm`, :func:`stratified_bootstrap_ci`, :func:`probability_of_improvement`: rliable's aggregates
   (Agarwal et al., 2021).
 """
@@ -12,7 +18,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Mapping, Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 from scipy import stats as sps
@@ -86,6 +92,123 @@ def paired_difference(a: Sequence[float], b: Sequence[float], level: float = 0.9
     if x.shape != y.shape:
         raise ValueError(f"paired samples differ in length: {x.shape} vs {y.shape}")
     return mean_ci(x - y, level)
+
+
+def t_test_p(x: Sequence[float]) -> float:
+    """Two-sided p-value of Student's one-sample t-test of mean 0 over the finite values: with paired
+    differences, the paired t-test whose 95% interval :func:`paired_difference` gives (p < 0.05 exactly when
+    that interval excludes 0). NaN below two values, or when every difference is 0."""
+    a = np.asarray(x, dtype=float)
+    a = a[np.isfinite(a)]
+    if a.size < 2:
+        return float("nan")
+    m, sd = float(a.mean()), float(a.std(ddof=1))
+    if sd == 0:  # every difference the same: certain unless that difference is 0
+        return float("nan") if m == 0 else 0.0
+    return float(2 * sps.t.sf(abs(m) / (sd / np.sqrt(a.size)), a.size - 1))
+
+
+def holm(p: Sequence[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values of one family (Holm 1979), in the input's order.
+
+    The i-th smallest of m p-values becomes ``max_{j <= i} min(1, (m - j + 1) p_(j))``: rejecting every
+    hypothesis whose adjusted p is at most alpha is Holm's step-down procedure, which keeps the probability of
+    any false rejection in the family at most alpha. A NaN p-value (no test) is no member of the family and
+    stays NaN.
+    """
+    a = [float(v) for v in p]
+    order = sorted((i for i, v in enumerate(a) if np.isfinite(v)), key=lambda i: a[i])
+    out = [float("nan")] * len(a)
+    running = 0.0
+    for j, i in enumerate(order):  # j = 0 is the smallest: multiplier m
+        running = max(running, min(1.0, (len(order) - j) * a[i]))
+        out[i] = running
+    return out
+
+
+#: The verdicts of :func:`tost_welch`.
+VERDICTS = ("equivalent", "better", "worse", "inconclusive")
+
+
+@dataclass(frozen=True)
+class Equivalence:
+    """x against y: Welch's difference of means with its 1 - 2 alpha and 1 - alpha intervals, the TOST p-value
+    at ``margin``, the two-sided p-value of no difference, and the verdict (:data:`VERDICTS`)."""
+
+    n_x: int
+    n_y: int
+    diff: float
+    margin: float
+    ci90_low: float
+    ci90_high: float
+    ci_low: float
+    ci_high: float
+    p_tost: float
+    p_value: float
+    verdict: str
+
+
+def tost_welch(x: Sequence[float], y: Sequence[float], margin: float, alpha: float = 0.05) -> Equivalence:
+    """Is mean(x) - mean(y) within ``margin`` of 0? Two one-sided Welch t-tests (Schuirmann 1987; Lakens 2017).
+
+    d = mean(x) - mean(y) with Welch's standard error and Welch-Satterthwaite degrees of freedom (unequal
+    variances, unpaired samples). TOST rejects both H0: d <= -margin and H0: d >= +margin at ``alpha``
+    (p_tost, the larger of the two p-values, below alpha): exactly when the 1 - 2 alpha (90%) interval lies
+    inside (-margin, +margin). Verdict: ``equivalent`` if TOST rejects (whether or not d also differs from 0: a
+    difference smaller than the margin is what equivalence means); else ``better`` or ``worse`` if the
+    two-sided Welch test rejects d = 0 at alpha (the 1 - alpha interval above or below 0); else
+    ``inconclusive``, which an interval that includes 0 but reaches past a margin is (no evidence of a
+    difference is no evidence of equivalence). Fewer than two finite values on a side: inconclusive, NaN numbers.
+    """
+    a, b = (np.asarray(v, dtype=float) for v in (x, y))
+    a, b = a[np.isfinite(a)], b[np.isfinite(b)]
+    nan = float("nan")
+    if a.size < 2 or b.size < 2 or not np.isfinite(margin):
+        return Equivalence(int(a.size), int(b.size), float(a.mean()) - float(b.mean()) if a.size and b.size else nan,
+                           float(margin), nan, nan, nan, nan, nan, nan, "inconclusive")
+    d = float(a.mean() - b.mean())
+    va, vb = float(a.var(ddof=1)) / a.size, float(b.var(ddof=1)) / b.size
+    se = np.sqrt(va + vb)
+    # Welch-Satterthwaite; no spread at all on either side: the difference is known, the normal limit.
+    df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1)) if se > 0 else np.inf
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p_lower = float(sps.t.sf(np.divide(d + margin, se), df))  # H0: d <= -margin
+        p_upper = float(sps.t.cdf(np.divide(d - margin, se), df))  # H0: d >= +margin
+        p_value = float(2 * sps.t.sf(np.divide(abs(d), se), df))
+    h90, h95 = float(sps.t.ppf(1 - alpha, df) * se), float(sps.t.ppf(1 - alpha / 2, df) * se)
+    p_tost = max(p_lower, p_upper)
+    verdict = ("equivalent" if p_tost < alpha else ("better" if d > 0 else "worse") if p_value < alpha
+               else "inconclusive")
+    return Equivalence(int(a.size), int(b.size), d, float(margin), d - h90, d + h90, d - h95, d + h95, p_tost,
+                       p_value, verdict)
+
+
+def regret_replicates(runs: Mapping[str, Sequence[float]], aggregations: Sequence[str], reps: int,
+                      rng: np.random.Generator) -> Optional[np.ndarray]:
+    """Eq. 11 within one cell under ``reps`` bootstrap replicates, shape (reps, len(aggregations)).
+
+    ``runs[aggregation]`` holds the performances of the cell's runs under that aggregation. Each replicate
+    resamples every aggregation's finite runs with replacement (as many as it has, independently of the
+    others), takes their means and applies :func:`cell_regret`'s formula to them: a cell's regret as it might
+    have come out with other runs. Drawn in ``aggregations`` order from ``rng``; None when an aggregation has
+    no finite run (an incomplete cell, which Eq. 11 skips).
+    """
+    vals = [np.asarray(runs.get(k, ()), dtype=float) for k in aggregations]
+    vals = [v[np.isfinite(v)] for v in vals]
+    if not vals or any(v.size == 0 for v in vals):
+        return None
+    means = np.stack([v[rng.integers(0, v.size, (reps, v.size))].mean(axis=1) for v in vals], axis=1)
+    hi, lo = means.max(axis=1, keepdims=True), means.min(axis=1, keepdims=True)
+    span = hi - lo
+    return np.where(span > 0, np.abs(hi - means) / np.where(span > 0, span, 1.0), 0.0)
+
+
+def lowest_share(replicates: np.ndarray) -> np.ndarray:
+    """Per column (aggregation), the share of rows (replicates) where it has the lowest value; a tie splits
+    its row equally among the tied columns (within 1e-9, rounding), so the shares sum to 1."""
+    low = replicates.min(axis=1, keepdims=True)
+    tied = np.isclose(replicates, low, rtol=0.0, atol=1e-9)
+    return (tied / tied.sum(axis=1, keepdims=True)).mean(axis=0)
 
 
 def iqm(x: Sequence[float]) -> float:

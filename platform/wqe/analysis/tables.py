@@ -6,16 +6,22 @@ Column names are stable (they are the CSV exports' headers):
   the study, since a single member acts the same in both modes. Random-ensemble studies add rows with group
   ``random``: every run of every random ensemble pooled (the paper's Swimmer numbers).
 - ``regret``: mode, then one column per aggregation of the spec (Eq. 11 summed over envs and groups), one row
-  per mode. ``regret_env`` / ``regret_groups_env`` (studies with ``td_units = ["scaled", "env"]``, else empty):
+  per mode, then per aggregation ``AGG_ci_low``, ``AGG_ci_high`` (the sum's 95% percentile bootstrap interval)
+  and ``AGG_p_lowest`` (the share of bootstrap replicates where it has the lowest regret), resampling runs
+  within each (env, group, aggregation, mode) cell (:mod:`wqe.analysis.regret`). ``regret_env`` / ``regret_groups_env`` (studies with ``td_units = ["scaled", "env"]``, else empty):
   the same with the weighted aggregations in their env-unit variants, Eq. 11 normalised over that set.
 - ``regret_groups``: env, group, mode, then one column per aggregation: Eq. 11 within that one (env, group)
   cell, so each ``regret`` row is the sum of its mode's ``regret_groups`` rows (empty where a cell is missing
-  an aggregation).
-- ``paired``: env, mode, a, b, unit, n, mean_a, mean_b, mean_diff, ci_low, ci_high: differences a - b over
-  matched units (:func:`paired_comparison`, which the dashboard's paired chart also shows).
-- ``paired_groups``: env, group, mode, a, b, unit, n, mean_a, mean_b, mean_diff, ci_low, ci_high: ``paired``
-  within each group (matched runs of one fixed group; not for random-ensemble studies, whose groups hold one
-  ensemble each).
+  an aggregation); the same interval and p_lowest columns, for that cell's regret.
+- ``paired``: env, mode, a, b, unit, n, mean_a, mean_b, mean_diff, ci_low, ci_high, sd_diff, p_value, p_holm:
+  differences a - b over matched units (:func:`paired_comparison`, which the dashboard's paired chart also
+  shows); p_value is the paired t-test behind the interval, p_holm Holm's adjustment over every row of the table.
+- ``paired_groups``: env, group, mode, then ``paired``'s columns from a: ``paired`` within each group (matched
+  runs of one fixed group; not for random-ensemble studies, whose groups hold one ensemble each); p_holm over
+  every row of this table.
+- ``equivalence``: env, group, aggregation, mode, n, mean, n_best, mean_best, diff, margin, margin_source,
+  ci90_low, ci90_high, ci_low, ci_high, p_tost, p_value, verdict: each ensemble cell against the best single
+  member's runs (:func:`equivalence_table`; empty without ``best_single``).
 - ``credit``: env, group, aggregation, mode, n, members, good, uniform_good, w_good, w_good_ci_low,
   w_good_ci_high, choice_good, min_scale, w_min_scale, w_min_scale_ci_low, w_min_scale_ci_high, choice_min_scale:
   where the weighted aggregations put their credit (:func:`credit_table`).
@@ -36,27 +42,36 @@ none opens a session or runs a query. Loading them, the export registry and CSV 
 from __future__ import annotations
 
 import math
+import statistics
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any, Iterator, Literal, Mapping, Optional, Sequence
 
+from wqe.analysis.regret import regret_groups_table, regret_table
 from wqe.analysis.runs import EnsembleRecord, EpisodeRecord, PointRecord, RunPerf, RunRecord, StudyRecords
-from wqe.analysis.stats import (Estimate, cell_regret, mean_ci, paired_difference, probability_of_improvement,
-                                relative_regret, stratified_bootstrap_ci)
+from wqe.analysis.stats import (Estimate, holm, mean_ci, paired_difference, probability_of_improvement,
+                                stratified_bootstrap_ci, t_test_p, tost_welch)
 from wqe.measure import performance_window
 from wqe.stored_spec import StoredSpec
-from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, WEIGHTED_STRATEGIES, RunStatus, strategy_of
+from wqe.vocab import (BEST_SINGLE, ENV_TD, RANDOM_POOL, RANDOM_PREFIX, WEIGHTED_STRATEGIES, RunStatus,
+                       strategy_of)
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_GROUP_COLUMNS = ["env", "group", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low",
-                        "ci_high"]
+                        "ci_high", "sd_diff", "p_value", "p_holm"]
 CREDIT_COLUMNS = ["env", "group", "aggregation", "mode", "n", "members", "good", "uniform_good", "w_good", "w_good_ci_low",
                   "w_good_ci_high", "choice_good", "min_scale", "w_min_scale", "w_min_scale_ci_low",
                   "w_min_scale_ci_high", "choice_min_scale"]
-PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high"]
+PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high", "sd_diff",
+                  "p_value", "p_holm"]
+EQUIVALENCE_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "n_best", "mean_best", "diff", "margin",
+                       "margin_source", "ci90_low", "ci90_high", "ci_low", "ci_high", "p_tost", "p_value", "verdict"]
+#: The equivalence margin where the spec gives none: this fraction of |the best single member's mean| in the env.
+EQUIVALENCE_FRACTION = 0.1
+#: The level of the equivalence tests (TOST: a 90% interval inside the margin) and of better / worse (95%).
+EQUIVALENCE_ALPHA = 0.05
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
-RANDOM_POOL = "random"  # the group name of the pooled random-ensemble rows
 WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "algo", "weight", "choices",
                   "mean_abs_td"]
 
@@ -81,38 +96,6 @@ def final_table(perfs: list[RunPerf], modes: list[str]) -> list[dict[str, Any]]:
     return rows
 
 
-def _cell_means(final: list[dict[str, Any]], mode: str) -> dict[tuple[str, str], dict[str, float]]:
-    """``{(env, group): {aggregation: mean}}`` of one mode's final rows (best single and the random pool left out)."""
-    perf: dict[tuple[str, str], dict[str, float]] = defaultdict(dict)
-    for r in final:
-        if r["mode"] == mode and r["aggregation"] != BEST_SINGLE and r["group"] != RANDOM_POOL:
-            perf[(r["env"], r["group"])][r["aggregation"]] = r["mean"]
-    return perf
-
-
-def regret_table(final: list[dict[str, Any]], modes: list[str], aggregations: list[str]) -> list[dict[str, Any]]:
-    """Table 2: average relative regret (Eq. 11) per training mode and aggregation (best-single excluded).
-
-    A cell counts once every one of ``aggregations`` has finished runs in it; with no such cell yet a mode's
-    regret is NaN (unknown) rather than 0.
-    """
-    rows = []
-    for mode in modes:
-        reg = relative_regret(_cell_means(final, mode), aggregations)
-        rows.append({"mode": mode, **{a: reg.get(a, float("nan")) for a in aggregations}})
-    return rows
-
-
-def regret_groups_table(final: list[dict[str, Any]], modes: list[str],
-                        aggregations: list[str]) -> list[dict[str, Any]]:
-    """Eq. 11 per (env, group, mode) cell, a column per aggregation: the terms that :func:`regret_table` sums."""
-    rows = []
-    for mode in modes:
-        for (env, group), reg in sorted(cell_regret(_cell_means(final, mode), aggregations).items()):
-            rows.append({"env": env, "group": group, "mode": mode, **reg})
-    return sorted(rows, key=lambda r: (r["env"], r["group"], modes.index(r["mode"])))
-
-
 PairUnit = Literal["ensemble", "run"]
 
 
@@ -129,7 +112,8 @@ class PairPoint:
 
 @dataclass
 class Paired:
-    """Aggregations a and b compared on the same units: the points, each side's mean and the paired a - b."""
+    """Aggregations a and b compared on the same units: the points, each side's mean, the paired a - b with
+    the standard deviation of the differences and the paired t-test's two-sided p-value."""
 
     env: str
     mode: str
@@ -140,6 +124,8 @@ class Paired:
     est_a: Estimate
     est_b: Estimate
     diff: Estimate
+    sd_diff: float
+    p_value: float
 
 
 def pair_unit(spec: StoredSpec) -> PairUnit:
@@ -177,13 +163,27 @@ def paired_comparison(perfs: list[RunPerf], env: str, mode: str, a: str, b: str,
         points = [PairPoint(g, None, len(ks), sum(xa[k] for k in ks) / len(ks), sum(xb[k] for k in ks) / len(ks))
                   for g, ks in sorted(by.items())]
     pa, pb = [p.a for p in points], [p.b for p in points]
+    d = [x - y for x, y in zip(pa, pb)]
     return Paired(env, mode, a, b, unit, points, mean_ci(pa), mean_ci(pb),
-                  paired_difference(pa, pb) if points else mean_ci([]))
+                  paired_difference(pa, pb) if points else mean_ci([]),
+                  statistics.stdev(d) if len(d) > 1 else float("nan"), t_test_p(d))
+
+
+def with_holm(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows with ``p_holm``: Holm's adjustment of their ``p_value`` over all of them, one family."""
+    return [{**r, "p_holm": p} for r, p in zip(rows, holm([r["p_value"] for r in rows]))]
 
 
 def paired_table(perfs: list[RunPerf], aggregations: list[str],
                  unit: Optional[PairUnit] = None) -> list[dict[str, Any]]:
-    """Per env and mode, for each pair of aggregations: :func:`paired_comparison`'s mean difference and CI."""
+    """Per env and mode, for each pair of aggregations: :func:`paired_comparison`'s mean difference, CI and
+    paired t-test, and Holm's adjustment over every row (:func:`with_holm`)."""
+    return with_holm(paired_rows(perfs, aggregations, unit))
+
+
+def paired_rows(perfs: list[RunPerf], aggregations: list[str],
+                unit: Optional[PairUnit] = None) -> list[dict[str, Any]]:
+    """:func:`paired_table`'s rows before the Holm column."""
     rows = []
     envs_modes = sorted({(p.env, p.mode) for p in perfs if p.aggregation != BEST_SINGLE})
     for env, mode in envs_modes:
@@ -194,20 +194,56 @@ def paired_table(perfs: list[RunPerf], aggregations: list[str],
                     continue
                 rows.append(dict(env=env, mode=mode, a=a, b=b, unit=c.unit, n=c.diff.n, mean_a=c.est_a.mean,
                                  mean_b=c.est_b.mean, mean_diff=c.diff.mean, ci_low=c.diff.ci_low,
-                                 ci_high=c.diff.ci_high))
+                                 ci_high=c.diff.ci_high, sd_diff=c.sd_diff, p_value=c.p_value))
     return rows
 
 
 def paired_groups_table(perfs: list[RunPerf], aggregations: list[str]) -> list[dict[str, Any]]:
-    """:func:`paired_table` within each (env, group): matched runs (same group, same seed) of one fixed group."""
+    """:func:`paired_table` within each (env, group): matched runs (same group, same seed) of one fixed group;
+    Holm's family is every row of this table (all envs, groups and modes)."""
     rows = []
     for group in sorted({p.group for p in perfs if p.aggregation != BEST_SINGLE and not p.group.startswith(RANDOM_PREFIX)}):
-        for r in paired_table([p for p in perfs if p.group == group], aggregations, "run"):
+        for r in paired_rows([p for p in perfs if p.group == group], aggregations, "run"):
             rows.append({"env": r["env"], "group": group, **{k: v for k, v in r.items() if k != "env"}})
-    return sorted(rows, key=lambda r: (r["env"], r["group"], r["mode"]))
+    return with_holm(sorted(rows, key=lambda r: (r["env"], r["group"], r["mode"])))
 
 
 CreditKey = tuple[str, str, str, str]  # env, group, aggregation, mode
+
+
+def equivalence_table(perfs: list[RunPerf], margins: Mapping[str, Optional[float]],
+                      alpha: float = EQUIVALENCE_ALPHA) -> list[dict[str, Any]]:
+    """Each ensemble cell (env, group, aggregation, mode) against its env's best single member: does it reach it?
+
+    d = the cell's mean - the best single's mean over their runs, unpaired (:func:`wqe.analysis.stats.tost_welch`:
+    Welch, TOST at ``alpha`` and the margin, and the verdict): the best single member's runs are runs of its
+    own, one set serving every group and mode of the env, so they pair with no ensemble's. ``margins[env]`` is the
+    spec's margin in return units (``margin_source`` "spec"); None: :data:`EQUIVALENCE_FRACTION` of |the best
+    single's mean| in that env ("default"). No best single runs in an env: no rows for it.
+    """
+    best: dict[str, list[float]] = defaultdict(list)
+    cells: dict[CreditKey, list[float]] = defaultdict(list)
+    for p in perfs:
+        if p.aggregation == BEST_SINGLE:
+            best[p.env].append(p.performance)
+        else:
+            cells[(p.env, p.group, p.aggregation, p.mode)].append(p.performance)
+    rows = []
+    for (env, group, agg, mode), vals in sorted(cells.items()):
+        if env not in best:
+            continue
+        given = margins.get(env)
+        mx, mb = mean_ci(vals), mean_ci(best[env])
+        margin = given if given is not None else EQUIVALENCE_FRACTION * abs(mb.mean)
+        e = tost_welch(vals, best[env], margin, alpha)
+        rows.append(dict(env=env, group=group, aggregation=agg, mode=mode, n=mx.n, mean=mx.mean, n_best=mb.n,
+                         mean_best=mb.mean, diff=mx.mean - mb.mean, margin=margin,
+                         margin_source="spec" if given is not None else "default", ci90_low=e.ci90_low,
+                         ci90_high=e.ci90_high, ci_low=e.ci_low, ci_high=e.ci_high, p_tost=e.p_tost,
+                         p_value=e.p_value, verdict=e.verdict))
+    return rows
+
+
 #: A cell's ensemble shape: members, good members, the smallest reward scale, whether not all share it.
 CreditShape = tuple[int, int, float, bool]
 
@@ -363,7 +399,7 @@ def pooled_random_rows(perfs: list[RunPerf], modes: list[str]) -> list[dict[str,
     return final_table(pooled, modes)
 
 
-SUMMARY_TABLES = ("final", "regret", "regret_groups", "paired", "robust")
+SUMMARY_TABLES = ("final", "regret", "regret_groups", "paired", "equivalence", "robust")
 
 
 REGRET_TABLES = ("regret", "regret_groups", "regret_env", "regret_groups_env")
@@ -387,13 +423,16 @@ def summary_tables(spec: StoredSpec, perfs: list[RunPerf],
                 out["regret_env"], out["regret_groups_env"] = [], []
                 continue
             if "regret" + suffix in names:
-                out["regret" + suffix] = regret_table(final, modes, regret_aggregations(spec, env_td))
+                out["regret" + suffix] = regret_table(final, modes, regret_aggregations(spec, env_td), perfs)
             if "regret_groups" + suffix in names:
-                out["regret_groups" + suffix] = regret_groups_table(final, modes, regret_aggregations(spec, env_td))
+                out["regret_groups" + suffix] = regret_groups_table(final, modes, regret_aggregations(spec, env_td),
+                                                                    perfs)
     if "paired" in names:
         out["paired"] = paired_table(perfs, aggs, unit)
     if "paired_groups" in names:
         out["paired_groups"] = paired_groups_table(perfs, aggs)  # [] for random studies: no fixed groups
+    if "equivalence" in names:
+        out["equivalence"] = equivalence_table(perfs, spec.equivalence_margin)
     if "robust" in names:  # the bootstrap: the costly one
         out["robust"] = robust_table(perfs, modes, aggs, pool_random=unit == "ensemble")
     return {k: out[k] for k in names}

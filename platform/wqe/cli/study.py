@@ -247,7 +247,8 @@ def study_copy(
 def study_export(
     name: str = typer.Argument(..., help="study name"),
     table: str = typer.Option(..., help="one of the export tables (docs/studies.md): regret, regret_groups, "
-                              "final, paired, robust, curves, weights, tuning, trials (tuning studies)"),
+                              "final, paired, paired_groups, equivalence, robust, credit, curves, weights, tuning, "
+                              "trials (tuning studies)"),
     out: str = typer.Option(..., help="CSV file to write, or - for stdout"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:
@@ -287,3 +288,50 @@ def study_report(
         except OSError as err:
             fail(f"cannot write the report into {out}: {err.strerror or err}")
     typer.echo(f"wrote {len(files)} files to {out} (index: {out / 'README.md'})")
+
+
+@study_app.command("plan")
+def study_plan(
+    name: str = typer.Argument(..., help="study name (finished, or a pilot with some finished pairs)"),
+    effect: float = typer.Option(..., help="the mean paired difference to detect, in return units"),
+    power: float = typer.Option(0.8, help="the chance of detecting it"),
+    alpha: float = typer.Option(0.05, help="the level of the two-sided paired t-test"),
+    as_json: bool = typer.Option(False, "--json", help="print JSON"),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+) -> None:
+    """Pairs per cell a paired t-test needs to detect --effect, from the spread of the study's paired
+    differences, and the effect its current pairs detect (docs/studies.md, "Power plan")."""
+    import math
+
+    from wqe.analysis import exports
+    from wqe.analysis.power import PLAN_COLUMNS, check_targets, plan_rows
+    from wqe.analysis.tables import pair_unit
+    from wqe.report import markdown_table
+    from wqe.stored_spec import StoredSpec
+
+    try:
+        check_targets(power, alpha)
+    except ValueError as err:
+        fail(str(err))
+    if not (effect > 0 and math.isfinite(effect)):
+        fail(f"--effect must be a positive number of return units (got {effect})")
+    _, session_factory = open_store(db)
+    study = find_study(session_factory, name)
+    # A cell's pairs are its matched runs (fixed groups: paired_groups) or, with random ensembles, the env's
+    # ensembles (paired): the unit whose count a spec's runs or ensembles sets.
+    table = "paired_groups" if pair_unit(StoredSpec.of(study)) == "run" else "paired"
+    with session_factory() as s:
+        rows = [r for r in exports.study_tables(s, study, (table,))[table] if r["n"] >= 2]
+    if not rows:
+        fail(f"study {study.name!r} has no comparison with 2 finished pairs yet: nothing to measure the spread on")
+    plan = plan_rows(rows, effect, power, alpha)
+    if as_json:
+        finite = [{k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in r.items()} for r in plan]
+        typer.echo(json.dumps({"study": study.name, "table": table, "effect": effect, "power": power,
+                               "alpha": alpha, "rows": finite}, indent=1))
+        return
+    typer.echo(f"study {study.name}: pairs per cell for a two-sided paired t-test at alpha {alpha} to detect a mean "
+               f"difference of {effect} with power {power}, from each {table} row's sd of the paired differences "
+               "(pairs_needed empty: more than 10^7)")
+    columns = [c for c in PLAN_COLUMNS if c != "group" or table == "paired_groups"]
+    typer.echo(markdown_table(columns, plan), nl=False)

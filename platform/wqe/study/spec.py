@@ -169,6 +169,9 @@ class StudySpec(_Strict):
     precision: Literal["fp32", "bf16"] = "fp32"
     metric_window: int = Field(METRIC_WINDOW, ge=1)
     best_single: bool = False
+    #: The equivalence test's margin against the best single member, in return units: one number, or a table
+    #: per env (an env left out, like no margin at all: a tenth of |the best single's mean| there).
+    equivalence_margin: Union[Annotated[float, Field(gt=0)], dict[str, Annotated[float, Field(gt=0)]], None] = None
     seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)
     #: TD errors for W in each member's scaled reward units (the paper) or in env units; both (a list): every
     #: weighted aggregation runs in each, the env-unit runs labelled ``STRATEGY@env`` (a paired comparison).
@@ -250,6 +253,12 @@ class StudySpec(_Strict):
                              "inline members, the member itself as [members.best_single]")
         if inline_best and not self.best_single:
             raise ValueError("members.best_single is the baseline of best_single = true: set that too")
+        if self.equivalence_margin is not None and not self.best_single:
+            raise ValueError("equivalence_margin is the margin of the test against the best single member: set "
+                             "best_single = true too")
+        if isinstance(self.equivalence_margin, dict) and set(self.equivalence_margin) - set(self.envs):
+            raise ValueError(f"equivalence_margin names envs not in the study: "
+                             f"{sorted(set(self.equivalence_margin) - set(self.envs))}")
         if self.kind == "tuning":
             if self.tuning is None:
                 raise ValueError("a tuning study needs a [tuning] table (tuners, trials, ...)")

@@ -148,6 +148,7 @@ class Tables(BaseModel):
     regret: list[dict[str, Any]]
     regret_groups: list[dict[str, Any]]
     paired: list[dict[str, Any]]
+    equivalence: list[dict[str, Any]]
     robust: list[dict[str, Any]]
 
 
