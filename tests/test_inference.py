@@ -16,7 +16,7 @@ from scipy import stats as sps
 from wqe.analysis.power import check_targets, detectable_effect, paired_t_power, pairs_needed, plan_rows
 from wqe.analysis.regret import REGRET_REPS, cell_rng, regret_bootstrap, regret_groups_table, regret_table
 from wqe.analysis.runs import RunPerf
-from wqe.analysis.stats import cell_regret, holm, lowest_share, t_test_p, tost_welch
+from wqe.analysis.stats import cell_regret, holm, iqm, lowest_share, t_test_p, tost_welch
 from wqe.analysis.tables import (EQUIVALENCE_FRACTION, equivalence_table, final_table, paired_comparison,
                                  paired_groups_table, paired_table)
 
@@ -286,6 +286,14 @@ def test_lowest_share_splits_ties():
     reps = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 1.0], [2.0, 1.0, 1.0 + 1e-12]])
     # row 1: a and b tie; row 2: a; row 3: b and c tie (rounding)
     assert lowest_share(reps) == pytest.approx([(0.5 + 1) / 3, (0.5 + 0.5) / 3, 0.5 / 3])
+
+
+def test_iqm_is_scipys_trimmed_mean_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for n in list(range(1, 40)) * 5:
+        a = rng.normal(size=n) * rng.choice([1e-3, 1.0, 1e6])
+        assert iqm(a) == float(sps.trim_mean(a, 0.25))
+    assert math.isnan(iqm([]))
 
 
 # -------------------------------------------------------------------------------------------------- power

@@ -213,8 +213,13 @@ def lowest_share(replicates: np.ndarray) -> np.ndarray:
 
 def iqm(x: Sequence[float]) -> float:
     """Interquartile mean: the mean of the middle 50% (scipy's 25% trimmed mean)."""
-    a = np.asarray(x, dtype=float)
-    return float(sps.trim_mean(a, 0.25)) if a.size else float("nan")
+    a = np.asarray(x, dtype=float).ravel()
+    if not a.size:
+        return float("nan")
+    # scipy.stats.trim_mean(a, 0.25) written out (the same cut, partition and mean, so the same number): scipy's
+    # own call costs about a millisecond of argument handling, and the bootstraps call this thousands of times.
+    low = int(0.25 * a.size)
+    return float(np.partition(a, (low, a.size - low - 1))[low:a.size - low].mean())
 
 
 def stratified_bootstrap_ci(strata: Sequence[Sequence[float]], statistic: Callable[[np.ndarray], float] = iqm,
