@@ -3,7 +3,7 @@
 - ``WqeTest/RandomStop-v0``: terminates at random steps (when a random walk crosses 1), truncated at 30 steps;
   the observation carries the time and the walk, so a stored transition shows whether it ended or was cut.
   Asymmetric action bounds.
-- ``WqeTest/Flaky-v0``: raises on its 40th step if its first reset had a seed = 1 mod 4.
+- ``WqeTest/Flaky-v0``: raises on its 40th step (option ``fail_at``) if its first reset had a seed = 1 mod 4.
 - ``WqeTest/DictObs-v0``, ``WqeTest/Unbounded-v0``, ``WqeTest/Matrix-v0``: spaces wqe does not support;
   ``WqeTest/NoLimit-v0``: no time limit.
 """
@@ -42,11 +42,11 @@ class RandomStop(gym.Env):
 
 
 class Flaky(RandomStop):
-    """RandomStop whose copies seeded 1 mod 4 raise on their 40th step (a task with a bug)."""
+    """RandomStop whose copies seeded 1 mod 4 raise on their ``fail_at``-th step (a task with a bug)."""
 
-    def __init__(self) -> None:
+    def __init__(self, fail_at: int = 40) -> None:
         super().__init__()
-        self.first_seed, self.lifetime = None, 0
+        self.first_seed, self.lifetime, self.fail_at = None, 0, fail_at
 
     def reset(self, *, seed=None, options=None):
         if self.first_seed is None:
@@ -55,7 +55,7 @@ class Flaky(RandomStop):
 
     def step(self, action):
         self.lifetime += 1
-        if self.lifetime == 40 and self.first_seed is not None and self.first_seed % 4 == 1:
+        if self.lifetime == self.fail_at and self.first_seed is not None and self.first_seed % 4 == 1:
             raise RuntimeError("sensor died")
         return super().step(action)
 

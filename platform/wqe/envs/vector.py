@@ -197,6 +197,15 @@ class GRLVectorEnv(VectorEnv):
             self._rngs[r].bit_generator.state = d["rng"]
         self._t = loaded[0]["t"]
 
+    def keep(self, rows: Sequence[int]) -> None:
+        """Keep only the copies ``rows`` (in this order), in place: the others stop being stepped."""
+        rows = list(rows)
+        self.batch.state, self.batch.n = self.batch.state[rows], len(rows)
+        self._rngs = [self._rngs[r] for r in rows]
+        self.num_envs = len(rows)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         """Apply ``[R, act]`` actions; at the time limit every copy resets and ``final_obs`` holds the last."""
         obs, reward = self.batch.step(np.asarray(actions, dtype=np.float64))
@@ -210,6 +219,63 @@ class GRLVectorEnv(VectorEnv):
         info = {"final_obs": final, "_final_obs": np.ones(self.num_envs, dtype=bool)}
         obs, _ = self.reset()
         return obs, np.asarray(reward, dtype=np.float64), never, ~never, info
+
+
+class CopiesSubset(VectorEnv):
+    """Some copies of a vector env that cannot drop copies (:class:`~gymnasium.vector.AsyncVectorEnv`, whose
+    copies live in their own processes): the kept copies step as before; the others go on stepping, in their
+    processes, with the centre of the action box, and their results are discarded. Closing it closes the
+    whole env."""
+
+    def __init__(self, env: VectorEnv, rows: Sequence[int]) -> None:
+        if isinstance(env, CopiesSubset):  # a subset of a subset: rows of the one underlying env
+            env, rows = env.env, [env.rows[r] for r in rows]
+        self.env, self.rows = env, list(rows)
+        self.num_envs = len(self.rows)
+        self.metadata = env.metadata
+        self.single_observation_space, self.single_action_space = env.single_observation_space, env.single_action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        box = self.single_action_space
+        self._idle = np.tile((np.asarray(box.low) + np.asarray(box.high)) / 2, (env.num_envs, 1)).astype(box.dtype)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Step every copy (the dropped ones idle) and return the kept copies' results."""
+        full = self._idle.copy()
+        full[self.rows] = actions
+        obs, reward, terminated, truncated, info = self.env.step(full)
+        return obs[self.rows], reward[self.rows], terminated[self.rows], truncated[self.rows], _info_rows(info, self.rows)
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """The attribute of each kept copy."""
+        values = self.env.get_attr(name)
+        return tuple(values[r] for r in self.rows)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        """Close the underlying env, every copy of it."""
+        self.env.close(**kwargs)
+
+
+def _info_rows(info: dict[str, Any], rows: list[int]) -> dict[str, Any]:
+    # A vector info dict (arrays with one entry per copy, and their "_key" masks) for the copies ``rows``.
+    return {k: _info_rows(v, rows) if isinstance(v, dict) else v[rows] for k, v in info.items()}
+
+
+def _same(env: gym.Env) -> gym.Env:
+    return env
+
+
+def keep_copies(env: VectorEnv, rows: Sequence[int]) -> VectorEnv:
+    """``env`` with only the copies ``rows`` (in this order) stepped, each going on exactly as before: the GRL
+    batch in place, a :class:`~gymnasium.vector.SyncVectorEnv` as a new one over the kept copies (the dropped
+    ones stay with the old env, which the caller closes as before), any other as a :class:`CopiesSubset`."""
+    if isinstance(env, GRLVectorEnv):
+        env.keep(rows)
+        return env
+    if isinstance(env, SyncVectorEnv):
+        # In SAME_STEP autoreset a SyncVectorEnv carries nothing between steps but its copies.
+        return SyncVectorEnv([partial(_same, env.envs[r]) for r in rows], autoreset_mode=env.autoreset_mode)
+    return CopiesSubset(env, rows)
 
 
 def make_vector(name: str, runs: int, modules: Sequence[str] = (), kind: VectorKind = "sync",

@@ -9,7 +9,7 @@ written for one member with plain modules, and the tests hold the two equal.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -134,6 +134,23 @@ class DDPGGroup:
                 for o, t in zip(online, targets):
                     t.lerp_(o, rate)
             self.mp.refresh(*(n + "_target" for n in names))
+
+    def networks(self) -> list[Params]:
+        """The online networks the group is built from, in its constructor's order (actor, critic)."""
+        return [self.actor, self.critic]
+
+    def keep(self, rows: Sequence[int], runs: int) -> DDPGGroup:
+        """A group of only the member rows ``rows`` (in this order), stacked for ``runs`` runs, each row with its
+        whole learning state (networks, targets, Adam moments, the update counters): what the pack keeps of
+        this program when runs leave it. Every member is its own matrix, so the kept rows go on exactly as
+        they would have in the larger stack."""
+        nets = [[p.detach()[list(rows)] for p in ps] for ps in self.networks()]
+        group = type(self)([self.members[j] for j in rows], self.indices, runs, *nets, self.action_scale,
+                           self.actor[0].device, self.action_center, precision=self.mp.name)
+        for new, old in enumerate(rows):
+            group.load_row_state(new, self.row_state(old))
+        group.loaded()
+        return group
 
     def parameters(self) -> dict[str, Params]:
         """The four stacked networks by name."""

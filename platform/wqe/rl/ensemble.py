@@ -120,30 +120,65 @@ class EnsemblePack:
         self.env_units = torch.tensor([u == "env" for u in td_units], device=self.device)
         self.any_env_units = "env" in td_units
         self.critic_weights = CriticWeights(self.strategies, self.n, weight_lrs)
-        self._by_strategy = {s: np.array([r for r in range(runs) if self.strategies[r] == s])
-                             for s in dict.fromkeys(self.strategies)}
+        self._by_strategy = self._strategy_rows()
+
+    def _strategy_rows(self) -> dict[str, np.ndarray]:
+        # The runs of each strategy (acting chooses per strategy, Eq. 9).
+        return {s: np.array([r for r in range(self.runs) if self.strategies[r] == s])
+                for s in dict.fromkeys(self.strategies)}
 
     def _build(self, programs: list[Program], precision: str) -> None:
         """Each program's learner group, and where each member's rows live."""
-        self.groups: list[DDPGGroup] = [
-            LEARNERS[p.configs[0].algo](p.configs, p.indices, p.runs, *p.nets, self.action_scale, self.device,
-                                        self.action_center, precision=precision) for p in programs]
+        self._index([LEARNERS[p.configs[0].algo](p.configs, p.indices, p.runs, *p.nets, self.action_scale,
+                                                 self.device, self.action_center, precision=precision)
+                     for p in programs], [p.rows for p in programs])
+
+    def _index(self, groups: list[DDPGGroup], program_rows: list[list[tuple[int, int]]]) -> None:
+        """Take ``groups`` as the pack's programs, ``program_rows[k]`` the (run, member) of each row of group k."""
+        self.groups = groups
+        self._program_rows = program_rows
         #: (run, member) -> (program, row in it): where each member's state lives (checkpoints).
-        self._member_rows = {ri: (k, row) for k, p in enumerate(programs) for row, ri in enumerate(p.rows)}
+        self._member_rows = {ri: (k, row) for k, rows in enumerate(program_rows) for row, ri in enumerate(rows)}
         if not self.mixed:
             order = [i for g in self.groups for i in g.indices]
             self.inverse = torch.as_tensor(np.argsort(order), device=self.device)  # grouped rows -> member order
             return
         # A pack across ensembles: a program's inputs are gathered per row (:meth:`_in`), and its outputs put
         # back in (run, member) order through the rows' positions in program order.
-        self._row_runs = [torch.as_tensor([r for r, _ in p.rows], device=self.device) for p in programs]
+        self._row_runs = [torch.as_tensor([r for r, _ in rows], device=self.device) for rows in program_rows]
         self._row_runs_np = [rr.cpu().numpy() for rr in self._row_runs]
-        position = {ri: j for j, ri in enumerate(ri for p in programs for ri in p.rows)}
+        position = {ri: j for j, ri in enumerate(ri for rows in program_rows for ri in rows)}
         self._perm = torch.as_tensor([position[(r, i)] for r in range(self.runs) for i in range(self.n)],
                                      device=self.device)
         # The programs holding each run's members: a run's update rounds per step are the most any of them asks.
         self._programs_of = [sorted({k for k, rr in enumerate(self._row_runs_np) if r in rr})
                              for r in range(self.runs)]
+
+    def keep(self, runs: Sequence[int]) -> None:
+        """Keep only the runs ``runs`` (pack rows, increasing): the other runs' members leave every program
+        (networks, targets, Adam moments), with their W, noise streams and hyperparameters; a program left
+        without rows (a pack across ensembles) goes. The kept runs go on exactly as before, since a run's
+        numbers never depend on its pack-mates; they become rows ``0..len(runs)-1``."""
+        keep = [int(r) for r in runs]
+        if not keep or keep != sorted(set(keep)) or keep[-1] >= self.runs:
+            raise ValueError(f"runs to keep must be increasing rows of the pack's {self.runs}, got {keep}")
+        new = {r: j for j, r in enumerate(keep)}
+        groups, program_rows = [], []
+        for g, rows in zip(self.groups, self._program_rows):
+            kept = [j for j, (r, _) in enumerate(rows) if r in new]
+            if kept:
+                same = len(kept) == len(rows)  # a program of a pack across ensembles may lose no row
+                groups.append(g if same else g.keep(kept, len(kept) if self.mixed else len(keep)))
+                program_rows.append([(new[rows[j][0]], rows[j][1]) for j in kept])
+        self.runs = len(keep)
+        self.members, self.strategies = [self.members[r] for r in keep], [self.strategies[r] for r in keep]
+        self.noise_gens, self.sample_gens = [self.noise_gens[r] for r in keep], [self.sample_gens[r] for r in keep]
+        self.batch_max_runs = [self.batch_max_runs[r] for r in keep]
+        self.reward_scale, self.env_units = self.reward_scale[keep], self.env_units[keep]
+        self.any_env_units = bool(self.env_units.any())
+        self.critic_weights.keep(keep)
+        self._by_strategy = self._strategy_rows()
+        self._index(groups, program_rows)
 
     # ----------------------------------------------------------------------------------------------- acting
     @property

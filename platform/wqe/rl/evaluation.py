@@ -26,6 +26,10 @@ class GreedyTests:
         self.pack, self.envs, self.seeds, self.obs_dim = pack, list(envs), list(seeds), obs_dim
         self.low, self.high = low, high
 
+    def keep(self, rows: Sequence[int]) -> None:
+        """Keep only the test env copies of the runs ``rows`` (in this order), as the pack keeps those runs."""
+        self.envs, self.seeds = [self.envs[r] for r in rows], [self.seeds[r] for r in rows]
+
     def run(self, step: int, episodes: np.ndarray, rows: list[int],
             first: bool = False) -> tuple[list[tuple[int, TestRecord]], dict[int, str]]:
         """One test episode of each run in ``rows`` (runs still training), at training step ``step`` after

@@ -72,6 +72,14 @@ class ReplayBuffer:
         self.pos = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
+    def keep(self, rows: Sequence[int]) -> None:
+        """Keep only the runs ``rows`` (in this order): the others' rows are freed (runs that left the pack)."""
+        idx = torch.as_tensor(list(rows), dtype=torch.int64, device=self.device)
+        for k in self.FIELDS:
+            setattr(self, k, getattr(self, k).index_select(0, idx))
+        self.runs = len(idx)
+        self._rows = torch.arange(self.runs, device=self.device).reshape(-1, 1)
+
     def sample(self, n: int, gens: torch.Generator | Sequence[torch.Generator]) -> Batch:
         """n transitions per run, drawn uniformly with replacement with that run's generator: ``[R, n, ...]``."""
         gens = [gens] if isinstance(gens, torch.Generator) else list(gens)

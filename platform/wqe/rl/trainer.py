@@ -40,8 +40,8 @@ import numpy as np
 import torch
 
 from wqe.envs import eval_options, resolve_env
-from wqe.envs.vector import (CheckpointUnsupported, env_state, errors, final_observations, load_env_state,
-                             load_vector_states, make_contained, make_vector, vector_states)
+from wqe.envs.vector import (CheckpointUnsupported, env_state, errors, final_observations, keep_copies,
+                             load_env_state, load_vector_states, make_contained, make_vector, vector_states)
 from wqe.measure import performance
 from wqe.rl import state
 from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
@@ -129,7 +129,7 @@ def train(config: TrainConfig, members: list[MemberConfig], device: str = "auto"
 
 def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[MemberConfig]], device: str = "auto",
                callbacks: Sequence[Callback | None] | None = None, layout: Layout = "group",
-               checkpointing: Checkpointing | None = None) -> list[RunResult]:
+               checkpointing: Checkpointing | None = None, keep_stopped: bool = False) -> list[RunResult]:
     """Train R runs in lockstep in this process (one pack); returns each run's result, in order.
 
     Every run keeps its own random streams, replay buffer, noise, W and aggregation, so its numbers do not
@@ -137,6 +137,10 @@ def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[Member
     With ``checkpointing``, runs save their state every ``every_s`` seconds and a pack given saved states
     goes on from them: the result (curves, W trace, performance) is the uninterrupted run's, bit for bit.
     A callback that does not subclass :class:`Callback` but has its methods works as well.
+
+    A run that fails or that its callback stops (a tuner's pruner) leaves the pack's compute at the end of
+    that step; its pack-mates go on bit for bit as before. ``keep_stopped`` keeps such runs computed until
+    the pack ends, as before they left (what ``benchmarks/pruning_saving.py`` compares against).
     """
     if not configs or len(configs) != len(members):
         raise ValueError("one member list per run config, and at least one run")
@@ -150,7 +154,7 @@ def train_runs(configs: Sequence[TrainConfig], members: Sequence[Sequence[Member
     try:
         return _train(list(configs), [list(m) for m in members], device,
                       list(callbacks) if callbacks is not None else [None] * len(configs), layout,
-                      checkpointing or Checkpointing())
+                      checkpointing or Checkpointing(), keep_stopped)
     finally:
         torch.set_flush_denormal(flushed)  # the processor flag is global: leave the caller's setting as it was
 
@@ -170,7 +174,8 @@ def _stream_seeds(seed: int) -> list[int]:
 
 
 def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device: str,
-           callbacks: list[Callback | None], layout: Layout, checkpointing: Checkpointing) -> list[RunResult]:
+           callbacks: list[Callback | None], layout: Layout, checkpointing: Checkpointing,
+           keep_stopped: bool) -> list[RunResult]:
     dev = resolve_device(device)
     cfg0, runs = configs[0], len(configs)
     info = resolve_env(cfg0.env, cfg0.env_modules)
@@ -186,9 +191,10 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
         env.close()
         raise
     try:
-        return _loop(PackRun(configs, members, dev, callbacks, layout, env, test_envs, streams, checkpointing))
+        return _loop(PackRun(configs, members, dev, callbacks, layout, env, test_envs, streams, checkpointing,
+                             keep_stopped))
     finally:
-        env.close()
+        env.close()  # the env made here holds every copy, those of runs that left the pack included
         for e in test_envs:
             e.close()
 
@@ -196,6 +202,7 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
 def _loop(run: PackRun) -> list[RunResult]:
     """The training loop of Section 3.2 for one pack: every iteration is one environment step of every run."""
     run.start()
+    run.drop_stopped()
     while run.step < run.steps and run.alive.any():
         # ---- algorithm: act, step, store, learn (Sec. 3.2) ----
         actions = run.act()
@@ -205,6 +212,7 @@ def _loop(run: PackRun) -> list[RunResult]:
         due = run.end_episodes(ended)
         if due:
             run.test(due)
+        run.drop_stopped()  # runs that failed or were pruned this step leave the pack's compute
         run.checkpoint_if_due()
     return run.finish()
 
@@ -215,15 +223,20 @@ class PackRun:
 
     ``act``, ``store`` and ``learn`` are the algorithm; ``end_episodes``, ``test``, ``checkpoint_if_due`` and
     ``finish`` the plumbing. A run whose task failed (``fail``) or whose callback stopped it stops training
-    (``alive``); its pack-mates go on."""
+    (``alive``) and leaves the pack at the end of that step (``drop_stopped``); its pack-mates go on.
+
+    Rows and runs: everything per run that the steps compute with (configs, streams, the ensemble's programs,
+    the replay buffer, env copies, ``episodes``, ``obs``...) has one row per run still in the pack, and
+    ``live[row]`` is that run's index in the pack as it started: ``results``, the time accounts and the
+    checkpoints' ``save(i, ...)`` are by that index. ``runs`` is the number of rows."""
 
     def __init__(self, configs: list[TrainConfig], members: list[list[MemberConfig]], dev: torch.device,
                  callbacks: list[Any], layout: Layout, env: Any, test_envs: list[Any], seeds: tuple,
-                 ckpt: Checkpointing) -> None:
+                 ckpt: Checkpointing, keep_stopped: bool = False) -> None:
         cfg0, runs = configs[0], len(configs)
         s_init, s_replay, s_noise, s_policy, s_env, s_eval, s_eps, s_learn, s_sample = seeds
         self.configs, self.members, self.runs, self.cfg, self.steps = configs, members, runs, cfg0, cfg0.steps
-        self.env, self.test_envs, self.env_seeds, self.ckpt = env, test_envs, list(s_env), ckpt
+        self.env, self.env_seeds, self.ckpt, self.keep_stopped = env, list(s_env), ckpt, keep_stopped
         obs_dim = int(np.prod(env.single_observation_space.shape))
         act_dim = int(np.prod(env.single_action_space.shape))
         self.low = env.single_action_space.low.astype(np.float64)
@@ -251,14 +264,24 @@ class PackRun:
         self.identities = [run_identity(c, ms) for c, ms in zip(configs, members)]
         self.greedy = GreedyTests(self.pack, test_envs, s_eval, obs_dim, self.low, self.high)
         self.alive = np.ones(runs, dtype=bool)  # a run whose task failed stops here; its pack-mates go on
+        self.live = list(range(runs))  # row -> the run's index in the pack as it started
+        self.windows = [c.metric_window for c in configs]  # by run index, for finish
         self.started = time.perf_counter()
         self.step = 0
-        self.episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per run
-        self.ret = np.zeros(runs)  # the return so far of each run's episode
+        self.episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per row
+        self.ret = np.zeros(runs)  # the return so far of each row's episode
         self.obs = np.zeros((runs, obs_dim), dtype=np.float32)
-        self.prior_wall = np.zeros(runs)  # training seconds before the checkpoint this call resumed from
-        self.prior_compute = np.zeros(runs)  # and the run's share of them
+        # Time accounts, by run index: seconds before the checkpoint this call resumed from, and the run's
+        # share of them; its share of this pack's time so far (each stretch split among the runs then in the
+        # pack, charged up to ``charged``), and the pack's seconds when the run left it.
+        self.prior_wall, self.prior_compute = np.zeros(runs), np.zeros(runs)
+        self.compute, self.charged, self.left_at = np.zeros(runs), self.started, np.full(runs, np.nan)
         self.last_checkpoint = 0.0
+
+    @property
+    def test_envs(self) -> list[Any]:
+        """Each row's test env copy."""
+        return self.greedy.envs
 
     # ------------------------------------------------------------------------------------------- algorithm
     def act(self) -> np.ndarray:
@@ -329,7 +352,37 @@ class PackRun:
         """Stop run i here with its task's error (its first one counts)."""
         if self.alive[i]:
             self.alive[i] = False
-            self.results[i].error, self.results[i].steps = error, self.step
+            self.results[self.live[i]].error, self.results[self.live[i]].steps = error, self.step
+
+    def drop_stopped(self) -> None:
+        """Take the runs that stopped (failed, or stopped by their callback) out of every part of the pack's
+        compute: the ensemble's programs and W, the replay buffer, the env copies, test envs, streams and the
+        loop's per-row arrays. Their results stay as they stopped; the others go on bit for bit as before (a
+        run's numbers never depend on its pack-mates). Nothing is dropped once every run has stopped (the
+        loop ends), nor with ``keep_stopped``."""
+        if self.keep_stopped or self.alive.all() or not self.alive.any():
+            return
+        rows = [int(r) for r in np.flatnonzero(self.alive)]
+        self._charge()  # the stretch so far is shared with the runs that leave now
+        self.left_at[[self.live[r] for r in range(self.runs) if not self.alive[r]]] = self.charged - self.started
+        self.pack.keep(rows)
+        self.buffer.keep(rows)
+        self.env = keep_copies(self.env, rows)
+        self.greedy.keep(rows)
+        pick = lambda xs: [xs[r] for r in rows]  # noqa: E731
+        self.live, self.configs, self.members, self.callbacks = (pick(self.live), pick(self.configs),
+                                                                 pick(self.members), pick(self.callbacks))
+        self.identities, self.streams, self.sigmas = pick(self.identities), pick(self.streams), pick(self.sigmas)
+        self.replay_gens, self.env_seeds = pick(self.replay_gens), pick(self.env_seeds)
+        self.online, self.epsilon, self.episodes = self.online[rows], self.epsilon[rows], self.episodes[rows]
+        self.ret, self.obs = self.ret[rows], self.obs[rows]
+        self.runs, self.alive = len(rows), np.ones(len(rows), dtype=bool)
+
+    def _charge(self) -> None:
+        # Split the pack's seconds since the last charge equally among the runs in it now.
+        now = time.perf_counter()
+        self.compute[self.live] += (now - self.charged) / self.runs
+        self.charged = now
 
     def end_episodes(self, ended: np.ndarray) -> list[int]:
         """Record the training episodes that ended and restart their noise; returns the runs due a test."""
@@ -337,7 +390,7 @@ class PackRun:
         for i in np.flatnonzero(ended & self.alive):
             self.episodes[i] += 1
             rec = EpisodeRecord(int(self.episodes[i]), self.step, float(self.ret[i]))
-            self.results[i].episodes.append(rec)
+            self.results[self.live[i]].episodes.append(rec)
             self.callbacks[i].on_episode(rec)
             self.ret[i] = 0.0
             self.streams[i].noise.reset()
@@ -354,12 +407,12 @@ class PackRun:
         for i, error in failed.items():
             self.fail(i, error)
         for i, point in points:
-            self.results[i].tests.append(point)
-            cb = self.callbacks[i]
+            res, cb = self.results[self.live[i]], self.callbacks[i]
+            res.tests.append(point)
             cb.on_test(point)
             if cb.stop_run and self.alive[i] and self.step < self.steps:
                 self.alive[i] = False
-                self.results[i].pruned_at = self.results[i].steps = self.step
+                res.pruned_at = res.steps = self.step
 
     def start(self) -> None:
         """Resume every run from its checkpoint, or test the untrained policies (step 0) and reset the envs."""
@@ -380,7 +433,8 @@ class PackRun:
         self.last_checkpoint = ckpt.clock()
 
     def resume(self, states: list[dict[str, Any]]) -> None:
-        """Load every run's saved state (``wqe.rl.state``): training goes on from the step they were taken at."""
+        """Load every run's saved state (``wqe.rl.state``): training goes on from the step they were taken at.
+        Only at the start, when row i is run i."""
         step = state.check(states, self.identities)
         self.pack.load_run_states(dict(enumerate(st["ensemble"] for st in states)))
         for i, st in enumerate(states):
@@ -411,33 +465,38 @@ class PackRun:
             log.warning("checkpoints are off for this pack: %s", err)
             self.ckpt.save = None
             return
+        self._charge()
         for i in np.flatnonzero(self.alive):
             if not self.callbacks[i].on_checkpoint():
                 continue
             try:
-                self.ckpt.save(int(i), self._capture(int(i), blobs[i]))
+                self.ckpt.save(self.live[i], self._capture(int(i), blobs[i]))
             except CheckpointUnsupported as err:
                 log.warning("checkpoints are off for this pack: %s", err)
                 self.ckpt.save = None
                 return
             except OSError as err:  # a full disk costs the run its protection, not its training
-                log.warning("run %d of the pack: checkpoint at step %d not written: %s", i, self.step, err)
+                log.warning("run %d of the pack: checkpoint at step %d not written: %s", self.live[i], self.step, err)
 
     def _capture(self, i: int, env_blob: bytes) -> dict[str, Any]:
-        # Run i's whole state at a step boundary: resuming from it is the next loop iteration of this run.
+        # Row i's whole state at a step boundary: resuming from it is the next loop iteration of this run
+        # (the caller charged the time so far).
+        run = self.live[i]
         return state.capture(
             identity=self.identities[i], step=self.step, episodes=int(self.episodes[i]), ret=float(self.ret[i]),
-            obs=self.obs[i], wall_seconds=self.prior_wall[i] + time.perf_counter() - self.started,
-            compute_seconds=self.prior_compute[i] + (time.perf_counter() - self.started) / self.runs,
-            result=self.results[i], ensemble=self.pack.run_state(i), replay=self.buffer.run_state(i),
+            obs=self.obs[i], wall_seconds=self.prior_wall[run] + time.perf_counter() - self.started,
+            compute_seconds=self.prior_compute[run] + self.compute[run],
+            result=self.results[run], ensemble=self.pack.run_state(i), replay=self.buffer.run_state(i),
             streams=self.streams[i], env=env_blob, test_env=env_state(self.test_envs[i]))
 
     def finish(self) -> list[RunResult]:
-        """Every run's result: its steps, performance (the mean of its last tests) and time."""
-        wall = time.perf_counter() - self.started
-        for i, (res, c) in enumerate(zip(self.results, self.configs)):
+        """Every run's result: its steps, performance (the mean of its last tests) and time (a run that left
+        the pack early: its time until then)."""
+        self._charge()
+        wall = self.charged - self.started
+        for i, (res, window) in enumerate(zip(self.results, self.windows)):
             res.steps = self.step if res.error is None and res.pruned_at is None else res.steps
-            res.performance = performance(res.tests, c.metric_window) if res.error is None else float("nan")
-            res.wall_seconds = self.prior_wall[i] + wall
-            res.compute_seconds = self.prior_compute[i] + wall / self.runs
+            res.performance = performance(res.tests, window) if res.error is None else float("nan")
+            res.wall_seconds = self.prior_wall[i] + (wall if np.isnan(self.left_at[i]) else self.left_at[i])
+            res.compute_seconds = self.prior_compute[i] + self.compute[i]
         return self.results

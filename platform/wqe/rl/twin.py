@@ -61,6 +61,10 @@ class TwinCriticGroup(DDPGGroup):
         self.mp.refresh("critic", "critic2")
         return (y - torch.minimum(q1, q2)).detach()
 
+    def networks(self) -> list[Params]:
+        """The online networks the group is built from (actor, critic, critic2)."""
+        return [self.actor, self.critic, self.critic2]
+
     def parameters(self) -> dict[str, Params]:
         """The stacked networks by name."""
         return {**super().parameters(), "critic2": self.critic2, "critic2_target": self.critic2_target}

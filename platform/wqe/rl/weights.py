@@ -39,6 +39,12 @@ class _VectorAdam:
         lr = self.lr[rows] if np.ndim(self.lr) else self.lr
         return x - lr * (m / c1) / (np.sqrt(v / c2) + self.eps)
 
+    def keep(self, rows: Sequence[int]) -> None:
+        """Keep only these rows' moments, step counts and learning rates (runs that left the pack)."""
+        self.m, self.v, self.t_rows = self.m[rows], self.v[rows], self.t_rows[rows]
+        if np.ndim(self.lr):
+            self.lr = self.lr[rows]
+
 
 class CriticWeights:
     """W_raw ``[R, n]`` of R runs, each with its own strategy and W learning rate; plus the |TD| record."""
@@ -53,6 +59,15 @@ class CriticWeights:
         self.adam = _VectorAdam((runs, n), np.asarray(weight_lrs, dtype=np.float64).reshape(-1, 1))
         self.td_abs_sum = np.zeros((runs, n))
         self.td_count = np.zeros(runs, dtype=np.int64)
+
+    def keep(self, rows: Sequence[int]) -> None:
+        """Keep only the runs ``rows`` (in this order): the others left the pack (pruned or failed)."""
+        rows = list(rows)
+        self.runs = len(rows)
+        self.learn = self.learn[rows]
+        self.any_learn = bool(self.learn.any())  # W steps of runs that do not learn W change none of their numbers
+        self.w_raw, self.td_abs_sum, self.td_count = self.w_raw[rows], self.td_abs_sum[rows], self.td_count[rows]
+        self.adam.keep(rows)
 
     def weights(self) -> np.ndarray:
         """Every run's current critic weights W ``[R, n]`` (uniform for the average strategies)."""
