@@ -53,11 +53,11 @@ def _seeds():
     return ok[:3] + bad[:1]
 
 
-TWINS = [small(algo="td3", observation_steps=50), small(algo="sac", observation_steps=50),
-         small(observation_steps=50)]
-DDPG = [small(observation_steps=50), small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32,
-                                            observation_steps=50)]
-MIXED = [[m.model_copy(update={"observation_steps": 50}) for m in ms] for ms in ENSEMBLES]
+TWINS = [small(algo="td3", observation_steps=40), small(algo="sac", observation_steps=40),
+         small(observation_steps=40)]
+DDPG = [small(observation_steps=40), small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32,
+                                            observation_steps=40)]
+MIXED = [[m.model_copy(update={"observation_steps": 40}) for m in ms] for ms in ENSEMBLES]
 
 
 @pytest.mark.parametrize("case", ["ddpg", "across ensembles", "td3 and sac", "async copies"])
@@ -65,9 +65,9 @@ def test_stopped_runs_leave_the_pack_and_the_others_go_on_exactly(case, monkeypa
     members = {"ddpg": [DDPG] * 4, "across ensembles": [MIXED[0], MIXED[1], MIXED[2], MIXED[0]],
                "td3 and sac": [TWINS] * 4, "async copies": [DDPG] * 4}[case]
     kind = "async" if case == "async copies" else "sync"
-    # Run 1 is pruned at its first test from step 60 (training has begun); run 3's task raises at step 150.
-    cfgs = [train_config(env="WqeTest/Flaky-v0", env_modules=["wqe_test_tasks"], env_options={"fail_at": 150},
-                         steps=300, seed=s, aggregation=a, mode=m, test_interval=1, metric_window=3, vector_env=kind)
+    # Run 1 is pruned at its first test from step 50 (training has begun); run 3's task raises at step 120.
+    cfgs = [train_config(env="WqeTest/Flaky-v0", env_modules=["wqe_test_tasks"], env_options={"fail_at": 120},
+                         steps=200, seed=s, aggregation=a, mode=m, test_interval=1, metric_window=3, vector_env=kind)
             for s, a, m in zip(_seeds(), ["softmax_tderror", "average", "tderror", "softmax_tderror"],
                                ["online", "alternate", "online", "alternate"])]
     shapes, envs = [], []
@@ -85,11 +85,11 @@ def test_stopped_runs_leave_the_pack_and_the_others_go_on_exactly(case, monkeypa
     learn_before, make_vector_before = trainer_mod.PackRun.learn, trainer_mod.make_vector
     monkeypatch.setattr(trainer_mod.PackRun, "learn", learn)
     monkeypatch.setattr(trainer_mod, "make_vector", make_vector)
-    callbacks = [None, PruneAt(60), None, None]
+    callbacks = [None, PruneAt(50), None, None]
     dropped = train_runs(cfgs, members, "cpu", callbacks)
     pruned_at, failed_at = dropped[1].pruned_at, dropped[3].steps
-    assert dropped[1].error is None and 60 <= pruned_at < failed_at
-    assert "sensor died" in dropped[3].error and failed_at == 150 and dropped[3].pruned_at is None
+    assert dropped[1].error is None and 50 <= pruned_at < failed_at
+    assert "sensor died" in dropped[3].error and failed_at == 120 and dropped[3].pruned_at is None
 
     # (2) Compute is dropped: after each stop the pack's programs, W, replay buffer, env copies and streams
     # hold only the runs still in it (the pack steps its rows, so a step's update comes after that step).
@@ -98,12 +98,12 @@ def test_stopped_runs_leave_the_pack_and_the_others_go_on_exactly(case, monkeypa
         live = 4 - (step > pruned_at) - (step > failed_at)
         assert rows == [live, live * n, live, live, live, live], (step, rows)
     if kind == "sync":  # each training copy was stepped until its run stopped, and no further
-        assert [e.steps for e in envs[0].envs] == [300, pruned_at, 300, failed_at - 1]  # the 150th step raised
+        assert [e.steps for e in envs[0].envs] == [200, pruned_at, 200, failed_at - 1]  # the 120th step raised
 
     # (1) The survivors are exactly the same runs trained without their stopped mates, and the same as in the
     # pack that computes its stopped runs to the end; the stopped runs' results are those of the latter.
     monkeypatch.undo()
-    kept = train_runs(cfgs, members, "cpu", [None, PruneAt(60), None, None], keep_stopped=True)
+    kept = train_runs(cfgs, members, "cpu", [None, PruneAt(50), None, None], keep_stopped=True)
     alone = train_runs([cfgs[0], cfgs[2]], [members[0], members[2]], "cpu")
     assert [curves(r) for r in dropped] == [curves(r) for r in kept]
     assert [curves(dropped[0]), curves(dropped[2])] == [curves(r) for r in alone]
@@ -119,27 +119,28 @@ class Killed(Exception):
 
 
 def test_a_pack_resumes_its_survivors_exactly_after_a_prune():
-    # Run 1 is pruned at step 200; the pack checkpoints about every 150 steps and dies at step 650. Only the
+    # Run 1 is pruned at step 100; the pack checkpoints about every 80 steps and dies at step 400. Only the
     # live runs were saved after the prune, and resumed as a pack of their own they end exactly as uninterrupted.
-    ms = [small(), small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32)]
-    cfgs = [train_config(env="pendulum", steps=800, seed=s, aggregation=a, mode=m, test_interval=1, metric_window=2)
+    ms = [small(observation_steps=100),
+          small(hidden1=8, activation="softmax", minibatch=8, replay_steps=32, observation_steps=100)]
+    cfgs = [train_config(env="pendulum", steps=500, seed=s, aggregation=a, mode=m, test_interval=1, metric_window=2)
             for s, a, m in ((3, "softmax_tderror", "online"), (4, "average", "alternate"), (5, "tderror", "online"))]
-    full = train_runs(cfgs, [ms] * 3, "cpu", [None, PruneAt(200), None])
-    assert full[1].pruned_at == 200 and full[0].steps == full[2].steps == 800
+    full = train_runs(cfgs, [ms] * 3, "cpu", [None, PruneAt(100), None])
+    assert full[1].pruned_at == 100 and full[0].steps == full[2].steps == 500
 
     class Die(PruneAt):
         def on_episode(self, rec):
-            if rec.step >= 650:
+            if rec.step >= 400:
                 raise Killed
 
     saved, clock = {}, itertools.count()
-    plan = Checkpointing(save=lambda i, st: saved.setdefault(i, []).append(st), every_s=150,
+    plan = Checkpointing(save=lambda i, st: saved.setdefault(i, []).append(st), every_s=80,
                          clock=lambda: float(next(clock)))
     with pytest.raises(Killed):
-        train_runs(cfgs, [ms] * 3, "cpu", [Die(10**9), Die(200), Die(10**9)], checkpointing=plan)
+        train_runs(cfgs, [ms] * 3, "cpu", [Die(10**9), Die(100), Die(10**9)], checkpointing=plan)
     last = {i: sts[-1] for i, sts in saved.items()}
-    assert sorted(last) == [0, 1, 2] and last[1]["step"] < 200  # the pruned run was saved only before its prune
-    assert 200 < last[0]["step"] == last[2]["step"] < 650 and len(saved[0]) > len(saved[1])
+    assert sorted(last) == [0, 1, 2] and last[1]["step"] < 100  # the pruned run was saved only before its prune
+    assert 100 < last[0]["step"] == last[2]["step"] < 400 and len(saved[0]) > len(saved[1])
     resumed = train_runs([cfgs[0], cfgs[2]], [ms, ms], "cpu", checkpointing=Checkpointing(resume=[last[0], last[2]]))
     assert [curves(r) for r in resumed] == [curves(full[0]), curves(full[2])]
     assert np.isfinite(resumed[0].performance)

@@ -15,7 +15,8 @@ Choices where the paper is silent (docs/method.md lists them with what the autho
   training. The performance is the mean return of the run's last ``metric_window`` tests after step 0 (the
   step-0 test counts only if it is the only one).
 - A run whose task raises, or returns a NaN, stops there and is recorded with the task's error; the other
-  runs of its pack go on.
+  runs of its pack go on. A stopped run (failed, or stopped by its callback: a tuner's pruner) leaves the
+  pack's compute at the end of that step.
 - The first ``observation_steps`` transitions (the largest over members) come from a uniformly random policy
   and nothing trains before them. Afterwards exploration is OU noise added to the acting action, then clipped
   to the action bounds before the env step and before storing. The OU parameters are the acting member's in
