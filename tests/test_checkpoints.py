@@ -289,6 +289,54 @@ def test_resume_refuses_what_does_not_fit():
         train_runs(cfgs, [ms, ms], "cpu", checkpointing=Checkpointing(resume=[saved[0], other]))
 
 
+def test_an_auto_run_resumes_in_the_precision_it_started_in(monkeypatch, tmp_path):
+    # "auto" chose bf16 where the run started; the machine it resumes on would choose fp32 (another machine, or
+    # a cleared cache): it goes on in bf16, bit for bit the uninterrupted run, and keeps saying so.
+    from wqe.rl import precision, trainer
+
+    monkeypatch.setenv("WQE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(precision, "decisions", {})
+    monkeypatch.setattr(precision, "native_bf16", lambda device: True)
+    monkeypatch.setattr(trainer, "pilot_seconds", lambda *a, **k: {"fp32": 1.0, "bf16": 0.5})
+    ms = [small_member(), small_member(lr_actor=3e-4)]
+    cfgs = configs("pendulum", 600, precision="auto")
+    full = train_runs(cfgs, [ms, ms], "cpu")
+    saved = train_and_kill(cfgs, [ms, ms], every=250, kill_at=500)
+    assert [r.precision for r in full] == ["bf16", "bf16"] and {st["precision"] for st in saved.values()} == {"bf16"}
+    monkeypatch.setattr(precision, "decisions", {})
+    monkeypatch.setattr(precision, "native_bf16", lambda device: False)  # here auto is fp32
+    resumed = train_runs(cfgs, [ms, ms], "cpu", checkpointing=Checkpointing(resume=[saved[0], saved[1]]))
+    assert all(same(f, r) for f, r in zip(full, resumed)) and [r.precision for r in resumed] == ["bf16", "bf16"]
+    fresh = train_runs(cfgs, [ms, ms], "cpu")
+    assert [r.precision for r in fresh] == ["fp32", "fp32"] and not same(fresh[0], full[0])
+    with pytest.raises(ValueError, match="one precision"):  # saved in two precisions: not one pack
+        train_runs(cfgs, [ms, ms], "cpu", checkpointing=Checkpointing(resume=[saved[0], {**saved[1],
+                                                                                       "precision": "fp32"}]))
+
+
+def test_runs_saved_in_different_precisions_resume_in_separate_packs(sqlite_url, tmp_path, monkeypatch):
+    # Two auto runs of one pack, checkpointed at one step by machines that resolved auto differently: a worker
+    # trains them as two packs, each in its own precision (one pack would have to change one run's).
+    from wqe.study import queue
+    from wqe.study.worker import resume
+
+    helpers.new_study(sqlite_url, SPEC.format(env="pendulum", steps=300, extra='precision = "auto"'))
+    S = sessions(make_engine(sqlite_url))
+    with S() as s:
+        claims = queue.claim_pack(s, "me:1", None, 2)
+        s.commit()
+    assert len(claims) == 2
+    saved = {c.run_id: {"step": 100, "precision": p, "wall_seconds": 0.0,
+                        "curves": {"episodes": [], "tests": []}} for c, p in zip(claims, ("bf16", "fp32"))}
+    monkeypatch.setattr(resume, "usable", lambda f, cfg, ms: saved[int(f.path.stem.split("-")[1])])
+    parts = resume.prepare(S, claims, "me:1", worker.CheckpointSettings(str(tmp_path / "ckpt"), 1.0))
+    assert sorted([saved[c.run_id]["precision"] for c in part.claims] for part in parts) == [["bf16"], ["fp32"]]
+    same_precision = {c.run_id: {**saved[c.run_id], "precision": "bf16"} for c in claims}
+    monkeypatch.setattr(resume, "usable", lambda f, cfg, ms: same_precision[int(f.path.stem.split("-")[1])])
+    assert [len(p.claims) for p in resume.prepare(S, claims, "me:1", worker.CheckpointSettings(
+        str(tmp_path / "ckpt"), 1.0))] == [2]
+
+
 def test_a_stop_request_checkpoints_that_step_then_interrupts():
     # What a worker does on Ctrl-C: the pack saves every run at the step it is in, then stops; nothing is lost.
     ms = [small_member(), small_member(lr_actor=3e-4)]

@@ -39,6 +39,16 @@ def test_train_writes_json(tmp_path):
     assert data["performance"] == pytest.approx(sum(t["ret"] for t in data["tests"][1:]) / 3)
 
 
+def test_train_precision_auto_says_what_this_machine_chose(tmp_path):
+    members = tmp_path / "m.toml"
+    members.write_text('[defaults]\nhidden1 = 8\nhidden2 = 8\nobservation_steps = 100\n[[members]]\n')
+    out = run("train", "--env", "pendulum", "--members", str(members), "--steps", "200", "--precision", "auto",
+              "--no-progress", "--device", "cpu", "--out", str(tmp_path / "run.json"))
+    assert out.returncode == 0, out.stderr
+    chosen = json.loads((tmp_path / "run.json").read_text())["precision"]
+    assert chosen in ("fp32", "bf16") and f"precision auto: {chosen} on this machine" in out.stdout
+
+
 def test_train_several_seeds_in_lockstep_matches_single_runs(tmp_path):
     members = tmp_path / "m.toml"
     members.write_text('[defaults]\nhidden1 = 8\nhidden2 = 8\nobservation_steps = 100\n[[members]]\n[[members]]\n'
@@ -66,6 +76,7 @@ def test_train_several_seeds_in_lockstep_matches_single_runs(tmp_path):
     (["--env", "CartPole-v1"], "has a Discrete action space"),
     (["--env", "Hopper-v5", "--env-module", "no_such_module"], "env module 'no_such_module' could not be imported"),
     (["--steps", "0"], "steps"),
+    (["--precision", "fp16"], "precision"),
     (["--members", "/nonexistent.toml"], "no such file"),
 ])
 def test_bad_input_is_one_line_error(args, message):

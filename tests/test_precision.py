@@ -1,5 +1,7 @@
 """Mixed precision (``precision = "bf16"``): bf16 matrix products over fp32 master weights."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -139,3 +141,154 @@ def test_a_bf16_pack_trains_on_cuda():
     for g, c in zip(gpu, cpu):
         assert [e.ret for e in g.episodes][:2] == [e.ret for e in c.episodes][:2]
         assert np.isfinite(g.performance) and len(g.tests) == len(c.tests)
+
+
+# ------------------------------------------------------------------------------- where bf16 is native, "auto"
+def fake_cpu(monkeypatch, tmp_path, capability, flags, key="flags"):
+    """This process sees a CPU with torch capability ``capability`` and ``/proc/cpuinfo`` flags ``flags``."""
+    from wqe.rl import hardware
+
+    info = tmp_path / f"cpuinfo-{capability}-{'-'.join(flags) or 'none'}"
+    info.write_text(f"processor\t: 0\nmodel name\t: Test CPU {capability}\n{key}\t\t: fpu sse2 {' '.join(flags)}\n\n"
+                    "processor\t: 1\nmodel name\t: Test CPU\nflags\t\t: fpu\n")
+    monkeypatch.setattr(hardware, "CPUINFO", info)
+    monkeypatch.setattr(hardware, "cpu_capability", lambda: capability)
+    monkeypatch.setattr(hardware, "warned", set())
+
+
+@pytest.mark.parametrize("capability, flags, key, native", [
+    ("AVX2", ["avx2", "fma"], "flags", False),  # an AMD EPYC of the project's kind: emulated
+    ("AVX512", ["avx2", "avx512f", "avx512bw"], "flags", False),  # AVX-512 without its BF16 extension
+    ("AVX512", ["avx512f", "avx512_bf16"], "flags", True),  # AMD Zen 4, Intel Cooper Lake
+    ("AVX512", ["avx512f", "amx_bf16", "amx_tile"], "flags", True),  # Intel Sapphire Rapids: AMX
+    ("AVX512_BF16", [], "flags", True),  # a torch that names the extension itself
+    ("DEFAULT", ["asimd", "bf16"], "Features", True),  # aarch64 with BF16 (Graviton 3)
+])
+def test_native_bf16_reads_the_cpu_flags(monkeypatch, tmp_path, capability, flags, key, native):
+    from wqe.rl import hardware
+
+    fake_cpu(monkeypatch, tmp_path, capability, flags, key)
+    assert hardware.native_bf16("cpu") is native
+    line = hardware.machine_description("cpu")
+    assert line.startswith(f"Test CPU {capability}, torch CPU capability {capability} ")
+    assert ("native bf16" if native else "bf16 emulated") in line and "\n" not in line
+
+
+@pytest.mark.parametrize("capability, native", [((7, 0), False), ((8, 0), True), ((9, 0), True)])
+def test_native_bf16_on_a_gpu_needs_compute_capability_8(monkeypatch, capability, native):
+    from wqe.rl import hardware
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_capability", lambda device=None: capability)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)  # torch says so even where emulated
+    assert hardware.native_bf16("cuda") is native
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert hardware.native_bf16("cuda") is False
+
+
+def emulation_lines(caplog):
+    return [r.getMessage() for r in caplog.records if r.getMessage().startswith("bf16 is emulated")]
+
+
+def test_bf16_where_it_is_emulated_warns_once_per_process(monkeypatch, tmp_path, caplog):
+    fake_cpu(monkeypatch, tmp_path, "AVX2", ["avx2"])
+    with caplog.at_level("WARNING"):
+        _pack(MEMBERS, "fp32")
+        assert emulation_lines(caplog) == []  # fp32 is never emulated
+        for _ in range(3):  # a worker trains pack after pack: one line, not one per pack
+            _pack(MEMBERS, "bf16")
+    assert emulation_lines(caplog) == [
+        'bf16 is emulated on this CPU (AVX2, no AVX-512 BF16/AMX): expect it several times slower than fp32; '
+        'use precision = "fp32" or "auto"']
+
+
+def test_bf16_where_it_is_native_does_not_warn(monkeypatch, tmp_path, caplog):
+    fake_cpu(monkeypatch, tmp_path, "AVX512", ["avx512f", "amx_bf16", "amx_tile"])
+    with caplog.at_level("WARNING"):
+        _pack(MEMBERS, "bf16")
+    assert emulation_lines(caplog) == []
+
+
+@pytest.fixture
+def auto_cache(monkeypatch, tmp_path):
+    """An empty decision cache file and in-process memo; the cache file's path."""
+    from wqe.rl import precision
+
+    monkeypatch.setenv("WQE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(precision, "decisions", {})
+    return tmp_path / "cache" / "precision.json"
+
+
+def never(): raise AssertionError("the pilot ran where nothing should be timed")  # noqa: E704
+
+
+def test_auto_is_fp32_where_bf16_is_emulated_without_timing(monkeypatch, tmp_path, auto_cache):
+    from wqe.rl import precision, trainer
+
+    fake_cpu(monkeypatch, tmp_path, "AVX2", ["avx2"])
+    assert precision.resolve_precision("auto", "cpu", "any shape", never) == "fp32"
+    assert precision.resolve_precision("bf16", "cpu", "any shape", never) == "bf16"  # asked for: as asked
+    monkeypatch.setattr(trainer, "pilot_seconds", lambda *a, **k: never())
+    cfg = train_config(env="pendulum", steps=300, seed=1, test_interval=1, precision="auto")
+    auto = train(cfg, MEMBERS, device="cpu")
+    fp32 = train(cfg.model_copy(update={"precision": "fp32"}), MEMBERS, device="cpu")
+    assert auto.precision == "fp32" and fp32.precision == "fp32" and curves(auto) == curves(fp32)
+    assert not auto_cache.exists()  # nothing measured, nothing cached
+
+
+def test_auto_where_bf16_is_native_takes_the_pilots_decision_once(monkeypatch, tmp_path, auto_cache):
+    from wqe.rl import hardware, precision
+
+    fake_cpu(monkeypatch, tmp_path, "AVX512", ["amx_bf16", "amx_tile"])
+    calls = []
+
+    def pilot(fp32, bf16):
+        return lambda: calls.append(1) or {"fp32": fp32, "bf16": bf16}
+
+    assert precision.resolve_precision("auto", "cpu", "shape A", pilot(1.0, 0.5)) == "bf16"
+    assert precision.resolve_precision("auto", "cpu", "shape A", never) == "bf16"  # remembered in-process
+    assert len(calls) == 1
+    cached = json.loads(auto_cache.read_text())
+    key = f"{hardware.machine_description('cpu')} | shape A"
+    assert list(cached) == [key] and cached[key]["precision"] == "bf16" and cached[key]["fp32_s"] == 1.0
+    monkeypatch.setattr(precision, "decisions", {})  # a new process on this machine: the file decides
+    assert precision.resolve_precision("auto", "cpu", "shape A", never) == "bf16"
+    # bf16 must win by the margin: 5% faster is timing noise, fp32 stays; another shape pilots on its own.
+    assert precision.resolve_precision("auto", "cpu", "shape B", pilot(1.0, 0.95)) == "fp32"
+    assert len(calls) == 2 and len(json.loads(auto_cache.read_text())) == 2
+    fake_cpu(monkeypatch, tmp_path, "AVX512_BF16", [])  # another machine (model, capability): its own decision
+    assert precision.resolve_precision("auto", "cpu", "shape A", pilot(1.0, 2.0)) == "fp32" and len(calls) == 3
+
+
+def test_an_auto_run_is_the_run_of_its_resolved_precision(monkeypatch, tmp_path, auto_cache):
+    # The pilot really runs (a "native" machine) and the run is then bit for bit the bf16 run: the pilot draws
+    # from no stream of the run's.
+    from wqe.rl import precision, trainer
+
+    fake_cpu(monkeypatch, tmp_path, "AVX512", ["amx_bf16"])
+    seen = []
+
+    def timed(*args, **kw):
+        seen.append(precision.pilot_seconds(*args, **kw))
+        return {"fp32": 1.0, "bf16": 0.1}  # whatever it measured, say bf16 pays
+
+    monkeypatch.setattr(trainer, "pilot_seconds", timed)
+    cfgs = [train_config(env="pendulum", steps=300, seed=s, test_interval=1, precision="auto") for s in (1, 2)]
+    auto = train_runs(cfgs, [MEMBERS] * 2, device="cpu")
+    bf16 = train_runs([c.model_copy(update={"precision": "bf16"}) for c in cfgs], [MEMBERS] * 2, device="cpu")
+    assert len(seen) == 1 and all(v > 0 and np.isfinite(v) for v in seen[0].values()) and set(seen[0]) == {
+        "fp32", "bf16"}
+    assert [r.precision for r in auto] == ["bf16", "bf16"] and [curves(r) for r in auto] == [curves(r) for r in bf16]
+    assert auto[0].to_dict()["precision"] == "bf16"
+    train_runs(cfgs, [MEMBERS] * 2, device="cpu")  # the same shape again: decided, no second pilot
+    assert len(seen) == 1
+
+
+def test_auto_packs_with_auto_only_and_a_spec_accepts_it():
+    a = train_config(env="pendulum", steps=100, precision="auto")
+    assert pack_key(a, MEMBERS) == pack_key(a.model_copy(update={"seed": 5}), MEMBERS)
+    assert pack_key(a, MEMBERS) not in {pack_key(a.model_copy(update={"precision": p}), MEMBERS)
+                                        for p in ("fp32", "bf16")}
+    text = ('envs = ["pendulum"]\naggregations = ["average"]\nmodes = ["online"]\nsteps = 100\nprecision = "auto"\n'
+            '[members]\nsource = "presets"\ngroups = ["3good"]\n')
+    assert {r.config["precision"] for r in expand(parse_spec(text, "auto.toml"))[1]} == {"auto"}

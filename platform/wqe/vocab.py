@@ -4,6 +4,7 @@
 - :data:`WEIGHTED_STRATEGIES`: those whose critic weights W are learned (Eq. 10).
 - :data:`BEST_SINGLE`: the name of the single-member baseline in studies and tables.
 - :data:`Mode`: the training modes of Section 3.2.
+- :data:`PrecisionName`: a run's matrix-product precision, or ``auto`` (bf16 only where it pays).
 - :class:`RunStatus`: a run's state in the job queue (the values stored in ``runs.status``).
 - :data:`SINGLE`: the aggregation name of a tuning study's single-member runs (its trials and retrains).
 - :data:`ENV_TD`, :func:`aggregation_labels`: the labels of weighted strategies run with env-unit TD errors.
@@ -28,6 +29,8 @@ ENV_TD = "@env"
 Aggregation = Literal[Strategy, "tderror@env", "softmax_tderror@env", "best_single", "single"]
 Mode = Literal["online", "alternate"]
 MODES: tuple[str, ...] = get_args(Mode)
+#: ``auto`` resolves to fp32 or bf16 when a run's pack starts, on the machine it starts on (``wqe.rl.precision``).
+PrecisionName = Literal["fp32", "bf16", "auto"]
 #: Group names: a random study's drawn ensembles are ``random-K``; a tuning study's trials are in group
 #: ``tune-TUNER`` and the retrains of each stream's pick in ``best-TUNER``.
 RANDOM_PREFIX = "random-"

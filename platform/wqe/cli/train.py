@@ -9,7 +9,7 @@ from typing import Any, Literal, Optional
 import typer
 
 from wqe.cli.common import fail, field_option, members_from_toml
-from wqe.vocab import Mode, Strategy
+from wqe.vocab import Mode, PrecisionName, Strategy
 
 GROUP_HELP = ("member group: a paper preset (3good, 1good1bad, 1good2bad, 1good3bad, 1good7bad, best_single), or "
               "for any task random (--size members drawn from Table 1 with --seed), modern or paper-good; default "
@@ -34,7 +34,7 @@ def train(
     test_interval: int = field_option("test_interval", min=1),
     test_steps: Optional[int] = field_option("test_steps", min=1),
     vector_env: Literal["sync", "async"] = field_option("vector_env"),
-    precision: Literal["fp32", "bf16"] = field_option("precision"),
+    precision: PrecisionName = field_option("precision"),
     metric_window: int = field_option("metric_window", min=1),
     td_units: Literal["scaled", "env"] = field_option("td_units"),
     weight_lr: float = field_option("weight_lr"),
@@ -133,6 +133,8 @@ def _train_with_progress(cfgs: list, member_list: list, device: str, layout: str
 def _print_results(cfgs: list, results: list) -> None:
     """Each seed's performance and final W (or its error), and the mean over seeds with its 95% CI."""
     seeds = len(cfgs)
+    if cfgs[0].precision == "auto":  # what the machine chose: the results depend on it
+        typer.echo(f"precision auto: {results[0].precision} on this machine")
     for c, result in zip(cfgs, results):
         prefix = f"seed {c.seed}: " if seeds > 1 else ""
         if result.error is not None:

@@ -10,7 +10,7 @@ from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_serializer, model_validator
 
-from wqe.vocab import Mode, Strategy
+from wqe.vocab import Mode, PrecisionName, Strategy
 
 
 class ConfigError(ValueError):
@@ -182,9 +182,11 @@ class TrainConfig(BaseModel):
     vector_env: Literal["sync", "async"] = Field("sync", description="how a pack's copies of a gymnasium task "
                                                  "step: in this process, or one subprocess each (slow tasks); "
                                                  "results are the same")
-    precision: Literal["fp32", "bf16"] = Field("fp32", description="the matrix products of the hidden layers: "
-                                               "fp32, or bf16 (the CPU's AMX units, a GPU's tensor cores) with "
-                                               "fp32 master weights, Adam state, Q values and TD errors")
+    precision: PrecisionName = Field("fp32", description="the matrix products of the hidden layers: fp32; "
+                                     "bf16 (AMX or AVX-512 BF16 CPUs, a GPU's tensor cores; emulated and several "
+                                     "times slower elsewhere) with fp32 master weights, Adam state, Q values and "
+                                     "TD errors; or auto: bf16 only where a pilot on this machine finds it faster "
+                                     "(results then depend on the machine)")
 
     @model_validator(mode="after")
     def _check(self) -> "TrainConfig":

@@ -34,6 +34,7 @@ import torch
 from wqe import aggregation
 from wqe.rl.config import MemberConfig
 from wqe.rl.ddpg import DDPGGroup
+from wqe.rl.hardware import warn_if_emulated
 from wqe.rl.layout import Layout, Program, ShapeKey, init_networks, mixed_programs, shape_key, stacked_programs
 from wqe.rl.networks import PRECISIONS
 from wqe.rl.sac import SACGroup
@@ -87,6 +88,8 @@ class EnsemblePack:
             raise ValueError("one strategy, weight_lr, td_units and seed per run")
         if precision not in PRECISIONS:
             raise ValueError(f"unknown precision {precision!r}: choose {' or '.join(PRECISIONS)}")
+        if precision == "bf16":
+            warn_if_emulated(device)  # one line per process, however many packs follow
         if layout not in ("group", "pad"):
             raise ValueError(f"unknown layout {layout!r}: choose group or pad")
         if not all(u in ("scaled", "env") for u in td_units):

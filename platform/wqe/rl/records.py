@@ -54,6 +54,9 @@ class RunResult:
     steps: int = 0
     error: str | None = None  # why the run stopped early (its task raised), None if it trained to the end
     pruned_at: int | None = None  # the step its callback stopped it at (a tuner's pruner), None if it did not
+    #: The precision its matrix products used: its config's, or what ``"auto"`` resolved to on the machine it
+    #: started on (``wqe.rl.precision``); a resumed run keeps the one it started in.
+    precision: str = "fp32"
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-ready dict (non-finite numbers become None)."""

@@ -21,7 +21,8 @@ from wqe.rl.config import MemberConfig, TrainConfig
 from wqe.rl.records import EpisodeRecord, RunResult, TestRecord
 from wqe.rl.replay import OUNoise, ReplayBuffer
 
-__all__ = ["STATE_FORMAT", "STATE_KEYS", "run_identity", "RunStreams", "capture", "check", "restore"]
+__all__ = ["STATE_FORMAT", "STATE_KEYS", "run_identity", "RunStreams", "capture", "check", "restore",
+           "saved_precision", "resumed_precision"]
 
 #: The layout of a checkpoint's run state; a file of another format restarts its run clean.
 STATE_FORMAT = 1
@@ -64,9 +65,11 @@ def capture(*, identity: str, step: int, episodes: int, ret: float, obs: np.ndar
             compute_seconds: float, result: RunResult, ensemble: dict[str, Any], replay: dict[str, Any],
             streams: RunStreams, env: bytes, test_env: bytes) -> dict[str, Any]:
     """One run's whole state at a step boundary: ``ensemble`` and ``replay`` are its rows' states in the pack,
-    ``env`` and ``test_env`` its env copies' states."""
+    ``env`` and ``test_env`` its env copies' states; ``result.precision`` the precision it computes in (what
+    ``"auto"`` resolved to: a resume keeps it)."""
     return {"format": STATE_FORMAT, "identity": identity, "step": step, "episodes": episodes, "ret": ret,
             "obs": np.array(obs, copy=True), "wall_seconds": wall_seconds, "compute_seconds": compute_seconds,
+            "precision": result.precision,
             "curves": {"episodes": [asdict(e) for e in result.episodes], "tests": [asdict(t) for t in result.tests]},
             "ensemble": ensemble, "replay": replay, "streams": streams.state(), "env": env, "test_env": test_env}
 
@@ -79,6 +82,21 @@ def check(states: Sequence[dict[str, Any]], identities: Sequence[str]) -> int:
     if len({st["step"] for st in states}) > 1:
         raise ValueError("runs resumed into one pack must come from the same step")
     return int(states[0]["step"])
+
+
+def saved_precision(state: dict[str, Any], config: TrainConfig) -> str:
+    """The precision a run state was computed in (a file written before it was kept: its config's, which could
+    not be ``auto`` then)."""
+    return str(state.get("precision", config.precision))
+
+
+def resumed_precision(states: Sequence[dict[str, Any] | None] | None, config: TrainConfig) -> str | None:
+    """The one precision the saved states of a pack's runs were computed in; None without states. Runs saved
+    in different precisions (``auto`` resolved differently on two machines) cannot resume in one pack."""
+    found = {saved_precision(st, config) for st in states or () if st is not None}
+    if len(found) > 1:
+        raise ValueError(f"runs resumed into one pack must have been computed in one precision, got {sorted(found)}")
+    return found.pop() if found else None
 
 
 def restore(state: dict[str, Any], row: int, buffer: ReplayBuffer, streams: RunStreams,

@@ -47,6 +47,7 @@ from wqe.rl import state
 from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
 from wqe.rl.ensemble import EnsemblePack, Layout, ShapeKey, shape_key
 from wqe.rl.evaluation import GreedyTests
+from wqe.rl.precision import pack_shape, pilot_seconds, resolve_precision
 from wqe.rl.records import Callback, EpisodeRecord, RunResult, TestRecord, as_callback
 from wqe.rl.replay import OUNoise, ReplayBuffer
 from wqe.rl.state import STATE_FORMAT, STATE_KEYS, RunStreams, run_identity
@@ -228,10 +229,14 @@ class PackRun:
         act_dim = int(np.prod(env.single_action_space.shape))
         self.low = env.single_action_space.low.astype(np.float64)
         self.high = env.single_action_space.high.astype(np.float64)
+        # "auto" resolves here, once per pack, on this machine; a resumed pack keeps its saved precision.
+        self.precision = state.resumed_precision(ckpt.resume, cfg0) or resolve_precision(
+            cfg0.precision, dev, pack_shape(members, obs_dim, act_dim, layout, dev),
+            lambda: pilot_seconds(members, obs_dim, act_dim, self.low, self.high, dev, layout))
         self.pack = EnsemblePack(members, obs_dim, act_dim, self.high, [c.aggregation for c in configs],
                                  [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout,
                                  action_low=self.low, noise_seeds=list(zip(s_learn, s_sample)),
-                                 precision=cfg0.precision)
+                                 precision=self.precision)
         self.n = self.pack.n
         self.buffer = ReplayBuffer(max(m.memory_size for m in members[0]), obs_dim, act_dim, device=dev, runs=runs)
         self.replay_gens = [torch.Generator().manual_seed(s) for s in s_replay]
@@ -245,8 +250,8 @@ class PackRun:
         self.observation_steps = max(m.observation_steps for m in members[0])
         self.online = np.array([c.mode == "online" for c in configs])
         self.epsilon = np.array([c.member_epsilon if c.mode == "online" else 0.0 for c in configs])
-        self.results = [RunResult(config=c.model_dump(), members=[m.model_dump() for m in ms])
-                        for c, ms in zip(configs, members)]
+        self.results = [RunResult(config=c.model_dump(), members=[m.model_dump() for m in ms],
+                                  precision=self.precision) for c, ms in zip(configs, members)]
         self.callbacks = [as_callback(cb) for cb in callbacks]
         self.identities = [run_identity(c, ms) for c, ms in zip(configs, members)]
         self.greedy = GreedyTests(self.pack, test_envs, s_eval, obs_dim, self.low, self.high)

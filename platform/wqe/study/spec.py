@@ -26,7 +26,8 @@ from wqe.resources import shipped_folders
 from wqe.study.names import ENV_NAME_MAX, GROUP_NAME_MAX, name_problem, nul_field
 from wqe.study.seeds import SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, TUNING_STREAMS, run_seed
 from wqe.stored_spec import METRIC_WINDOW
-from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_PREFIX, STRATEGIES, Mode, Strategy, aggregation_labels, strategy_of
+from wqe.vocab import (BEST_SINGLE, ENV_TD, RANDOM_PREFIX, STRATEGIES, Mode, PrecisionName, Strategy,
+                       aggregation_labels, strategy_of)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -166,7 +167,7 @@ class StudySpec(_Strict):
     steps: Union[int, dict[str, int]]
     test_interval: int = Field(10, ge=1)
     test_steps: Optional[int] = Field(None, ge=1)
-    precision: Literal["fp32", "bf16"] = "fp32"
+    precision: PrecisionName = "fp32"
     metric_window: int = Field(METRIC_WINDOW, ge=1)
     best_single: bool = False
     seed: int = Field(0, ge=0, lt=2**31 // SEED_STRIDE)

@@ -87,13 +87,17 @@ def _covered(state: dict[str, Any] | None) -> tuple[int, int, int]:
 def prepare(session_factory: Callable[[], Session], claims: list[queue.Claim], worker: str,
             checkpoints: CheckpointSettings) -> list[Part]:
     """Load the claimed runs and their checkpoints, set each run's stored points to what its checkpoint covers
-    (:func:`queue.resume_at`), and group them by the step they resume from (0: a clean start), latest first.
+    (:func:`queue.resume_at`), and group them by the step they resume from (0: a clean start), latest first,
+    and by the precision their checkpoints were computed in (``auto`` may have resolved differently on the
+    machines that saved them: each keeps its own).
 
     A missing, corrupt or foreign checkpoint, or one ahead of what the database holds (another database's
     folder, a host that saved later than the points it stored), means a clean start, logged. A run that is
     no longer ours is left out."""
+    from wqe.rl.state import saved_precision
+
     cfgs, members, scopes = load_pack(session_factory, claims)
-    by_step: dict[int, Part] = {}
+    by_step: dict[tuple[int, str | None], Part] = {}
     for c, cfg, ms, (scope, key) in zip(claims, cfgs, members, scopes):
         f = checkpoints.file(c.run_id, scope, key)
         state = usable(f, cfg, ms)
@@ -110,5 +114,6 @@ def prepare(session_factory: Callable[[], Session], claims: list[queue.Claim], w
         elif state is not None:
             log.info("run %d resumes from its checkpoint at step %d (%.0f s of training kept)", c.run_id,
                      kept[2], state.get("wall_seconds", 0.0))
-        by_step.setdefault(_covered(state)[2], Part()).add(c, cfg, ms, f, state, _covered(state))
-    return [by_step[k] for k in sorted(by_step, reverse=True)]
+        key = (_covered(state)[2], None if state is None else saved_precision(state, cfg))
+        by_step.setdefault(key, Part()).add(c, cfg, ms, f, state, _covered(state))
+    return [by_step[k] for k in sorted(by_step, key=lambda k: (k[0], k[1] or ""), reverse=True)]
