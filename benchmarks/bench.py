@@ -40,6 +40,7 @@ from wqe.envs.vector import final_observations, make_vector
 from wqe.rl import presets
 from wqe.rl.config import MemberConfig
 from wqe.rl.ensemble import EnsemblePack
+from wqe.rl.hardware import machine_description
 from wqe.rl.reference import ReferenceEnsemble
 from wqe.rl.replay import OUNoise, ReplayBuffer
 from wqe.study.sampling import sample_ensembles
@@ -237,6 +238,7 @@ def main() -> None:
     ap.add_argument("--no-sb3", action="store_true")
     ap.add_argument("--no-compile", action="store_true")
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)  # as in every training process
     sizes = [int(x) for x in args.runs.split(",")]

@@ -27,6 +27,7 @@ import torch
 
 from bench import HERE, PackTrainer, bench_python, rate
 from wqe.rl.config import MemberConfig
+from wqe.rl.hardware import machine_description
 
 
 def members(width: int) -> list[MemberConfig]:
@@ -105,6 +106,7 @@ def main() -> None:
     ap.add_argument("--csv", type=Path, default=HERE / "cost_curve.csv")
     ap.add_argument("--png", type=Path, default=HERE / "cost_curve.png")
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     print(f"L2 cache: {l2_cache()}; torch {torch.__version__}, one thread, {args.seconds:g} s per point")

@@ -106,6 +106,9 @@ def main() -> None:
     ap.add_argument("--points", type=int, default=1000)
     ap.add_argument("--db", default=None, help="reuse (or build once) this SQLite database")
     args = ap.parse_args()
+    from wqe.rl.hardware import machine_description
+
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     tmp = tempfile.TemporaryDirectory()
     url = args.db or f"sqlite:///{Path(tmp.name) / 'bench.db'}"
     if not args.db or not Path(url.removeprefix("sqlite:///")).exists():

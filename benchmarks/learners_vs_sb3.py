@@ -27,6 +27,7 @@ import torch
 from bench import sb3_python
 from wqe.envs import make_env
 from wqe.rl.config import MemberConfig, train_config
+from wqe.rl.hardware import machine_description
 from wqe.rl.trainer import train
 
 EPISODES = 10
@@ -124,6 +125,7 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--algos", default="td3,sac")
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(1)
     print(f"{args.env}, {args.steps} steps, greedy mean return over {EPISODES} episodes (seeds 10000-10009)")
     print(f"{'algo':<5} {'seed':>4} {'wqe':>10} {'SB3':>10}")

@@ -18,6 +18,7 @@ import time
 import torch
 
 from wqe.rl.config import MemberConfig, train_config
+from wqe.rl.hardware import machine_description
 from wqe.rl.layout import shape_key
 from wqe.rl.trainer import pack_key, train_runs
 from wqe.study.spec import expand, find_spec, parse_spec
@@ -64,6 +65,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--packs", type=int, default=1)
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(1)
     packs, length = queue_packs(args.spec, args.pack)
     print(f"{args.spec}: {sum(len(p) for p in packs)} runs in {len(packs)} packs of up to {args.pack} "

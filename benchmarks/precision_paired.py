@@ -59,6 +59,9 @@ def main() -> None:
     ap.add_argument("--csv", type=Path, default=HERE / "precision_paired.csv")
     args = ap.parse_args()
     from wqe.analysis.stats import paired_difference
+    from wqe.rl.hardware import machine_description
+
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
 
     seeds = list(range(args.seeds))
     # fp32 and bf16 packs alternate, so both precisions train beside the same load.

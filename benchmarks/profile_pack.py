@@ -23,6 +23,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from bench import PackTrainer, case_members
+from wqe.rl.hardware import machine_description
 
 MATMUL = {"aten::bmm", "aten::baddbmm", "aten::mm", "aten::addmm"}
 
@@ -46,6 +47,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10)
     ap.add_argument("--top", type=int, default=12)
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(1)
     torch.set_flush_denormal(True)
     for env, group in (c.split(":") for c in args.cases.split(",")):

@@ -17,6 +17,7 @@ from collections import defaultdict
 import torch
 
 from wqe.rl.config import TrainConfig
+from wqe.rl.hardware import machine_description
 from wqe.rl.trainer import train_runs
 from wqe.study.spec import expand, find_spec, parse_spec
 
@@ -27,6 +28,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1000, help="training steps measured per pack")
     ap.add_argument("--pack", type=int, default=8)
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(1)
     spec = parse_spec(find_spec(args.spec).read_text())
     plans, runs = expand(spec)

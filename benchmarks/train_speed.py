@@ -17,6 +17,7 @@ import torch
 
 from wqe.rl import presets
 from wqe.rl.config import train_config
+from wqe.rl.hardware import machine_description
 from wqe.rl.trainer import train_runs
 from wqe.study.sampling import sample_ensembles
 
@@ -47,6 +48,7 @@ def main() -> None:
     ap.add_argument("--envs", default=",".join(PAPER_STEPS), help="which envs to measure")
     ap.add_argument("--groups", default="best_single,3good,1good7bad", help="which preset groups (e.g. mixed)")
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(args.threads)
     cases = [(e, g, presets.group(e, g)) for e in ("pendulum", "cartpole", "halfcheetah")
              for g in args.groups.split(",")]

@@ -18,6 +18,7 @@ from collections import defaultdict
 import torch
 
 from wqe.rl.config import train_config
+from wqe.rl.hardware import machine_description
 from wqe.rl.trainer import pack_key, train_runs
 from wqe.study.sampling import sample_ensembles, sample_members
 from wqe.study.spec import expand, find_spec, parse_spec
@@ -45,6 +46,7 @@ def main() -> None:
     ap.add_argument("--pack", type=int, default=4)
     ap.add_argument("--steps", type=int, default=2000, help="training steps measured per case")
     args = ap.parse_args()
+    print(f"machine: {machine_description()}", flush=True)  # every table names the machine it was measured on
     torch.set_num_threads(1)
     spec = parse_spec(find_spec(args.spec).read_text())
     env, t = spec.envs[0], spec.tuning

@@ -233,6 +233,8 @@ class PackRun:
         self.precision = state.resumed_precision(ckpt.resume, cfg0) or resolve_precision(
             cfg0.precision, dev, pack_shape(members, obs_dim, act_dim, layout, dev),
             lambda: pilot_seconds(members, obs_dim, act_dim, self.low, self.high, dev, layout))
+        if cfg0.precision == "auto":
+            log.info("precision auto: %s for this pack of %d runs on %s", self.precision, runs, dev)
         self.pack = EnsemblePack(members, obs_dim, act_dim, self.high, [c.aggregation for c in configs],
                                  [c.weight_lr for c in configs], [c.td_units for c in configs], s_init, dev, layout,
                                  action_low=self.low, noise_seeds=list(zip(s_learn, s_sample)),
