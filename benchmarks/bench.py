@@ -95,17 +95,18 @@ def loop_select(ensemble: ReferenceEnsemble, obs: np.ndarray) -> np.ndarray:
 
 
 class Harness:
-    """R env copies and their replay rows, filled with ``FILL`` random transitions: what both trainers step."""
+    """R env copies and their replay rows (on ``device``), filled with ``fill`` random transitions: what both
+    trainers step."""
 
-    def __init__(self, env: str, runs: int) -> None:
+    def __init__(self, env: str, runs: int, device: str = "cpu", fill: int = FILL) -> None:
         self.venv, self.runs = make_vector(env, runs), runs
         space = self.venv.single_action_space
         self.obs_dim, self.act_dim = self.venv.single_observation_space.shape[0], space.shape[0]
         self.low, self.high = space.low.astype(np.float64), space.high.astype(np.float64)
-        self.buffer = ReplayBuffer(50_000, self.obs_dim, self.act_dim, runs=runs)
+        self.buffer = ReplayBuffer(50_000, self.obs_dim, self.act_dim, device=device, runs=runs)
         self.obs = self.venv.reset(seed=list(range(runs)))[0]
         rng = np.random.default_rng(1)
-        for _ in range(FILL):
+        for _ in range(fill):
             self.env_step(rng.uniform(self.low, self.high, size=(runs, self.act_dim)))
 
     def env_step(self, a: np.ndarray) -> None:
@@ -141,11 +142,17 @@ class PackTrainer(Harness):
     """R runs of wqe's trainer loop in lockstep (online mode, softmax_tderror): the steps ``train_runs`` takes."""
 
     def __init__(self, env: str, members: list[MemberConfig], runs: int, layout: str = "group",
-                 precision: str = "fp32") -> None:
-        super().__init__(env, runs)
-        self.pack = EnsemblePack([members] * runs, self.obs_dim, self.act_dim, self.high, ["softmax_tderror"] * runs,
-                                 [1e-4] * runs, ["scaled"] * runs, list(range(runs)), "cpu", layout,
-                                 precision=precision)
+                 precision: str = "fp32", device: str = "cpu", fill: int = FILL) -> None:
+        super().__init__(env, runs, device, fill)
+        self.members, self.layout, self.device = members, layout, device
+        self.set_precision(precision)
+
+    def set_precision(self, precision: str) -> None:
+        """A new pack (the same seeds) in ``precision``, stepping the same env copies and replay rows."""
+        runs = self.runs
+        self.pack = EnsemblePack([self.members] * runs, self.obs_dim, self.act_dim, self.high,
+                                 ["softmax_tderror"] * runs, [1e-4] * runs, ["scaled"] * runs, list(range(runs)),
+                                 self.device, self.layout, precision=precision)
         self.gens = [torch.Generator().manual_seed(r) for r in range(runs)]
         self.noises = [OUNoise(self.act_dim, 0.15, 1.0, np.random.default_rng(r)) for r in range(runs)]
 
