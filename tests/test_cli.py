@@ -42,8 +42,10 @@ def test_train_writes_json(tmp_path):
 def test_train_precision_auto_says_what_this_machine_chose(tmp_path):
     members = tmp_path / "m.toml"
     members.write_text('[defaults]\nhidden1 = 8\nhidden2 = 8\nobservation_steps = 100\n[[members]]\n')
-    out = run("train", "--env", "pendulum", "--members", str(members), "--steps", "200", "--precision", "auto",
-              "--no-progress", "--device", "cpu", "--out", str(tmp_path / "run.json"))
+    out = subprocess.run([sys.executable, "-m", "wqe.cli", "train", "--env", "pendulum", "--members", str(members),
+                          "--steps", "200", "--precision", "auto", "--no-progress", "--device", "cpu", "--out",
+                          str(tmp_path / "run.json")], capture_output=True, text=True, timeout=300,
+                         env={**SUBPROCESS_ENV, "WQE_CACHE_DIR": str(tmp_path / "cache")})  # a pilot's cache
     assert out.returncode == 0, out.stderr
     chosen = json.loads((tmp_path / "run.json").read_text())["precision"]
     assert chosen in ("fp32", "bf16") and f"precision auto: {chosen} on this machine" in out.stdout

@@ -292,3 +292,16 @@ def test_auto_packs_with_auto_only_and_a_spec_accepts_it():
     text = ('envs = ["pendulum"]\naggregations = ["average"]\nmodes = ["online"]\nsteps = 100\nprecision = "auto"\n'
             '[members]\nsource = "presets"\ngroups = ["3good"]\n')
     assert {r.config["precision"] for r in expand(parse_spec(text, "auto.toml"))[1]} == {"auto"}
+
+
+def test_a_worker_warns_once_for_all_its_bf16_packs(monkeypatch, tmp_path, sqlite_url, caplog):
+    # A worker trains pack after pack in one process: the emulation warning is one line, not one per pack.
+    import helpers
+    from wqe.study import worker
+
+    fake_cpu(monkeypatch, tmp_path, "AVX2", ["avx2"])
+    spec = helpers.tiny_spec(1, 150).replace("metric_window = 2", 'metric_window = 2\nprecision = "bf16"')
+    sid = helpers.new_study(sqlite_url, spec)
+    with caplog.at_level("WARNING"):
+        assert worker.work(sqlite_url, [sid], pack=1, checkpoints=worker.CheckpointSettings(None, 0.0)) == 4
+    assert len(emulation_lines(caplog)) == 1
