@@ -55,6 +55,10 @@ const wqe = (() => {
   const memberName = (m) => esc(`${m.position}: ${m.algo && m.algo !== "ddpg" ? m.algo.toUpperCase() + " " : ""}${m.role ? m.role + " " : ""}${m.label}`);
   const eta = (s) => s === null || s === undefined ? "-" : s > 3600 ? `${(s / 3600).toFixed(1)} h` : `${(s / 60).toFixed(1)} min`;
   const etaOf = (s) => s.runs.pending + s.runs.running === 0 ? "done" : eta(s.eta_seconds);
+  // The estimate recorded when the study was created (platform study estimate), beside the ETA.
+  const estimateText = (e) => e ? `estimated on ${e.machine}: ${fmt(e.cpu_hours, 3)} CPU-hours, ` +
+    `${eta(e.wall_seconds)} on ${e.workers} workers, ${fmt(e.peak_memory_mb, 0)} MB per worker, ` +
+    `${fmt(e.checkpoint_mb, 0)} MB of checkpoints (${e.measured_at.replace("T", " ").slice(0, 16)})` : "";
   const bar = (frac) => { const b = el("span", null, "bar"); const f = el("span"); f.style.width = `${Math.round(100 * frac)}%`; b.appendChild(f); return b; };
   // Empty and partial states: a note just before a plot or table says what is missing. hide=true also hides the
   // target (nothing to show yet); text=null removes the note and shows the target again.
@@ -139,6 +143,9 @@ const wqe = (() => {
         (s.runs.pruned ? `${s.runs.pruned} pruned, ` : "") +
         `${s.runs.pending} pending of ${s.runs.total} runs · ${s.steps_done}/${s.steps_total} steps${rate} · ETA ${etaOf(s)} `),
         bar(s.steps_total ? s.steps_done / s.steps_total : 0));
+      const est = $("estimate");
+      est.textContent = estimateText(d.estimate);
+      est.hidden = !d.estimate;
       $("failed-summary").textContent = d.failed.length < s.runs.failed
         ? `failed runs (${s.runs.failed}, the first ${d.failed.length} listed)` : `failed runs (${s.runs.failed})`;
       document.querySelector("#failed tbody").replaceChildren(...d.failed.map((f) => row([

@@ -70,8 +70,11 @@ def study_create(
     runs: Optional[int] = typer.Option(None, min=1, help="override runs per cell (every env)"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
     allow_env_modules: bool = typer.Option(False, help=ALLOW_MODULES_HELP),
+    no_estimate: bool = typer.Option(False, "--no-estimate", help="skip the estimate (a pilot of a few seconds "
+                                     "per pack shape) that is printed in one line and recorded for the dashboard"),
 ) -> None:
-    """Expand a study spec into ensembles and runs and store them (sampling random ensembles)."""
+    """Expand a study spec into ensembles and runs and store them (sampling random ensembles); then estimate
+    its cost on this machine (``platform study estimate``, one line) and record it."""
     from wqe.study.create import create_study, load_spec
     from wqe.study.errors import QueueError
     from wqe.study.spec import SpecError
@@ -90,6 +93,92 @@ def study_create(
             fail(str(err))
         c = counts(s, study.id)
     typer.echo(f"created study {study.name!r}: {c['total']} runs")
+    if not no_estimate:
+        _record_estimate(session_factory, db, study, allow_env_modules)
+
+
+def _record_estimate(session_factory, db: Optional[str], study, allow_env_modules: bool) -> None:  # noqa: ANN001
+    """Estimate a study just created (default workers, packs, device and pilot), print its line and record it;
+    a study that cannot be estimated says why in one line (it was created all the same)."""
+    from wqe.study.errors import QueueError
+    from wqe.study.estimate.estimator import estimate_study
+    from wqe.study.estimate.record import record_estimate
+
+    if allow_env_modules:  # the spec's modules were trusted at creation: its pilot may import them too
+        allow_worker_modules(_spec_modules(study))
+    try:
+        est = estimate_study(session_factory, study.name, worker_count(0, False), "cpu",
+                             checkpoint_every=_checkpoint_every(db))
+    except QueueError as err:
+        typer.echo(f"note: no estimate: {err}", err=True)
+        return
+    typer.echo(est.summary())
+    with session_factory() as s:
+        record_estimate(s, study.id, est)
+
+
+def _spec_modules(study) -> list[str]:  # noqa: ANN001
+    """The modules outside wqe a stored study's tasks name."""
+    from wqe.envs import internal, named_modules
+    from wqe.stored_spec import StoredSpec
+
+    spec = StoredSpec.of(study)
+    return [m for m in named_modules(list(spec.envs), study.spec.get("env_modules", ())) if not internal(m)]
+
+
+def _checkpoint_every(db: Optional[str], every: Optional[float] = None) -> float:
+    """The workers' checkpoint interval in seconds (0: off), as ``study run`` would take it."""
+    settings = checkpoint_options(db, None, every)
+    return settings.every_s if settings.folder is not None else 0.0
+
+
+@study_app.command("estimate")
+def study_estimate(
+    name: str = typer.Argument(..., help="study name"),
+    workers: Optional[int] = typer.Option(None, help="worker processes to plan for (default: this machine's "
+                                          "cores); any number, as on a cluster"),
+    device: Literal["cpu", "cuda"] = typer.Option("cpu", help="where the pilot (and the workers) train"),
+    pilot_seconds: float = typer.Option(3.0, help="seconds of training the pilot times per pack shape"),
+    pack: int = typer.Option(8, help=PACK_HELP + "; as 'study run --pack'"),
+    checkpoint_every: Optional[float] = typer.Option(None, help=CKPT_EVERY_HELP),
+    as_json: bool = typer.Option(False, "--json", help='print {"cpu_hours", "wall_seconds", "peak_memory_mb", '
+                                 '"checkpoint_mb", "machine"} only'),
+    db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
+    env_module: list[str] = typer.Option([], "--env-module", help=ENV_MODULE_HELP),
+) -> None:
+    """Estimate what a created study's work left costs on this machine: CPU-hours, wall time on N workers (the
+    queue's packs, the longest pack's tail counted), peak memory per worker and checkpoint disk, from a pilot of
+    a few seconds per pack shape of its own runs. Writes nothing (docs/studies.md, "Estimating a study")."""
+    from wqe.study.errors import QueueError
+    from wqe.study.estimate.estimator import estimate_study
+    from wqe.study.estimate.model import duration_text
+
+    if workers is not None and workers < 1:
+        fail(f"--workers must be 1 or more, got {workers}")
+    if not pilot_seconds > 0 or pilot_seconds > 600:
+        fail(f"--pilot-seconds must be above 0 and at most 600, got {pilot_seconds:g}")
+    if pack < 1:
+        fail(f"--pack must be 1 or more, got {pack}")
+    allow_worker_modules(env_module)
+    n = workers if workers is not None else worker_count(0, False)
+    _, session_factory = open_store(db)
+    every = _checkpoint_every(db, checkpoint_every)
+    try:
+        est = estimate_study(session_factory, name, n, device, pilot_seconds, pack, every,
+                             progress=None if as_json else lambda line: typer.echo(f"  {line}", err=True))
+    except QueueError as err:
+        fail(str(err))
+    if as_json:
+        typer.echo(json.dumps(est.as_json()))
+        return
+    typer.echo(f"study {name!r}: {est.runs} runs left in {est.packs} packs of up to {est.pack}; piloted "
+               f"{est.piloted} of {est.shapes} pack shapes in {est.pilot_seconds:.1f} s on {est.machine}")
+    typer.echo(f"  CPU time     {est.cpu_hours:.3g} CPU-hours")
+    typer.echo(f"  wall time    {duration_text(est.wall_seconds)} on {n} workers (longest pack "
+               f"{duration_text(est.longest_pack_s)})")
+    typer.echo(f"  memory       {est.peak_memory_mb:.0f} MB per worker at the peak (full replay buffers)")
+    typer.echo(f"  checkpoints  {est.checkpoint_mb:.0f} MB on disk at the peak"
+               + ("" if every else " (checkpoints are off)"))
 
 
 @study_app.command("run")

@@ -29,6 +29,13 @@ class Batch:
         return Batch(self.obs[:, :n], self.act[:, :n], self.rew[:, :n], self.next_obs[:, :n], self.not_done[:, :n])
 
 
+def replay_bytes(rows: int, obs_dim: int, act_dim: int, runs: int = 1) -> int:
+    """Bytes that ``rows`` transitions of each of ``runs`` runs take in a :class:`ReplayBuffer` (observation and
+    next observation, action, reward, not-done; all of ``ReplayBuffer.DTYPE``): its full size at ``rows =
+    capacity``, without allocating it."""
+    return torch.finfo(ReplayBuffer.DTYPE).bits // 8 * runs * rows * (2 * obs_dim + act_dim + 2)
+
+
 class ReplayBuffer:
     """R runs' ring buffers of ``capacity`` transitions each, in preallocated ``[R, capacity, ...]`` tensors.
 
@@ -37,17 +44,19 @@ class ReplayBuffer:
     """
 
     FIELDS = ("obs", "act", "rew", "next_obs", "not_done")
+    #: The type of every field (what :func:`replay_bytes` counts).
+    DTYPE = torch.float32
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu",
                  runs: int = 1) -> None:
         self.capacity, self.runs = int(capacity), int(runs)
         self.device = torch.device(device)
-        shape = (self.runs, self.capacity)
-        self.obs = torch.empty(*shape, obs_dim, dtype=torch.float32, device=self.device)
-        self.next_obs = torch.empty(*shape, obs_dim, dtype=torch.float32, device=self.device)
-        self.act = torch.empty(*shape, act_dim, dtype=torch.float32, device=self.device)
-        self.rew = torch.empty(*shape, dtype=torch.float32, device=self.device)
-        self.not_done = torch.empty(*shape, dtype=torch.float32, device=self.device)
+        shape, dtype = (self.runs, self.capacity), self.DTYPE
+        self.obs = torch.empty(*shape, obs_dim, dtype=dtype, device=self.device)
+        self.next_obs = torch.empty(*shape, obs_dim, dtype=dtype, device=self.device)
+        self.act = torch.empty(*shape, act_dim, dtype=dtype, device=self.device)
+        self.rew = torch.empty(*shape, dtype=dtype, device=self.device)
+        self.not_done = torch.empty(*shape, dtype=dtype, device=self.device)
         self._rows = torch.arange(self.runs, device=self.device).reshape(-1, 1)
         self.size = 0
         self.pos = 0

@@ -184,3 +184,25 @@ class TuningRun(Base):
     # A trial is queued once: the database refuses a second run for one trial number of one stream.
     __table_args__ = (Index("uq_wqe_tuning_runs_trial", "tuner_id", "number", unique=True,
                             sqlite_where=text("role = 'trial'"), postgresql_where=text("role = 'trial'")),)
+
+
+class StudyEstimate(Base):
+    """A study's cost as ``platform study create`` estimated it (``wqe.study.estimate``): CPU-hours, wall time on
+    ``workers`` workers, peak memory per worker and checkpoint disk at the peak, with the machine it was
+    measured on and when. The dashboard shows the latest beside the ETA."""
+
+    __tablename__ = "wqe_estimates"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("wqe_studies.id", ondelete="CASCADE"), index=True)
+    measured_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    cpu_model: Mapped[str] = mapped_column(String(200))
+    cpu_capability: Mapped[str] = mapped_column(String(50))  # torch.backends.cpu.get_cpu_capability()
+    device: Mapped[str] = mapped_column(String(200))
+    workers: Mapped[int] = mapped_column(Integer)
+    pack: Mapped[int] = mapped_column(Integer)
+    runs: Mapped[int] = mapped_column(Integer)  # the runs it counted (a tuning study's to come included)
+    pilot_seconds: Mapped[float] = mapped_column(Float)
+    cpu_hours: Mapped[float] = mapped_column(Float)
+    wall_seconds: Mapped[float] = mapped_column(Float)
+    peak_memory_mb: Mapped[float] = mapped_column(Float)
+    checkpoint_mb: Mapped[float] = mapped_column(Float)

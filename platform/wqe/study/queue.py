@@ -13,7 +13,7 @@ import logging
 import os
 from dataclasses import dataclass
 from datetime import datetime
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
@@ -26,7 +26,7 @@ from wqe.study.lease import LEASE_SECONDS, RUN_LEASE, env_number, lease_seconds,
 from wqe.vocab import RunStatus
 
 __all__ = ["LEASE_SECONDS", "MAX_ATTEMPTS", "Claim", "QueueError", "check_settings", "claim", "claim_pack", "finish",
-           "get_study", "packable", "pending_count", "reap", "release", "renew", "resume_at"]
+           "candidates", "get_study", "mixable_key", "pack_mates", "packable", "pending_count", "reap", "release", "renew", "resume_at"]
 DEFAULT_MAX_ATTEMPTS = 3
 
 
@@ -82,20 +82,50 @@ def packable(a: dict[str, Any], b: dict[str, Any]) -> bool:
         {k: v for k, v in b.items() if k not in PER_RUN_FIELDS}
 
 
+def mixable_key(config: dict[str, Any], members: Sequence[Any]) -> Any:
+    """``trainer.pack_key`` of a run config and its ensemble's members (``MemberConfig``s), or None if the config
+    no longer validates here (such a run never packs with others: it fails on its own when claimed alone)."""
+    from wqe.rl.config import TrainConfig
+    from wqe.rl.trainer import pack_key
+
+    try:
+        return pack_key(TrainConfig(**config), members)
+    except Exception:  # noqa: BLE001 - an unloadable config never packs with others
+        return None
+
+
 def _mixable_key(session: Session, config: dict[str, Any], ensemble_id: int,
                  cache: dict[int, list[Any]]) -> tuple | None:
-    """``trainer.pack_key`` of a stored run (its members loaded once per ensemble), or None if its config no
-    longer validates here (it will fail on its own when claimed alone)."""
-    from wqe.rl.config import MemberConfig, TrainConfig
-    from wqe.rl.trainer import pack_key
+    """:func:`mixable_key` of a stored run (its members loaded once per ensemble)."""
+    from wqe.rl.config import MemberConfig
 
     if ensemble_id not in cache:
         cache[ensemble_id] = [MemberConfig(**m.config) for m in session.scalars(
             select(Member).where(Member.ensemble_id == ensemble_id).order_by(Member.position))]
-    try:
-        return pack_key(TrainConfig(**config), cache[ensemble_id])
-    except Exception:  # noqa: BLE001 - an unloadable config never packs with others
-        return None
+    return mixable_key(config, cache[ensemble_id])
+
+
+def candidates(size: int) -> int:
+    """How many pending runs (of the first run's ensemble, and of other ensembles) a claim of ``size`` looks at
+    for pack-mates: enough for a full pack when some do not pack."""
+    return 4 * size
+
+
+def pack_mates(first: Mapping[str, Any], same: Iterable[Mapping[str, Any]], others: Callable[[], Iterable[Any]],
+               size: int, key: Callable[[Any], Any]) -> list[Any]:
+    """The ids of the pack a claim of ``size`` forms around the oldest pending run ``first`` (a row with ``id``
+    and ``config``): ``first``, then runs of its ensemble (``same``, oldest first) that are :func:`packable` with
+    it, then, while the pack is not full and ``key(first)`` is a DDPG key, runs of other ensembles (``others()``,
+    asked only then, oldest first) whose ``key`` equals it. ``key(row)``: the row's :func:`mixable_key`. The
+    queue (:func:`claim_pack`) and the estimate's simulation of it (``wqe.study.estimate``) both form packs here."""
+    ids = [first["id"]]
+    if size > 1:
+        ids += [r["id"] for r in same if packable(r["config"], first["config"])][:size - 1]
+    if len(ids) < size:
+        k = key(first)
+        if k is not None and k.algo == "ddpg":
+            ids += [r["id"] for r in others() if key(r) == k][:size - len(ids)]
+    return ids
 
 
 def claim(session: Session, worker: str, study_ids: list[int] | None = None) -> Claim | None:
@@ -130,25 +160,29 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
         if first is None:
             session.rollback()
             return []
-        ids = [first.id]
-        if size > 1:
+        cache: dict[int, list[Any]] = {}
+
+        def key(row: Any) -> Any:
+            return _mixable_key(session, row["config"], row["ensemble_id"], cache)
+
+        def same() -> list[Any]:
             q = select(Run.id, Run.config).where(Run.status == RunStatus.pending, Run.ensemble_id == first.ensemble_id,
-                                                 Run.id != first.id).order_by(Run.id).limit(4 * size)
+                                                 Run.id != first.id).order_by(Run.id).limit(candidates(size))
             if dialect == "postgresql":
                 q = q.with_for_update(skip_locked=True)
-            ids += [r.id for r in session.execute(q) if packable(r.config, first.config)][:size - 1]
-        if len(ids) < size:
-            cache: dict[int, list[Any]] = {}
-            key = _mixable_key(session, first.config, first.ensemble_id, cache)
+            return [r._mapping for r in session.execute(q)]
+
+        def others() -> list[Any]:
             q = select(Run.id, Run.ensemble_id, Run.config).where(
-                Run.status == RunStatus.pending, Run.ensemble_id != first.ensemble_id).order_by(Run.id).limit(4 * size)
+                Run.status == RunStatus.pending, Run.ensemble_id != first.ensemble_id).order_by(Run.id).limit(
+                candidates(size))
             if study_ids is not None:
                 q = q.where(Run.study_id.in_(study_ids))
             if dialect == "postgresql":
                 q = q.with_for_update(skip_locked=True)
-            if key is not None and key.algo == "ddpg":
-                ids += [r.id for r in session.execute(q)
-                        if _mixable_key(session, r.config, r.ensemble_id, cache) == key][:size - len(ids)]
+            return [r._mapping for r in session.execute(q)]
+
+        ids = pack_mates(first._mapping, same() if size > 1 else (), others, size, key)
         now = utcnow()
         won = []
         for run_id in ids:

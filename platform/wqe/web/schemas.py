@@ -125,6 +125,22 @@ class EnsembleInfo(BaseModel):
     members: list[MemberInfo]
 
 
+class StudyEstimate(BaseModel):
+    """What ``platform study create`` estimated the study would cost (``platform study estimate``), on which
+    machine and when."""
+
+    cpu_hours: float
+    wall_seconds: float = Field(description="on ``workers`` workers, the queue's packing counted")
+    workers: int
+    peak_memory_mb: float = Field(description="per worker, its replay buffers full")
+    checkpoint_mb: float = Field(description="checkpoint files on disk at the peak")
+    machine: str = Field(description="CPU model (torch's CPU capability), device")
+    cpu_model: str
+    cpu_capability: str
+    device: str
+    measured_at: str
+
+
 class StudyDetail(BaseModel):
     """A study: summary, spec, its axes, its ensembles, its cells' run counts and (the first 100) failed runs."""
 
@@ -138,6 +154,8 @@ class StudyDetail(BaseModel):
     ensembles: list[EnsembleInfo]
     cells: list[CellCoverage]
     failed: list[FailedRun]
+    estimate: Optional[StudyEstimate] = Field(None, description="the estimate recorded when the study was created "
+                                              "(null without one)")
 
 
 class Tables(BaseModel):

@@ -14,7 +14,7 @@ from fastapi.responses import StreamingResponse
 from wqe.analysis.exports import csv_chunks
 from wqe.analysis.stats import Estimate
 from wqe.rl.config import MemberConfig
-from wqe.store.models import Ensemble, Run
+from wqe.store.models import Ensemble, Run, StudyEstimate
 from wqe.study.status import StudyStatus
 from wqe.web import schemas as S  # noqa: N812
 
@@ -41,6 +41,18 @@ def summary(st: StudyStatus) -> S.StudySummary:
                           steps_total=st.steps_total, steps_per_second=finite(st.steps_per_second),
                           eta_seconds=finite(st.eta_seconds), kind=st.kind,
                           tuners=[S.TunerProgress(**vars(t)) for t in st.tuners])
+
+
+def estimate_info(row: StudyEstimate | None) -> S.StudyEstimate | None:
+    """A study's recorded estimate as the API shows it (None without one)."""
+    if row is None:
+        return None
+    return S.StudyEstimate(cpu_hours=finite(row.cpu_hours) or 0.0, wall_seconds=finite(row.wall_seconds) or 0.0,
+                           workers=row.workers, peak_memory_mb=finite(row.peak_memory_mb) or 0.0,
+                           checkpoint_mb=finite(row.checkpoint_mb) or 0.0,
+                           machine=f"{row.cpu_model} ({row.cpu_capability}), {row.device}", cpu_model=row.cpu_model,
+                           cpu_capability=row.cpu_capability, device=row.device,
+                           measured_at=row.measured_at.isoformat())
 
 
 def cell_of(run: Run) -> dict[str, str]:

@@ -117,6 +117,14 @@ def ask(study: optuna.Study, sampler: optuna.samplers.BaseSampler, space: dict[s
     return AskedTrial(trial.number, trial_id(trial), trial.params)
 
 
+def first_draw(seed: int, space: dict[str, list[Any]]) -> dict[str, Any]:
+    """The parameters a random sampler seeded with ``seed`` asks over ``space`` (name -> allowed values) on a
+    study with no history, kept in memory (nothing is stored): what random search asks for a trial whose ask
+    seed is ``seed``, and what TPE asks in its random startup trials (its startup draws are a random sampler's
+    with its own seed)."""
+    return ask(optuna.create_study(direction="maximize"), optuna.samplers.RandomSampler(seed=seed), space).params
+
+
 def tell(study: optuna.Study, number: int, state: str, value: float | None = None) -> None:
     """Tell trial ``number`` it ended in ``state`` (a key of :data:`STATES`; ``value`` if complete); a trial
     Optuna already holds finished is skipped (a tell that was cut off before wqe recorded it)."""

@@ -17,13 +17,14 @@ from wqe.analysis.runs import RunQuery, load_performances, load_points, load_run
 from wqe.analysis.tables import pair_unit, paired_comparison
 from wqe.store.models import Ensemble, Run, Study, TestPoint
 from wqe.stored_spec import StoredSpec
+from wqe.study.estimate.record import latest_estimate
 from wqe.study.status import counts, coverage, study_status
 from wqe.vocab import Aggregation, Mode
 from wqe.web import schemas as S  # noqa: N812
 from wqe.web.deps import (BUSY, DB_INT, HEAVY, MAX_POINTS, NOT_FOUND, MaxPoints, SessionDep, StudyDep, ensemble_of,
                           not_found)
-from wqe.web.serialize import (CSV_CONTENT, CSVResponse, csv_response, finite, finite_rows, interval, member_infos,
-                               summary)
+from wqe.web.serialize import (CSV_CONTENT, CSVResponse, csv_response, estimate_info, finite, finite_rows, interval,
+                               member_infos, summary)
 
 router = APIRouter(prefix="/api/studies")
 
@@ -36,7 +37,7 @@ def list_studies(session: SessionDep) -> list[S.StudySummary]:
 
 @router.get("/{name}", response_model=S.StudyDetail, responses=NOT_FOUND, tags=["studies"])
 def get_study(study: StudyDep, session: SessionDep) -> S.StudyDetail:
-    """A study: spec, axes, ensembles, runs per state in every cell, failed runs."""
+    """A study: spec, axes, ensembles, runs per state in every cell, failed runs, and its recorded estimate."""
     status, spec = study_status(session, study), StoredSpec.of(study)
     ens = session.scalars(select(Ensemble).where(Ensemble.study_id == study.id).order_by(Ensemble.id)
                           .options(selectinload(Ensemble.members))).all()  # not one query per ensemble
@@ -46,7 +47,8 @@ def get_study(study: StudyDep, session: SessionDep) -> S.StudyDetail:
                          ensembles=[S.EnsembleInfo(id=e.id, env=e.env, group=e.group_name, members=member_infos(e))
                                     for e in ens],
                          cells=[S.CellCoverage(**c) for c in coverage(session, study)],
-                         failed=[S.FailedRun(**vars(f)) for f in status.failed])
+                         failed=[S.FailedRun(**vars(f)) for f in status.failed],
+                         estimate=estimate_info(latest_estimate(session, study.id)))
 
 
 def version_cursor(session: Session, study: Study) -> str:
