@@ -8,13 +8,16 @@
    has cost less than :func:`pilot_budget` of the estimate so far: :data:`BUDGET_SHARE` of the wall time,
    at least :data:`BUDGET_FLOOR` seconds. A shape not piloted stands in the mean of its class's piloted
    shapes, else of the piloted packs of its task scaled to its size (:func:`model.scaled`).
-4. The queue is simulated again with the measured lengths (a tuning study's packs depend on when its trials
+4. A worker process is started once to time its start (imports: seconds, the bulk of a tiny study): ``study
+   run`` pays it once itself, then every worker it spawns pays it before its first pack.
+5. The queue is simulated again with the measured lengths (a tuning study's packs depend on when its trials
    end), on ``workers`` workers: CPU-hours, wall time, peak memory and checkpoint disk come from that schedule.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import replace
 from typing import Any, Callable, Hashable
 
@@ -27,12 +30,12 @@ from wqe.study.estimate import model as M  # noqa: N812
 from wqe.study.estimate.load import EstimateError, StudyPlan, load_plan, task_dims
 
 #: The share of a study's estimated wall time the pilot may take, and the seconds it may always take.
-BUDGET_SHARE, BUDGET_FLOOR = 0.05, 30.0
+BUDGET_SHARE, BUDGET_FLOOR = 0.05, 10.0
 MB = 1024 * 1024
 
 
 def pilot_budget(wall_seconds: float) -> float:
-    """Seconds the pilot may spend on a study estimated at ``wall_seconds``: 5% of it, at least 30 s."""
+    """Seconds the pilot may spend on a study estimated at ``wall_seconds``: 5% of it, at least 10 s."""
     return max(BUDGET_FLOOR, BUDGET_SHARE * wall_seconds)
 
 
@@ -159,7 +162,7 @@ def estimate_study(session_factory: Callable[[], Session], name: str, workers: i
     (None or 0: none). Writes nothing. QueueError for an unknown study, EstimateError (one line) for a study
     whose runs cannot be constructed here; ``progress`` hears one line per piloted shape."""
     from wqe.rl.trainer import resolve_device
-    from wqe.study.estimate.pilot import machine, pilot_pack
+    from wqe.study.estimate.pilot import machine, pilot_pack, worker_start_seconds
 
     try:
         resolve_device(device)
@@ -189,13 +192,17 @@ def estimate_study(session_factory: Callable[[], Session], name: str, workers: i
             if progress is not None:
                 progress(f"piloted a pack of {len(p)} runs ({cfgs[0].env}): {m.train_step_s * 1e3:.2f} ms per "
                          f"training step, {m.pilot_s:.1f} s")
-        slots = M.simulate(study.source(), workers, measures.seconds) if packs else []
-    return _result(study, measures, slots, workers, checkpoint_every, spent, machine(device))
+        started = time.perf_counter()
+        start = worker_start_seconds() if packs else 0.0
+        spent += time.perf_counter() - started
+        # the command starts, then its workers do: they claim their first packs after two starts
+        slots = M.simulate(study.source(), workers, measures.seconds, 2 * start) if packs else []
+    return _result(study, measures, slots, workers, checkpoint_every, spent, machine(device), start)
 
 
 def _result(study: _Study, measures: _Measures, slots: list[M.Slot], workers: int, every: float | None,
-            spent: float, where: M.Machine) -> M.Estimate:
-    """The estimate from the final schedule."""
+            spent: float, where: M.Machine, start: float) -> M.Estimate:
+    """The estimate from the final schedule (the command and every worker started: ``start`` CPU seconds each)."""
     durations = {s.pack: s.end - s.start for s in slots}
     checkpoints = bool(every and every > 0)
 
@@ -213,10 +220,11 @@ def _result(study: _Study, measures: _Measures, slots: list[M.Slot], workers: in
         writes = checkpoints and m.state_bytes is not None and durations[slot.pack] > float(every or 0)
         return m.base_bytes + p.runs * p.replay_rows * p.row_bytes + (2 * p.replay_rows * p.row_bytes if writes else 0)
 
-    return M.Estimate(cpu_hours=sum(durations.values()) / 3600, wall_seconds=M.makespan(slots),
+    return M.Estimate(cpu_hours=(sum(durations.values()) + (workers + 1) * start * bool(slots)) / 3600,
+                      wall_seconds=M.makespan(slots),
                       peak_memory_mb=max((memory(s) for s in slots), default=0.0) / MB,
                       checkpoint_mb=M.peak_concurrent(slots, files) / MB, workers=workers, pack=study.plan.pack,
                       runs=sum(len(s.pack) for s in slots), packs=len(slots), shapes=len({study.shape(s.pack)
                                                                                           for s in slots}),
                       piloted=len(measures.by_shape), pilot_seconds=spent,
-                      longest_pack_s=max(durations.values(), default=0.0), machine=where)
+                      longest_pack_s=max(durations.values(), default=0.0), machine=where, worker_start_s=start)

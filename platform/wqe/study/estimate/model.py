@@ -273,10 +273,11 @@ class Slot:
     end: float
 
 
-def simulate(source: PackSource, workers: int, duration: Callable[[Pack], float]) -> list[Slot]:
-    """The packs of ``source`` on ``workers`` workers: each free worker claims the next pack (the worker that
-    finished first claims first; after a pack ends, its worker claims, then the idle ones in turn), as the
-    queue hands them out. Returns every pack's slot, in claim order."""
+def simulate(source: PackSource, workers: int, duration: Callable[[Pack], float], start: float = 0.0) -> list[Slot]:
+    """The packs of ``source`` on ``workers`` workers that are ready at ``start`` (a worker process's start):
+    each free worker claims the next pack (the worker that finished first claims first; after a pack ends,
+    its worker claims, then the idle ones in turn), as the queue hands them out. Returns every pack's slot,
+    in claim order."""
     if workers < 1:
         raise ValueError("at least one worker")
     slots: list[Slot] = []
@@ -293,7 +294,7 @@ def simulate(source: PackSource, workers: int, duration: Callable[[Pack], float]
         heapq.heappush(running, (end, w, pack))
 
     for w in range(workers):
-        claim(w, 0.0)
+        claim(w, start)
     while running:
         now, w, pack = heapq.heappop(running)
         source.finish(pack)
@@ -378,6 +379,7 @@ class Estimate:
     pilot_seconds: float
     longest_pack_s: float
     machine: Machine
+    worker_start_s: float = 0.0  # CPU seconds a process takes to start (the command's, then each worker's)
 
     def as_json(self) -> dict[str, Any]:
         """The four numbers the issue names, and the machine they were measured on."""

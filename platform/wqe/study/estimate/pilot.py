@@ -1,19 +1,18 @@
 """The estimate's pilot: one short lockstep pack of a study's own runs, timed on this machine, storing nothing.
 
-A pack shape is piloted in two trainer calls (``wqe.rl.trainer.train_runs``, no callback that stores, no
-checkpoint file):
+A pack shape is piloted in one trainer call (``wqe.rl.trainer.train_runs``, no callback that stores, no
+checkpoint file): the pack's runs with their own configs and members, their test episodes after step 0 off,
+their observation phase cut to :data:`PILOT_OBSERVATION` random steps (its length does not change what a step
+costs), for ``seconds`` of steps. The :class:`~wqe.rl.trainer.Checkpointing` stop hook, asked after every step,
+stamps each step's end and samples the resident memory:
 
-1. A test call: the pack's runs for 3 steps with a test every 2 steps and 10 random steps first; it stops
-   after step 2 (the :class:`~wqe.rl.trainer.Checkpointing` stop hook, asked after every step). Step 2's
-   time less one random step is a test event: every run's greedy test episode in lockstep. The stop also
-   captures every run's checkpoint state in memory (never written): its size less its replay rows is what
-   a checkpoint costs besides the buffer. It goes first, so that the timed call finds torch warmed up.
-2. A timed call: the runs' own configs, their test episodes off (the test call measured them), their
-   observation phase cut to :data:`PILOT_OBSERVATION` random steps (the rest of it is timed per step; the
-   updates do not depend on its length), for ``seconds`` of steps past the start. The same stop hook stamps
-   every step's end: the first stamp less the call's start is the startup (building the pack, its step-0
-   tests, the reset), later steps are observation or training steps by their number. The resident memory
-   is sampled there too.
+- the first stamp less the call's start is the startup: building the pack, every run's step-0 test episode (in
+  lockstep, as later tests are: its share per run is what a test episode costs) and the reset;
+- later steps are observation or training steps by their number (the first tenth of the training steps is left
+  out: the allocator warms up there);
+- the stop (after ``seconds``, or at the pack's last step) makes the trainer capture every run's checkpoint
+  state, which the pilot sizes in memory (``torch.save`` into a buffer, never written): less its replay rows,
+  that is what a run's checkpoint costs besides its buffer.
 """
 
 from __future__ import annotations
@@ -23,6 +22,7 @@ import logging
 import os
 import platform
 import resource
+import subprocess
 import sys
 import time
 from typing import Any, Callable, Sequence
@@ -36,9 +36,9 @@ from wqe.rl.replay import ReplayBuffer, replay_bytes
 from wqe.rl.trainer import Checkpointing, train_runs
 from wqe.study.estimate.model import Machine, PackMeasure
 
-#: Random steps the timed call starts with (the study's own observation phase is timed per step, not run).
+#: Random steps the pilot starts with (the study's own observation phase is timed per step, not run).
 PILOT_OBSERVATION = 200
-#: Training steps the timed call runs at least, however slow they are (and at most three times its seconds).
+#: Training steps the pilot runs at least, however slow they are (and for at most three times its seconds).
 MIN_TRAIN_STEPS = 5
 #: Seconds between samples of the resident memory.
 RSS_EVERY_S = 0.2
@@ -65,6 +65,24 @@ def machine(device: str) -> Machine:
     return Machine(cpu_model(), str(torch.backends.cpu.get_cpu_capability()), dev)
 
 
+#: What a spawned worker process imports before it claims its first pack (``wqe.study.pool``).
+WORKER_IMPORTS = "import torch, wqe.rl.trainer, wqe.study.worker.loop, wqe.study.pool"
+
+
+_STARTS: list[float] = []
+
+
+def worker_start_seconds() -> float:
+    """The CPU seconds a fresh worker process takes to start (Python, torch, the trainer and the worker loop
+    imported), measured by starting one, once per process: a spawned worker pays them before its first pack."""
+    if not _STARTS:
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run([sys.executable, "-c", WORKER_IMPORTS], check=True, capture_output=True, timeout=600)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        _STARTS.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    return _STARTS[0]
+
+
 def rss_bytes() -> int:
     """This process's resident memory now (Linux), else its peak so far."""
     try:
@@ -85,11 +103,10 @@ def pilot_clock(device: str, vector_env: str) -> Callable[[], float]:
 class _Stamps:
     """The stop hook of a pilot call: the end of every step, the memory now and then, and when to stop."""
 
-    def __init__(self, clock: Callable[[], float], stop_at: int | None = None, seconds: float | None = None,
-                 min_steps: int = 0) -> None:
+    def __init__(self, clock: Callable[[], float], seconds: float, min_steps: int, last: int) -> None:
         self.clock = clock
         self.times: list[float] = []
-        self.stop_at, self.seconds, self.min_steps = stop_at, seconds, min_steps
+        self.seconds, self.min_steps, self.last = seconds, min_steps, last
         self.rss = rss_bytes()
         self.last_rss = 0.0
         self.stopped = False
@@ -99,12 +116,9 @@ class _Stamps:
         self.times.append(now)
         if now - self.last_rss >= RSS_EVERY_S:
             self.rss, self.last_rss = max(self.rss, rss_bytes()), now
-        n = len(self.times)
-        if self.stop_at is not None:
-            self.stopped = n >= self.stop_at
-        elif self.seconds is not None:
-            spent = now - self.times[0]
-            self.stopped = (spent >= self.seconds and n > self.min_steps) or spent >= 3 * self.seconds
+        n, spent = len(self.times), now - self.times[0]
+        # (the last step the hook is asked after: stopping there checkpoints the pack, which sizes its states)
+        self.stopped = (spent >= self.seconds and n > self.min_steps) or spent >= 3 * self.seconds or n >= self.last
         return self.stopped
 
 
@@ -156,27 +170,20 @@ def _pilot(cfgs: list[TrainConfig], members: list[list[MemberConfig]], device: s
            dims: tuple[int, int]) -> PackMeasure:
     clock = pilot_clock(device, cfgs[0].vector_env)
     started = time.perf_counter()
-    runs = len(cfgs)
-    # 1. the test call: one test event timed, the checkpoint states sized
-    tests = [c.model_copy(update={"steps": 3, "test_steps": 2}) for c in cfgs]
-    few = [[m.model_copy(update={"observation_steps": 10}) for m in ms] for ms in members]
-    states: list[int] = []
-    hook = _Stamps(clock, stop_at=2)
-    _call(tests, few, device, Checkpointing(save=lambda i, st: states.append(_state_bytes(st)), every_s=float("inf"),
-                                            stop=hook))
-    test_event = hook.times[1] - hook.times[0] if len(hook.times) >= 2 else 0.0
-    # 2. the timed call
+    runs, steps_total = len(cfgs), cfgs[0].steps
     obs = max(m.observation_steps for m in members[0])
     pilot_obs = min(obs, PILOT_OBSERVATION)
     timed = [c.model_copy(update={"test_interval": 10**9, "test_steps": None}) for c in cfgs]
     cut = [[m.model_copy(update={"observation_steps": min(m.observation_steps, pilot_obs)}) for m in ms]
            for ms in members]
     episodes = [_Episodes() for _ in cfgs]
-    hook = _Stamps(clock, seconds=seconds, min_steps=pilot_obs + MIN_TRAIN_STEPS)
+    states: list[int] = []
+    hook = _Stamps(clock, seconds=seconds, min_steps=pilot_obs + MIN_TRAIN_STEPS, last=steps_total - 1)
     t0 = clock()
-    _call(timed, cut, device, Checkpointing(every_s=float("inf"), stop=hook), episodes)
+    _call(timed, cut, device, Checkpointing(save=lambda i, st: states.append(_state_bytes(st)), every_s=float("inf"),
+                                            stop=hook), episodes)
     ends = list(hook.times)
-    if not hook.stopped:  # it trained to its last step (the hook is not asked after it): the call's end is its end
+    if not hook.stopped:  # a one-step pack: the hook is never asked; the call's end is its step's end
         ends.append(clock())
     stamps = [t0, *ends]
     # stamps[k] is the end of step k (step 0: the call's start); step 1 carries the startup.
@@ -190,10 +197,12 @@ def _pilot(cfgs: list[TrainConfig], members: list[list[MemberConfig]], device: s
     startup = max(0.0, stamps[1] - stamps[0] - first_step)
     lengths = [b - a for e in episodes for a, b in zip([0, *e.ends], e.ends)]
     limit = cfgs[0].env_options.get("max_episode_steps") or resolve_env(cfgs[0].env, cfgs[0].env_modules).episode_steps
-    episode_steps = sum(lengths) / len(lengths) if lengths else float(limit or cfgs[0].steps)
+    episode_steps = sum(lengths) / len(lengths) if lengths else float(limit or steps_total)
     filled = min(len(ends), max(m.memory_size for m in members[0]))
     base = hook.rss - replay_bytes(filled, *dims, runs=runs)
+    # The startup is mostly the step-0 test episode of every run in lockstep, which is what a later test costs
+    # too (building the pack is a small part of it: the test cost is a little over).
     return PackMeasure(runs=runs, startup_s=startup, obs_step_s=obs_step, train_step_s=train_step,
-                       test_episode_s=max(0.0, test_event - obs_step) / runs, episode_steps=episode_steps,
-                       base_bytes=max(0, base), state_bytes=max(states) if len(states) == runs else None,
+                       test_episode_s=startup / runs, episode_steps=episode_steps, base_bytes=max(0, base),
+                       state_bytes=max(states) if len(states) == runs else None,
                        pilot_s=time.perf_counter() - started)
