@@ -197,7 +197,7 @@ pair = [{ learning_rate = 1e-3 }, { activation = "softmax" }]
         return subprocess.run([sys.executable, "-m", "wqe.cli", *args, "--db", db], capture_output=True, text=True,
                               cwd=tmp_path, env=SUBPROCESS_ENV, timeout=600)
 
-    assert cli("study", "create", "mine.toml", "--allow-env-modules").returncode == 0
+    assert cli("study", "create", "mine.toml", "--allow-env-modules", "--no-estimate").returncode == 0
     run = cli("study", "run", "mine", "--workers", "1", "--pack", "4", "--env-module", "my_tasks")
     assert run.returncode == 0, run.stderr[-2000:]
     status = json.loads(cli("study", "status", "mine", "--json").stdout)

@@ -178,7 +178,7 @@ def test_a_database_of_a_newer_schema_is_left_alone_with_one_line(tmp_path):
     spec = write_spec(tmp_path)
     newer, good = f"sqlite:///{tmp_path / 'newer.db'}", f"sqlite:///{tmp_path / 'good.db'}"
     for url in (newer, good):
-        code, _, err = platform("study", "create", str(spec), "--name", "s", "--db", url)
+        code, _, err = platform("study", "create", str(spec), "--name", "s", "--no-estimate", "--db", url)
         assert code == 0, err
     import sqlite3
 
@@ -216,7 +216,7 @@ def test_a_sqlite_path_with_uri_characters_opens_read_only_the_same_file(tmp_pat
     assert "%3F" in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a#b?c%d", "tiny.toml"] and not any(folder.iterdir())
     url = f"sqlite:///{quote(str(folder / 'wqe.db'))}"  # the path percent-encoded, as URLs are
-    code, _, err = platform("study", "create", str(spec), "--name", "s", "--db", url)
+    code, _, err = platform("study", "create", str(spec), "--name", "s", "--no-estimate", "--db", url)
     assert code == 0, err
     assert (folder / "wqe.db").is_file()
     def files():  # (SQLite's -wal and -shm files come and go beside the database)

@@ -49,7 +49,7 @@ def recompute_final(url, window):
 def test_tiny_study_on_two_workers_exports_what_the_curves_say(tmp_path):
     (tmp_path / "tiny.toml").write_text(tiny_spec(runs=2, steps=300))
     url = db_url(tmp_path)
-    out = cli("study", "create", "tiny.toml", "--db", url, cwd=tmp_path)
+    out = cli("study", "create", "tiny.toml", "--no-estimate", "--db", url, cwd=tmp_path)
     assert out.returncode == 0 and "8 runs" in out.stdout, out.stderr
     out = cli("study", "run", "tiny", "--workers", "2", "--db", url, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
@@ -125,7 +125,7 @@ def _wait_for(url, pred, timeout=240):
 def test_killed_pool_resumes_without_loss_or_double_count(tmp_path, sig):
     (tmp_path / "tiny.toml").write_text(tiny_spec(runs=1, steps=800))
     url = db_url(tmp_path)
-    assert cli("study", "create", "tiny.toml", "--db", url, cwd=tmp_path).returncode == 0
+    assert cli("study", "create", "tiny.toml", "--no-estimate", "--db", url, cwd=tmp_path).returncode == 0
     proc = subprocess.Popen([sys.executable, "-m", "wqe.cli", "study", "run", "tiny", "--workers", "2", "--db", url],
                             cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True, preexec_fn=default_sigint)
@@ -213,7 +213,8 @@ def test_same_spec_and_seed_give_same_ensembles():
 def test_same_spec_stored_twice_has_identical_members(tmp_path):
     url = db_url(tmp_path)
     for name in ("a", "b"):
-        out = cli("study", "create", "swimmer-random30", "--name", name, "--steps", "1000", "--db", url, cwd=tmp_path)
+        out = cli("study", "create", "swimmer-random30", "--name", name, "--steps", "1000", "--no-estimate", "--db", url,
+                  cwd=tmp_path)
         assert out.returncode == 0, out.stderr
     with sessions(make_engine(url))() as s:
         by_study = defaultdict(list)

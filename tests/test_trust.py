@@ -121,7 +121,8 @@ def test_a_worker_imports_only_the_modules_it_allows(tmp_path, user_module):
     module, marker = user_module
     (tmp_path / "mine.toml").write_text(spec(module))
     db = f"sqlite:///{tmp_path / 'w.db'}"
-    assert cli(tmp_path, "study", "create", "mine.toml", "--db", db, "--allow-env-modules").returncode == 0
+    assert cli(tmp_path, "study", "create", "mine.toml", "--db", db, "--allow-env-modules",
+               "--no-estimate").returncode == 0
     marker.unlink()  # create imported it; the workers below start fresh processes
 
     out = cli(tmp_path, "worker", "--db", db)
@@ -137,7 +138,7 @@ def test_a_worker_imports_only_the_modules_it_allows(tmp_path, user_module):
     for name, allowance, extra in (("opt", ["--env-module", module], {}),
                                    ("var", [], {"WQE_ENV_MODULES": f"other,{module}"})):
         assert cli(tmp_path, "study", "create", "mine.toml", "--name", name, "--db", db,
-                   "--allow-env-modules").returncode == 0
+                   "--allow-env-modules", "--no-estimate").returncode == 0
         marker.unlink()
         out = subprocess.run([sys.executable, "-m", "wqe.cli", "worker", "--db", db, "--study", name, *allowance],
                              cwd=tmp_path, env={**env_without_allowance(), **extra}, capture_output=True, text=True,
