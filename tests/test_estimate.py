@@ -11,6 +11,7 @@ from sqlalchemy import inspect, select, text, update
 from typer.testing import CliRunner
 
 from helpers import SUBPROCESS_ENV, new_study, tiny_spec
+from test_web import needs_chromium
 from wqe.study.estimate import model as M  # noqa: N812
 
 #: 4 random 2-member DDPG ensembles drawn from a tiny space: runs of different ensembles pack together when their
@@ -223,6 +224,7 @@ def test_the_estimate_writes_nothing_and_prints_the_four_numbers(backend, tmp_pa
     assert est["cpu_hours"] * 3600 > est["wall_seconds"] > est["cpu_hours"] * 3600 / 2
     assert est["checkpoint_mb"] >= 0
     assert dump(url) == before
+    assert not list(tmp_path.glob("*.checkpoints"))  # no checkpoint folder (the default one is beside the file)
     if backend == "sqlite":
         from wqe.store.engine import make_engine, sessions
         from wqe.study.estimate.estimator import estimate_study
@@ -320,3 +322,34 @@ def test_the_estimate_of_a_tiny_study_is_near_what_running_it_costs(tmp_path):
     measured = after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime
     print(f"predicted {predicted:.1f} CPU s, measured {measured:.1f} CPU s")
     assert measured / 3 < predicted < measured * 3, (predicted, measured)
+
+
+@pytest.mark.slow  # half a minute: a server and a browser (the JSON it draws is checked above)
+@needs_chromium
+def test_the_study_page_shows_the_recorded_estimate_beside_the_eta(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    from test_web import CHROMIUM, serve
+    from wqe.store.engine import make_engine, sessions
+    from wqe.study.estimate.record import record_estimate
+
+    url = f"sqlite:///{tmp_path / 'w.db'}"
+    study_id = new_study(url, tiny_spec(runs=1, steps=200), "tiny")
+    est = M.Estimate(cpu_hours=12.5, wall_seconds=7200.0, peak_memory_mb=310.0, checkpoint_mb=42.0, workers=16,
+                     pack=8, runs=4, packs=1, shapes=1, piloted=1, pilot_seconds=3.0, longest_pack_s=60.0,
+                     machine=M.Machine("Some CPU", "AVX2", "cpu"))
+    with sessions(make_engine(url))() as s:
+        record_estimate(s, study_id, est)
+    with serve(url) as base, sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox", "--disable-gpu"])
+        page = browser.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{base}/studies/tiny")
+        page.wait_for_selector("#estimate:not([hidden])")
+        shown = page.locator("#estimate").inner_text()
+        progress = page.locator("#progress").inner_text()
+        browser.close()
+    assert errors == []
+    assert shown.startswith("estimated on Some CPU (AVX2), cpu: 12.500 CPU-hours, 2.0 h on 16 workers"), shown
+    assert "ETA" in progress

@@ -171,6 +171,9 @@ def study_estimate(
     if as_json:
         typer.echo(json.dumps(est.as_json()))
         return
+    if est.runs == 0:
+        typer.echo(f"study {name!r} has no pending runs and no tuner to queue more: nothing left to estimate")
+        return
     typer.echo(f"study {name!r}: {est.runs} runs left in {est.packs} packs of up to {est.pack}; piloted "
                f"{est.piloted} of {est.shapes} pack shapes in {est.pilot_seconds:.1f} s on {est.machine}")
     typer.echo(f"  CPU time     {est.cpu_hours:.3g} CPU-hours")
