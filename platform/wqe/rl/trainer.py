@@ -35,7 +35,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
@@ -45,9 +45,10 @@ from wqe.envs.vector import (CheckpointUnsupported, env_state, errors, final_obs
                              load_env_state, load_vector_states, make_contained, make_vector, vector_states)
 from wqe.measure import performance
 from wqe.rl import state
-from wqe.rl.config import PER_RUN_FIELDS, MemberConfig, TrainConfig
-from wqe.rl.ensemble import EnsemblePack, Layout, ShapeKey, shape_key
+from wqe.rl.config import MemberConfig, TrainConfig
+from wqe.rl.ensemble import EnsemblePack, Layout
 from wqe.rl.evaluation import GreedyTests
+from wqe.rl.packing import PackKey as PackKey, pack_key as pack_key  # re-exported (queue, tests)
 from wqe.rl.precision import pack_shape, pilot_seconds, resolve_precision
 from wqe.rl.records import Callback, EpisodeRecord, RunResult, TestRecord, as_callback
 from wqe.rl.replay import OUNoise, ReplayBuffer
@@ -88,38 +89,6 @@ def resolve_device(device: str) -> torch.device:
     if device not in ("cpu",) and not device.startswith("cuda"):
         raise ValueError(f"unknown device {device!r}: choose auto, cpu or cuda")
     return torch.device(device)
-
-
-class PackKey(NamedTuple):
-    """What runs must share to train in one lockstep pack (:func:`pack_key`); equal keys pack together."""
-
-    shared: str  # the run config outside PER_RUN_FIELDS, the env as its id (a repr of its sorted items)
-    observation_steps: int  # the largest over members
-    memory_size: int  # the largest over members
-    shapes: tuple[ShapeKey, ...] | None  # the member shapes position by position; None for DDPG members
-    algo: str | None  # the members' one algorithm, None if they mix; "ddpg": runs of other ensembles may join
-    members: int
-    minibatch: int  # the smallest over members
-
-
-def pack_key(config: TrainConfig, members: Sequence[MemberConfig]) -> PackKey:
-    """What runs must share to train in one lockstep pack: the run config outside
-    :data:`~wqe.rl.config.PER_RUN_FIELDS` (task, length, test schedule, precision), the observation phase and
-    the replay capacity; and either the member shapes position by position (runs of one ensemble), or, for
-    DDPG members, only the number of members and the smallest minibatch: DDPG runs of different ensembles
-    pack together (``EnsemblePack`` stacks each shape across them).
-
-    Seeds, aggregation, mode, W settings and every member hyperparameter that is not a shape may differ.
-    """
-    shared = {k: v for k, v in config.model_dump().items() if k not in PER_RUN_FIELDS}
-    shared["env"] = resolve_env(config.env, config.env_modules).env_id  # an alias and its id are one task
-    algos = {m.algo for m in members}
-    # The shapes decide the algorithm, member count and minibatch of a non-DDPG key, so these fields make no
-    # two keys of different shapes equal; ``key[-3] == "ddpg"`` still tells a DDPG key (study/queue.py).
-    shapes = None if algos == {"ddpg"} else tuple(shape_key(m) for m in members)
-    return PackKey(repr(sorted(shared.items())), max(m.observation_steps for m in members),
-                   max(m.memory_size for m in members), shapes, algos.pop() if len(algos) == 1 else None,
-                   len(members), min(m.minibatch for m in members))
 
 
 def train(config: TrainConfig, members: list[MemberConfig], device: str = "auto",
