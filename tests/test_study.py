@@ -84,13 +84,18 @@ def test_tiny_study_on_two_workers_exports_what_the_curves_say(tmp_path):
                      "--db", url, cwd=tmp_path)
     assert regret_csv.returncode == 0
     reg = list(csv.DictReader(open(tmp_path / "r.csv")))
-    assert [r["mode"] for r in reg] == ["online", "alternate"] and list(reg[0]) == ["mode", "average", "softmax_tderror"]
+    stats = [f"{a}_{s}" for a in ("average", "softmax_tderror") for s in ("ci_low", "ci_high", "p_lowest")]
+    assert [r["mode"] for r in reg] == ["online", "alternate"]
+    assert list(reg[0]) == ["mode", "average", "softmax_tderror", *stats]
     for r in reg:
         a = np.mean(cells[("pendulum", "pair", "average", r["mode"])])
         b = np.mean(cells[("pendulum", "pair", "softmax_tderror", r["mode"])])
         # with two aggregations, Eq. 11 gives 1 to the worse and 0 to the better (0 each on a tie)
         exp_a, exp_b = (1.0, 0.0) if a < b else (0.0, 1.0) if b < a else (0.0, 0.0)
         assert float(r["average"]) == exp_a and float(r["softmax_tderror"]) == exp_b
+        # one cell of two aggregations: every replicate's regrets are 0 and 1 (or 0 and 0), so are the bounds
+        assert {float(r[c]) for c in stats if "_ci_" in c} <= {0.0, 1.0}
+        assert float(r["average_p_lowest"]) + float(r["softmax_tderror_p_lowest"]) == pytest.approx(1.0)
 
     curves = list(csv.DictReader(io.StringIO(cli("study", "export", "tiny", "--table", "curves", "--out", "-",
                                                  "--db", url, cwd=tmp_path).stdout)))
