@@ -108,7 +108,7 @@ def _record_estimate(session_factory, db: Optional[str], study, allow_env_module
         allow_worker_modules(_spec_modules(study))
     try:
         est = estimate_study(session_factory, study.name, worker_count(0, False), "cpu",
-                             checkpoint_every=_checkpoint_every(db))
+                             checkpoint_every=_checkpoint_every(db), progress=lambda line: typer.echo(line, err=True))
     except QueueError as err:
         typer.echo(f"note: no estimate: {err}", err=True)
         return
@@ -165,7 +165,7 @@ def study_estimate(
     every = _checkpoint_every(db, checkpoint_every)
     try:
         est = estimate_study(session_factory, name, n, device, pilot_seconds, pack, every,
-                             progress=None if as_json else lambda line: typer.echo(f"  {line}", err=True))
+                             progress=None if as_json else lambda line: typer.echo(line, err=True))
     except QueueError as err:
         fail(str(err))
     if as_json:
@@ -180,8 +180,9 @@ def study_estimate(
     typer.echo(f"  wall time    {duration_text(est.wall_seconds)} on {n} workers (longest pack "
                f"{duration_text(est.longest_pack_s)})")
     typer.echo(f"  memory       {est.peak_memory_mb:.0f} MB per worker at the peak (full replay buffers)")
-    typer.echo(f"  checkpoints  {est.checkpoint_mb:.0f} MB on disk at the peak"
-               + ("" if every else " (checkpoints are off)"))
+    why = " (checkpoints are off)" if not every else \
+        f" (no pack outlives the {every:g} s checkpoint interval)" if est.checkpoint_mb == 0 else ""
+    typer.echo(f"  checkpoints  {est.checkpoint_mb:.0f} MB on disk at the peak{why}")
 
 
 @study_app.command("run")

@@ -174,9 +174,13 @@ def estimate_study(session_factory: Callable[[], Session], name: str, workers: i
             s.rollback()
         study = _Study(plan)
         packs = [slot.pack for slot in M.simulate(study.source(), workers, study.weight)]
+        order = _order(study, packs)
+        if progress is not None and packs:
+            progress(f"estimating {sum(map(len, packs))} runs in {len(packs)} packs: piloting up to {len(order)} pack "
+                     f"shapes, {pilot_seconds:g} s of training each")
         measures = _Measures(study)
         spent = 0.0
-        for i, p in enumerate(_order(study, packs)):
+        for i, p in enumerate(order):
             if measures.by_shape:
                 cpu = sum(measures.seconds(q) for q in packs)
                 if spent + spent / i > pilot_budget(cpu / workers):
