@@ -106,6 +106,14 @@ def test_a_pack_is_its_startup_observation_training_and_tests():
     assert (big.startup_s, big.train_step_s, big.test_episode_s) == pytest.approx((4.0, 0.02, 0.05))
 
 
+def test_a_full_buffer_is_sized_without_allocating_it():
+    from wqe.rl.replay import ReplayBuffer, replay_bytes
+
+    # obs 3, act 1: obs + next_obs + act + reward + not-done = 9 float32 per transition, 36 bytes
+    assert replay_bytes(1000, 3, 1, runs=2) == 2 * 1000 * 36
+    assert replay_bytes(500, 17, 6, runs=3) == ReplayBuffer(500, 17, 6, runs=3).nbytes()
+
+
 def test_the_peak_counts_what_packs_hold_at_once():
     slots = [M.Slot((1,), 0, 0.0, 10.0), M.Slot((2,), 1, 0.0, 4.0), M.Slot((3,), 1, 4.0, 9.0)]
     # files from 2 s after a pack starts: pack 1 holds 5 from 2 to 10, pack 2 holds 3 from 2 to 4, pack 3 holds 3
