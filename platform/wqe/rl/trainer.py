@@ -272,9 +272,8 @@ class PackRun:
         self.episodes = np.zeros(runs, dtype=np.int64)  # finished training episodes, per row
         self.ret = np.zeros(runs)  # the return so far of each row's episode
         self.obs = np.zeros((runs, obs_dim), dtype=np.float32)
-        # Time accounts, by run index: seconds before the checkpoint this call resumed from, and the run's
-        # share of them; its share of this pack's time so far (each stretch split among the runs then in the
-        # pack, charged up to ``charged``), and the pack's seconds when the run left it.
+        # Time accounts by run index: seconds before the checkpoint resumed from (and the run's share); its share
+        # of this pack's time (each stretch split among the runs then in it, up to ``charged``); when it left.
         self.prior_wall, self.prior_compute = np.zeros(runs), np.zeros(runs)
         self.compute, self.charged, self.left_at = np.zeros(runs), self.started, np.full(runs, np.nan)
         self.last_checkpoint = 0.0
@@ -366,15 +365,13 @@ class PackRun:
         rows = [int(r) for r in np.flatnonzero(self.alive)]
         self._charge()  # the stretch so far is shared with the runs that leave now
         self.left_at[[self.live[r] for r in range(self.runs) if not self.alive[r]]] = self.charged - self.started
-        self.pack.keep(rows)
-        self.buffer.keep(rows)
+        for part in (self.pack, self.buffer, self.greedy):  # each keeps its own state's rows
+            part.keep(rows)
         self.env = keep_copies(self.env, rows)
-        self.greedy.keep(rows)
-        pick = lambda xs: [xs[r] for r in rows]  # noqa: E731
-        self.live, self.configs, self.members, self.callbacks = (pick(self.live), pick(self.configs),
-                                                                 pick(self.members), pick(self.callbacks))
-        self.identities, self.streams, self.sigmas = pick(self.identities), pick(self.streams), pick(self.sigmas)
-        self.replay_gens, self.env_seeds = pick(self.replay_gens), pick(self.env_seeds)
+        (self.live, self.configs, self.members, self.callbacks, self.identities, self.streams, self.sigmas,
+         self.replay_gens, self.env_seeds) = ([xs[r] for r in rows] for xs in (
+            self.live, self.configs, self.members, self.callbacks, self.identities, self.streams, self.sigmas,
+            self.replay_gens, self.env_seeds))
         self.online, self.epsilon, self.episodes = self.online[rows], self.epsilon[rows], self.episodes[rows]
         self.ret, self.obs = self.ret[rows], self.obs[rows]
         self.runs, self.alive = len(rows), np.ones(len(rows), dtype=bool)
