@@ -63,8 +63,10 @@ def main() -> None:
     env = spec.envs[0]
     drawn = sample_members(args.runs, "random", 12345, spec.members.space)
     members = [[m.model_copy(update={"minibatch": drawn[0].minibatch})] for m in drawn]
-    cfgs = [train_config(env=env, steps=args.steps, seed=s, aggregation="softmax_tderror", test_interval=spec.test_interval,
-                         metric_window=spec.metric_window, env_options=spec.env_options.get(env, {}))
+    # A trial trains as a one-member ensemble (its aggregation does nothing with one member).
+    cfgs = [train_config(env=env, steps=args.steps, seed=s, aggregation="softmax_tderror",
+                         test_interval=spec.test_interval, metric_window=spec.metric_window,
+                         env_options=spec.env_options.get(env, {}))
             for s in range(args.runs)]
     prune_at = int(args.steps * args.at)
     before, old = timed(cfgs, members, prune_at, args.pruned, keep_stopped=True)

@@ -244,7 +244,8 @@ class CopiesSubset(VectorEnv):
         full = self._idle.copy()
         full[self.rows] = actions
         obs, reward, terminated, truncated, info = self.env.step(full)
-        return obs[self.rows], reward[self.rows], terminated[self.rows], truncated[self.rows], _info_rows(info, self.rows)
+        rows = self.rows
+        return obs[rows], reward[rows], terminated[rows], truncated[rows], _info_rows(info, rows)
 
     def get_attr(self, name: str) -> tuple[Any, ...]:
         """The attribute of each kept copy."""
