@@ -73,6 +73,8 @@ def main() -> None:
     now, new = timed(cfgs, members, prune_at, args.pruned, keep_stopped=False)
     assert [repr(r.tests) for r in new] == [repr(r.tests) for r in old], "the runs differ"
     stopped = [r.pruned_at for r in new[:args.pruned]]
+    if None in stopped:
+        raise SystemExit(f"error: no test point between step {prune_at} and the end: raise --steps or lower --at")
     left = (sum(stopped) + (args.runs - args.pruned) * args.steps) / (args.runs * args.steps)
     print(f"{args.spec}: {env}, a pack of {args.runs} trials of {args.steps} steps, {args.pruned} pruned at steps "
           f"{stopped}; torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}")
