@@ -63,14 +63,18 @@ def main() -> None:
     env = spec.envs[0]
     drawn = sample_members(args.runs, "random", 12345, spec.members.space)
     members = [[m.model_copy(update={"minibatch": drawn[0].minibatch})] for m in drawn]
-    cfgs = [train_config(env=env, steps=args.steps, seed=s, aggregation="softmax_tderror", test_interval=spec.test_interval,
-                         metric_window=spec.metric_window, env_options=spec.env_options.get(env, {}))
+    # A trial trains as a one-member ensemble (its aggregation does nothing with one member).
+    cfgs = [train_config(env=env, steps=args.steps, seed=s, aggregation="softmax_tderror",
+                         test_interval=spec.test_interval, metric_window=spec.metric_window,
+                         env_options=spec.env_options.get(env, {}))
             for s in range(args.runs)]
     prune_at = int(args.steps * args.at)
     before, old = timed(cfgs, members, prune_at, args.pruned, keep_stopped=True)
     now, new = timed(cfgs, members, prune_at, args.pruned, keep_stopped=False)
     assert [repr(r.tests) for r in new] == [repr(r.tests) for r in old], "the runs differ"
     stopped = [r.pruned_at for r in new[:args.pruned]]
+    if None in stopped:
+        raise SystemExit(f"error: no test point between step {prune_at} and the end: raise --steps or lower --at")
     left = (sum(stopped) + (args.runs - args.pruned) * args.steps) / (args.runs * args.steps)
     print(f"{args.spec}: {env}, a pack of {args.runs} trials of {args.steps} steps, {args.pruned} pruned at steps "
           f"{stopped}; torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}")
