@@ -230,7 +230,8 @@ class PackRun:
         self.low = env.single_action_space.low.astype(np.float64)
         self.high = env.single_action_space.high.astype(np.float64)
         # "auto" resolves here, once per pack, on this machine; a resumed pack keeps its saved precision.
-        self.precision = state.resumed_precision(ckpt.resume, cfg0) or resolve_precision(
+        saved = state.resumed_precision(ckpt.resume, cfg0) if cfg0.precision == "auto" else None
+        self.precision = saved or resolve_precision(
             cfg0.precision, dev, pack_shape(members, obs_dim, act_dim, layout, dev),
             lambda: pilot_seconds(members, obs_dim, act_dim, self.low, self.high, dev, layout))
         if cfg0.precision == "auto":

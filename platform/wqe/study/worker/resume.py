@@ -97,7 +97,7 @@ def prepare(session_factory: Callable[[], Session], claims: list[queue.Claim], w
     from wqe.rl.state import saved_precision
 
     cfgs, members, scopes = load_pack(session_factory, claims)
-    by_step: dict[tuple[int, str | None], Part] = {}
+    parts: dict[tuple[int, str | None], Part] = {}
     for c, cfg, ms, (scope, key) in zip(claims, cfgs, members, scopes):
         f = checkpoints.file(c.run_id, scope, key)
         state = usable(f, cfg, ms)
@@ -115,5 +115,5 @@ def prepare(session_factory: Callable[[], Session], claims: list[queue.Claim], w
             log.info("run %d resumes from its checkpoint at step %d (%.0f s of training kept)", c.run_id,
                      kept[2], state.get("wall_seconds", 0.0))
         key = (_covered(state)[2], None if state is None else saved_precision(state, cfg))
-        by_step.setdefault(key, Part()).add(c, cfg, ms, f, state, _covered(state))
-    return [by_step[k] for k in sorted(by_step, key=lambda k: (k[0], k[1] or ""), reverse=True)]
+        parts.setdefault(key, Part()).add(c, cfg, ms, f, state, _covered(state))
+    return [parts[k] for k in sorted(parts, key=lambda k: (k[0], k[1] or ""), reverse=True)]
