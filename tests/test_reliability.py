@@ -285,15 +285,24 @@ def test_two_writers_and_the_dashboard_share_sqlite_for_a_minute(sqlite_url, cap
                               env=ENV, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     base = f"http://127.0.0.1:{port}/api/studies"
     try:
+        # First wait for the server to answer: its start (importing scipy, fastapi...) takes over 10 s on a
+        # busy 2-core machine. From then on every request counts.
+        up = time.time() + 180
+        while server.poll() is None and time.time() < up:
+            try:
+                with urllib.request.urlopen(base, timeout=10):
+                    break
+            except OSError:
+                time.sleep(0.2)
+        assert server.poll() is None and time.time() < up, "the dashboard never answered"
         t0, ok, bad = time.time(), 0, []
         while time.time() - t0 < 60:
             for path in ("", "/s", "/s/tables", "/s/curves", "/s/runs"):
                 try:
                     with urllib.request.urlopen(base + path, timeout=10) as resp:
                         ok += resp.status == 200
-                except Exception as err:  # noqa: BLE001 - before the server is up, or a real failure
-                    if time.time() - t0 > 10:
-                        bad.append(f"{path}: {err}")
+                except Exception as err:  # noqa: BLE001 - a real failure: the server is up
+                    bad.append(f"{path}: {err}")
             time.sleep(0.1)
         # The writers must have finished runs meanwhile; on a slow or busy machine give them the time they need.
         deadline = time.time() + 600
