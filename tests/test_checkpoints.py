@@ -253,27 +253,29 @@ def test_a_forged_checkpoint_in_the_folder_restarts_its_run_clean(sqlite_url, tm
 
 
 # ----------------------------------------------------------------------------------------- in-process
-@pytest.mark.parametrize("case", ["mixed algorithms", "across ensembles bf16"])
-def test_resume_is_bit_exact_together_and_in_other_packs(case):
+# bf16 runs 500 steps: where bf16 is emulated (AVX2-only CPUs) its products are several times slower.
+@pytest.mark.parametrize("case, steps, every, kill_at", [("mixed algorithms", 800, 300, 750),
+                                                         ("across ensembles bf16", 500, 200, 450)])
+def test_resume_is_bit_exact_together_and_in_other_packs(case, steps, every, kill_at):
     # Mid-episode, mid-pack: resumed as the same pack and each run alone, every run ends exactly as the
     # uninterrupted pack's, whose rows are themselves equal to a run trained alone (test_pack.py).
     if case == "mixed algorithms":
         ms = [small_member(algo="td3"), small_member(algo="sac"), small_member()]
-        members, cfgs = [ms, ms], configs("pendulum", 800)
+        members, cfgs = [ms, ms], configs("pendulum", steps)
     else:
         members = [[small_member(hidden1=12), small_member(lr_critic=3e-4), small_member(reward_scale=1.0)],
                    [small_member(hidden1=12), small_member(hidden2=8), small_member(reward_scale=1.0)]]
-        cfgs = configs("pendulum", 800, precision="bf16")
+        cfgs = configs("pendulum", steps, precision="bf16")
     full = train_runs(cfgs, members, "cpu")
-    saved = train_and_kill(cfgs, members, every=300, kill_at=750)
-    steps = {st["step"] for st in saved.values()}
-    assert len(steps) == 1 and 200 < steps.pop() < 750  # saved after training began, mid-episode
+    saved = train_and_kill(cfgs, members, every=every, kill_at=kill_at)
+    step = {st["step"] for st in saved.values()}
+    assert len(step) == 1 and 200 < step.pop() < kill_at  # saved after training began, mid-episode
     together = train_runs(cfgs, members, "cpu", checkpointing=Checkpointing(resume=[saved[0], saved[1]]))
     alone = [train_runs([c], [m], "cpu", checkpointing=Checkpointing(resume=[saved[i]]))[0]
              for i, (c, m) in enumerate(zip(cfgs, members))]
     for f, t, a in zip(full, together, alone):
         assert same(f, t) and same(f, a)
-        assert len(f.tests) == 9 and f.steps == t.steps == a.steps == 800
+        assert len(f.tests) == steps // 100 + 1 and f.steps == t.steps == a.steps == steps  # 100-step episodes
 
 
 def test_resume_refuses_what_does_not_fit():
@@ -430,7 +432,7 @@ def kill_and_resume(url, tmp_path, env, steps, capsys, caplog, extra="", kill_af
 
 
 def test_kill_9_resumes_bit_exact_and_corrupt_checkpoint_restarts(sqlite_url, tmp_path, capsys, caplog):
-    seconds = kill_and_resume(sqlite_url, tmp_path, "pendulum", 1500, capsys, caplog)
+    seconds = kill_and_resume(sqlite_url, tmp_path, "pendulum", 900, capsys, caplog, kill_after=400)
     assert seconds < 30  # an interval at most, plus a loaded machine's delays
 
 

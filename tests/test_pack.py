@@ -25,13 +25,15 @@ def curves(res):
             [t.choices for t in res.tests], res.performance)
 
 
-@pytest.mark.parametrize("env, steps", [("cartpole", 400), ("swimmer", 1000)])
-def test_packed_runs_equal_the_same_runs_trained_alone(env, steps):
+#: Swimmer (MuJoCo, two action dimensions) in 200-step episodes: its 1000-step ones tripled the cost, not the check.
+@pytest.mark.parametrize("env, steps, options", [("cartpole", 400, {}), ("swimmer", 600, {"max_episode_steps": 200})],
+                         ids=["cartpole-400", "swimmer-600"])
+def test_packed_runs_equal_the_same_runs_trained_alone(env, steps, options):
     # Different seeds, modes, aggregations and member hyperparameters share one pack; each run must come out
     # exactly as when it trains alone (every member is its own matrix in the batched products, every run has
     # its own random streams), so a study's numbers do not depend on how the scheduler packed it.
     other = [small(lr_actor=1e-4), MEMBERS[1].model_copy(update={"reward_scale": 1.0}), MEMBERS[2]]
-    cfgs = [train_config(env=env, steps=steps, seed=s, mode=m, aggregation=a, test_interval=1)
+    cfgs = [train_config(env=env, steps=steps, seed=s, mode=m, aggregation=a, test_interval=1, env_options=options)
             for s, m, a in ((1, "online", "softmax_tderror"), (2, "alternate", "average"), (3, "online", "tderror"))]
     members = [MEMBERS, MEMBERS, other]
     packed = train_runs(cfgs, members, device="cpu")
@@ -122,12 +124,14 @@ ENSEMBLES = [
 ]
 
 
-@pytest.mark.parametrize("env, steps", [("cartpole", 400), ("swimmer", 1000)])
-def test_runs_of_different_ensembles_pack_exactly(env, steps):
+#: Swimmer (MuJoCo, two action dimensions) in 200-step episodes: its 1000-step ones tripled the cost, not the check.
+@pytest.mark.parametrize("env, steps, options", [("cartpole", 400, {}), ("swimmer", 600, {"max_episode_steps": 200})],
+                         ids=["cartpole-400", "swimmer-600"])
+def test_runs_of_different_ensembles_pack_exactly(env, steps, options):
     # A pack across ensembles stacks each shape over whichever runs have it; every run makes its own number of
     # update rounds per step. Each run must still come out exactly as alone, and the pack must hold fewer
     # programs than its runs would alone (the shared shapes).
-    cfgs = [train_config(env=env, steps=steps, seed=s, aggregation=a, test_interval=1)
+    cfgs = [train_config(env=env, steps=steps, seed=s, aggregation=a, test_interval=1, env_options=options)
             for s, a in ((1, "softmax_tderror"), (2, "average"), (3, "tderror"), (4, "softmax_tderror"))]
     members = [ENSEMBLES[0], ENSEMBLES[1], ENSEMBLES[2], ENSEMBLES[0]]
     packed = train_runs(cfgs, members, device="cpu")

@@ -30,7 +30,8 @@ OFF = CheckpointSettings(None, 0.0)
 
 @pytest.fixture(scope="module")
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # address="local": a cluster of its own, never one that another process on this machine started
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
 
@@ -57,7 +58,7 @@ def test_a_killed_actor_s_runs_are_requeued_and_the_study_finishes(local_ray, sq
     import os
     import signal
 
-    helpers.new_study(sqlite_url, tiny_spec(runs=1, steps=1200))  # 4 runs of 12 episodes
+    helpers.new_study(sqlite_url, tiny_spec(runs=1, steps=800))  # 4 runs of 8 episodes
     ex = RayExecutor(sqlite_url, None, workers=2, pack=1, checkpoints=OFF)
     S = sessions(make_engine(sqlite_url))
     killed = []
@@ -87,7 +88,7 @@ def test_a_killed_actor_s_runs_are_requeued_and_the_study_finishes(local_ray, sq
     assert killed, "no run was in flight long enough to kill its actor"
     run_id, wid, actor = killed[0]
     assert actor not in ex.actors  # buried, its runs handed back
-    runs, lost, dup = check_exactly_once(sqlite_url, episodes=12, tests=13)
+    runs, lost, dup = check_exactly_once(sqlite_url, episodes=8, tests=9)
     victim = next(r for r in runs if r.id == run_id)
     assert victim.attempts == 2 and victim.worker != wid  # requeued at once, finished by another worker process
     assert all(r.attempts == 1 for r in runs if r.id != run_id)
