@@ -100,9 +100,14 @@ def cuda_tests(rep: Report) -> bool:
     cmd = [sys.executable, "-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider", "-k", "cuda", *files]
     rep.say(f"$ pytest -q -rs -k cuda {' '.join(Path(f).name for f in files)}")
     t0 = time.perf_counter()
-    out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    try:
+        out = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:  # the device's minutes are few: say so and go on to the measurements
+        rep.say("  the CUDA tests did not finish within 300 s")
+        rep.data["cuda_tests"] = {"returncode": None, "summary": "timed out after 300 s", "files": files}
+        return False
     lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
-    summary = lines[-1] if lines else out.stderr.strip().splitlines()[-1:]
+    summary = lines[-1] if lines else (out.stderr.strip().splitlines() or ["no output"])[-1]
     for ln in lines:
         if ln.startswith(("FAILED", "ERROR", "SKIPPED")):
             rep.say(f"  {ln}")
@@ -189,6 +194,10 @@ def cross_device(rep: Report, dev: str, dry: bool) -> bool:
     for i, (c, g) in enumerate(zip(got["cpu"], got[dev])):
         random_phase = [e.ret for e in c.episodes if e.step <= small.observation_steps]
         same_random = bool(random_phase) and [e.ret for e in g.episodes][:len(random_phase)] == random_phase
+        if not (g.tests and c.tests):  # a run that failed before its step-0 test
+            ok = False
+            rep.say(f"run {i}: no test point (cpu error: {c.error}; {dev} error: {g.error})")
+            continue
         first = abs(g.tests[0].ret - c.tests[0].ret) / max(abs(c.tests[0].ret), 1e-12)
         fine = same_random and first <= 1e-4 and np.isfinite(g.performance) and len(g.tests) == len(c.tests)
         ok &= fine

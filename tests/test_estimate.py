@@ -281,6 +281,26 @@ def test_bad_input_is_one_line(tmp_path):
     assert "unknown env 'NoSuchTask-v0'" in one_line_error(*cli("study", "estimate", "tiny", "--db", url)[::2])
 
 
+def test_an_estimate_that_fails_leaves_create_done(tmp_path, monkeypatch):
+    # The estimate runs after the study is stored: whatever it raises (a pilot's subprocess timing out, a full
+    # disk), create exits 0 with a one-line note, so `create && run` goes on.
+    import subprocess
+
+    from wqe.study.estimate import estimator
+
+    def boom(*a, **k):
+        raise subprocess.TimeoutExpired(["python", "-c", "start"], 600)
+
+    monkeypatch.setattr(estimator, "estimate_study", boom)
+    spec = tmp_path / "tiny.toml"
+    spec.write_text(tiny_spec(runs=1, steps=200))
+    url = f"sqlite:///{tmp_path / 'f.db'}"
+    code, out, err = cli("study", "create", str(spec), "--db", url)
+    assert code == 0 and "created study 'tiny'" in out, err
+    notes = [ln for ln in err.splitlines() if ln.startswith("note: no estimate: TimeoutExpired")]
+    assert len(notes) == 1 and "Traceback" not in err, err
+
+
 def test_create_prints_and_records_its_estimate_and_the_dashboard_shows_it(tmp_path):
     from fastapi.testclient import TestClient
 

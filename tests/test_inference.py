@@ -42,6 +42,11 @@ def test_paired_p_value_is_scipys_paired_t_test_and_the_intervals_test():
         assert c.p_value == pytest.approx(sps.ttest_rel(a, b).pvalue, rel=1e-10)
         assert c.sd_diff == pytest.approx(np.std(a - b, ddof=1), rel=1e-12)
         assert (c.p_value < 0.05) == (c.diff.ci_low > 0 or c.diff.ci_high < 0)  # the interval's own test
+    # A done run without a test point has a NaN performance: n, the interval, p and sd_diff all leave it out.
+    a[0] = float("nan")
+    c = paired_comparison(perfs_of({("e", "g", "x"): a, ("e", "g", "y"): b}), "e", "online", "x", "y", "run")
+    assert c.diff.n == n - 1 and c.p_value == pytest.approx(sps.ttest_rel(a[1:], b[1:]).pvalue, rel=1e-10)
+    assert c.sd_diff == pytest.approx(np.std(a[1:] - b[1:], ddof=1), rel=1e-12)
     # no spread: a difference that is always the same is certain; always 0, or one pair: no test
     assert t_test_p([-4.0, -4.0]) == 0.0 and math.isnan(t_test_p([0.0, 0.0])) and math.isnan(t_test_p([1.0]))
 
@@ -138,6 +143,9 @@ def test_tost_verdicts_hand_built():
     # No spread on either side: the difference is known; one run: nothing is
     assert tost_welch([3.0, 3.0], [1.0, 1.0], 5.0).verdict == "equivalent"
     assert tost_welch([3.0, 3.0], [1.0, 1.0], 1.0).verdict == "better"
+    # ... and a difference known to be exactly the margin is not within it (0/0 on that side: no rejection)
+    assert tost_welch([2.0, 2.0], [1.0, 1.0], 1.0).verdict == "better"
+    assert tost_welch([0.0, 0.0], [1.0, 1.0], 1.0).verdict == "worse"
     one = tost_welch([3.0], [1.0, 2.0], 1.0)
     assert one.verdict == "inconclusive" and math.isnan(one.p_tost) and one.diff == 1.5
 

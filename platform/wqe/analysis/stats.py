@@ -176,7 +176,7 @@ def tost_welch(x: Sequence[float], y: Sequence[float], margin: float, alpha: flo
         p_upper = float(sps.t.cdf(np.divide(d - margin, se), df))  # H0: d >= +margin
         p_value = float(2 * sps.t.sf(np.divide(abs(d), se), df))
     h90, h95 = float(sps.t.ppf(1 - alpha, df) * se), float(sps.t.ppf(1 - alpha / 2, df) * se)
-    p_tost = max(p_lower, p_upper)
+    p_tost = float(np.max([p_lower, p_upper]))  # NaN (0/0 at the margin) stays NaN: inconclusive
     verdict = ("equivalent" if p_tost < alpha else ("better" if d > 0 else "worse") if p_value < alpha
                else "inconclusive")
     return Equivalence(int(a.size), int(b.size), d, float(margin), d - h90, d + h90, d - h95, d + h95, p_tost,

@@ -166,7 +166,13 @@ def paired_comparison(perfs: list[RunPerf], env: str, mode: str, a: str, b: str,
     d = [x - y for x, y in zip(pa, pb)]
     return Paired(env, mode, a, b, unit, points, mean_ci(pa), mean_ci(pb),
                   paired_difference(pa, pb) if points else mean_ci([]),
-                  statistics.stdev(d) if len(d) > 1 else float("nan"), t_test_p(d))
+                  _finite_sd(d), t_test_p(d))
+
+
+def _finite_sd(values: list[float]) -> float:
+    """Sample SD of the finite values (a done run without a test point has a NaN performance), as n counts them."""
+    finite = [v for v in values if math.isfinite(v)]
+    return statistics.stdev(finite) if len(finite) > 1 else float("nan")
 
 
 def with_holm(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

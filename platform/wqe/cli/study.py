@@ -112,6 +112,12 @@ def _record_estimate(session_factory, db: Optional[str], study, allow_env_module
     except QueueError as err:
         typer.echo(f"note: no estimate: {err}", err=True)
         return
+    except Exception as err:  # noqa: BLE001 - the study is stored: an estimate that fails must not fail create
+        from wqe.envs import first_line
+        from wqe.store.engine import mask_urls
+
+        typer.echo(f"note: no estimate: {type(err).__name__}: {mask_urls(first_line(err))}", err=True)
+        return
     typer.echo(est.summary())
     with session_factory() as s:
         record_estimate(s, study.id, est)

@@ -336,8 +336,8 @@ class PackRun:
         compute: the ensemble's programs and W, the replay buffer, the env copies, test envs, streams and the
         loop's per-row arrays. Their results stay as they stopped; the others go on bit for bit as before (a
         run's numbers never depend on its pack-mates). Nothing is dropped once every run has stopped (the
-        loop ends), nor with ``keep_stopped``."""
-        if self.keep_stopped or self.alive.all() or not self.alive.any():
+        loop ends) or after the last step (nothing is left to save), nor with ``keep_stopped``."""
+        if self.keep_stopped or self.step >= self.steps or self.alive.all() or not self.alive.any():
             return
         rows = [int(r) for r in np.flatnonzero(self.alive)]
         self._charge()  # the stretch so far is shared with the runs that leave now

@@ -79,16 +79,16 @@ def _holds(c: Claim, worker: str) -> tuple:
 
 def packable(a: dict[str, Any], b: dict[str, Any]) -> bool:
     """Whether two run configs of one ensemble can train in one lockstep pack (the members are the same, so
-    only the run config can differ: :data:`wqe.rl.config.PER_RUN_FIELDS`, as ``trainer.pack_key`` checks)."""
+    only the run config can differ: :data:`wqe.rl.config.PER_RUN_FIELDS`, as ``wqe.rl.packing.pack_key`` checks)."""
     return {k: v for k, v in a.items() if k not in PER_RUN_FIELDS} == \
         {k: v for k, v in b.items() if k not in PER_RUN_FIELDS}
 
 
 def mixable_key(config: dict[str, Any], members: Sequence[Any]) -> Any:
-    """``trainer.pack_key`` of a run config and its ensemble's members (``MemberConfig``s), or None if the config
+    """``wqe.rl.packing.pack_key`` of a run config and its ensemble's members (``MemberConfig``s), or None if the config
     no longer validates here (such a run never packs with others: it fails on its own when claimed alone)."""
     from wqe.rl.config import TrainConfig
-    from wqe.rl.trainer import pack_key
+    from wqe.rl.packing import pack_key
 
     try:
         return pack_key(TrainConfig(**config), members)
@@ -141,7 +141,7 @@ def claim_pack(session: Session, worker: str, study_ids: list[int] | None = None
 
     Pack-mates are first runs of the same ensemble (same members, so same shapes) whose configs differ only
     in :data:`PER_RUN_FIELDS`: a cell's seeds, and the ensemble's other aggregations and modes. If those do
-    not fill the pack, pending runs of other ensembles (of ``study_ids``) with the same ``trainer.pack_key``
+    not fill the pack, pending runs of other ensembles (of ``study_ids``) with the same ``wqe.rl.packing.pack_key``
     fill it: DDPG ensembles with as many members and the same smallest minibatch, such as a random-ensemble
     study's draws, which then train in one process (``EnsemblePack`` stacks their shared shapes).
     PostgreSQL: ``SELECT ... FOR UPDATE SKIP LOCKED``, so concurrent workers pick different rows without

@@ -136,7 +136,9 @@ def _call(cfgs: list[TrainConfig], members: list[list[MemberConfig]], device: st
           callbacks: list[Any] | None = None) -> None:
     """Train until the pilot's stop hook stops the pack (KeyboardInterrupt then is its own) or it ends."""
     try:
-        train_runs(cfgs, members, device=device, callbacks=callbacks, checkpointing=plan)
+        # keep_stopped: a pilot run that fails (diverges) is still timed in its pack, not dropped from it, so a
+        # failure seen in a few seconds of pilot does not shrink the estimate of the whole study (an upper bound)
+        train_runs(cfgs, members, device=device, callbacks=callbacks, checkpointing=plan, keep_stopped=True)
     except KeyboardInterrupt:
         if not plan.stop.stopped:  # type: ignore[union-attr]  # a real Ctrl-C
             raise
@@ -204,5 +206,5 @@ def _pilot(cfgs: list[TrainConfig], members: list[list[MemberConfig]], device: s
     # too (building the pack is a small part of it: the test cost is a little over).
     return PackMeasure(runs=runs, startup_s=startup, obs_step_s=obs_step, train_step_s=train_step,
                        test_episode_s=startup / runs, episode_steps=episode_steps, base_bytes=max(0, base),
-                       state_bytes=max(states) if len(states) == runs else None,
+                       state_bytes=max(states) if states else None,
                        pilot_s=time.perf_counter() - started)
