@@ -17,6 +17,8 @@
 
 from __future__ import annotations
 
+import math
+import statistics
 from dataclasses import dataclass
 from typing import Callable, Mapping, Optional, Sequence
 
@@ -146,6 +148,13 @@ class Equivalence:
     p_tost: float
     p_value: float
     verdict: str
+
+
+def finite_sd(values: Sequence[float]) -> float:
+    """Sample SD (ddof 1) of the finite values, as mean_ci and t_test_p count them (a done run without a test
+    point has a NaN performance); NaN with fewer than two."""
+    finite = [float(v) for v in values if math.isfinite(v)]
+    return statistics.stdev(finite) if len(finite) > 1 else float("nan")  # the value the tables gave before
 
 
 def tost_welch(x: Sequence[float], y: Sequence[float], margin: float, alpha: float = 0.05) -> Equivalence:

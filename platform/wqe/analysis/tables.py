@@ -42,14 +42,13 @@ none opens a session or runs a query. Loading them, the export registry and CSV 
 from __future__ import annotations
 
 import math
-import statistics
 from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any, Iterator, Literal, Mapping, Optional, Sequence
 
 from wqe.analysis.regret import regret_groups_table, regret_table
 from wqe.analysis.runs import EnsembleRecord, EpisodeRecord, PointRecord, RunPerf, RunRecord, StudyRecords
-from wqe.analysis.stats import (Estimate, holm, mean_ci, paired_difference, probability_of_improvement,
+from wqe.analysis.stats import (Estimate, finite_sd, holm, mean_ci, paired_difference, probability_of_improvement,
                                 stratified_bootstrap_ci, t_test_p, tost_welch)
 from wqe.measure import performance_window
 from wqe.stored_spec import StoredSpec
@@ -166,13 +165,7 @@ def paired_comparison(perfs: list[RunPerf], env: str, mode: str, a: str, b: str,
     d = [x - y for x, y in zip(pa, pb)]
     return Paired(env, mode, a, b, unit, points, mean_ci(pa), mean_ci(pb),
                   paired_difference(pa, pb) if points else mean_ci([]),
-                  _finite_sd(d), t_test_p(d))
-
-
-def _finite_sd(values: list[float]) -> float:
-    """Sample SD of the finite values (a done run without a test point has a NaN performance), as n counts them."""
-    finite = [v for v in values if math.isfinite(v)]
-    return statistics.stdev(finite) if len(finite) > 1 else float("nan")
+                  finite_sd(d), t_test_p(d))
 
 
 def with_holm(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
