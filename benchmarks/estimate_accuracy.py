@@ -2,8 +2,10 @@
 
 Usage: python benchmarks/estimate_accuracy.py [SPEC ...] [--workers 2] [--pilot-seconds 3] [--pack 8]
 SPEC is a spec name or .toml path, optionally scaled with the ``study create`` overrides:
-``NAME:steps=20000,runs=2``. Default: quickstart, a scaled copy of pendulum-groups (20000 steps, 2 runs per
-cell), swimmer-mini and pendulum-tuning. For each it creates the study in a temporary SQLite database
+``NAME:steps=2000,runs=2``. Default: the table of benchmarks/README.md (2026-12-22), about 35 minutes on 2
+cores: quickstart as shipped and scaled copies of pendulum-groups (2000 steps, 2 runs per cell), swimmer-mini
+(1500 steps: its first 1000 are the random phase) and pendulum-tuning (2000 steps); name full specs to check
+them at their own size (swimmer-mini alone is about 95 minutes). For each it creates the study in a temporary SQLite database
 (``study create --no-estimate``), runs ``platform study estimate --json``, then ``platform study run --workers
 N``, timing the command (wall) and its processes' CPU time (the kernel's, of every child), and prints a
 Markdown table of predicted, measured and their ratio with the CPU model and torch's CPU capability.
@@ -23,7 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-DEFAULT_SPECS = ["quickstart", "pendulum-groups:steps=20000,runs=2", "swimmer-mini", "pendulum-tuning"]
+DEFAULT_SPECS = ["quickstart", "pendulum-groups:steps=2000,runs=2", "swimmer-mini:steps=1500",
+                 "pendulum-tuning:steps=2000"]
 
 
 def platform(*args: str, cwd: str) -> subprocess.CompletedProcess:

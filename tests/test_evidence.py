@@ -1,5 +1,7 @@
 """The evidence studies' machinery: TD errors in both units in one study (the reward-scale control)."""
 
+import re
+
 import pytest
 
 from helpers import new_study
@@ -102,7 +104,15 @@ def test_every_shipped_spec_states_its_cost():
     for p in specs:
         header = "".join(line for line in p.read_text().splitlines(True) if line.startswith("#"))
         assert "cost" in header.lower(), f"{p.name}: its header comment does not say what it costs"
-        assert "COST" not in header, f"{p.name}: a cost placeholder left in"
+        assert "COST" not in header and "ESTIMATE" not in header, f"{p.name}: a cost placeholder left in"
+        # the cost is a measured estimate, not a hand-written guess: it names the command, its CPU-hours
+        # and wall time on a number of workers, and the machine and commit it was measured on
+        flat = " ".join(line.lstrip("#").strip() for line in header.splitlines())
+        assert "platform study estimate" in flat, f"{p.name}: its cost is not `platform study estimate`'s"
+        assert re.search(r"[0-9.]+ CPU-hours", flat), f"{p.name}: its estimate gives no CPU-hours"
+        assert re.search(r"[0-9.]+ (s|min|h|days) on [0-9]+ workers", flat), f"{p.name}: its estimate gives no wall time"
+        assert re.search(r"(AMD EPYC|Intel|Xeon)", flat), f"{p.name}: its estimate names no machine"
+        assert re.search(r"commit [0-9a-f]{7}", flat), f"{p.name}: its estimate names no commit"
 
 
 @pytest.mark.slow
