@@ -255,3 +255,23 @@ def test_vec_env_rows_equal_separate_gymnasium_envs(name):
             done = bool(trunc.all())
         assert obs.dtype == np.float32 and not np.array_equal(obs, final_observations(obs, info))
     assert not np.array_equal(obs[0], obs[1])  # the copies are different episodes
+
+
+def test_mujoco_warnings_go_through_python_warnings_once(capfd):
+    # MuJoCo prints its C-level warnings (gymnasium's HalfCheetah XML: a deprecated compiler attribute) to
+    # stderr at every model load, one line per env a pack builds; make_env routes them through Python's
+    # warnings, shown once per message by the default filter and never on the raw stderr.
+    mujoco = pytest.importorskip("mujoco")
+    envs = [make_env("halfcheetah") for _ in range(3)]  # routes on the first MuJoCo task
+    for e in envs:
+        e.close()
+    capfd.readouterr()
+    xml = '<mujoco><compiler settotalmass="2"/><worldbody><body><freejoint/><geom size="0.1"/></body></worldbody></mujoco>'
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("default")
+        for _ in range(3):
+            mujoco.MjModel.from_xml_string(xml)
+    assert "settotalmass" not in capfd.readouterr().err  # not printed by MuJoCo itself any more
+    texts = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    assert texts and all(t.startswith("MuJoCo: ") and "settotalmass" in t for t in texts)
+    assert len(texts) == 1  # three loads, one warning: the default filter shows a message once per place

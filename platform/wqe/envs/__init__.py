@@ -19,6 +19,7 @@ import difflib
 import importlib
 import os
 import sys
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Iterable, Iterator, Sequence
@@ -206,6 +207,37 @@ def check_spaces(env: gym.Env, name: str) -> None:
         raise EnvError(f"env {name!r} has an empty action range (low {act.low}, high {act.high})")
 
 
+_mujoco_routed = False
+
+
+def _mujoco_warning(message: str) -> None:
+    warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=2)
+
+
+def route_mujoco_warnings(load: bool = False) -> None:
+    """Send MuJoCo's C-level warnings through Python's ``warnings`` (once per process and message by default,
+    and filterable) instead of MuJoCo's own print to stderr at every model load: gymnasium's HalfCheetah XML
+    alone prints a deprecation line for each env a pack builds. Installs once; imports mujoco only if ``load``."""
+    global _mujoco_routed
+    if _mujoco_routed or ("mujoco" not in sys.modules and not load):
+        return
+    try:
+        import mujoco
+    except ImportError:
+        return
+    mujoco.set_mju_user_warning(_mujoco_warning)
+    _mujoco_routed = True
+
+
+def _is_mujoco_task(env_id: str) -> bool:
+    """Whether a registered id's entry point is one of gymnasium's MuJoCo tasks (so mujoco loads with it)."""
+    try:
+        entry = gym.spec(env_id).entry_point
+    except Exception:  # noqa: BLE001 - an unregistered id: gym.make reports it
+        return False
+    return isinstance(entry, str) and ".mujoco." in entry
+
+
 def make_env(name: str, modules: Sequence[str] = (), **kwargs: object) -> gym.Env:
     """Create a task by alias, id or ``module:EnvId``; extra kwargs go to the environment. Raises EnvError
     (one line) for an unknown task, a task that fails to construct, or unsupported spaces."""
@@ -213,6 +245,7 @@ def make_env(name: str, modules: Sequence[str] = (), **kwargs: object) -> gym.En
     if "dynamics" in kwargs and info.paper:  # the physics is part of the task's name, so results never mix
         raise EnvError("the cart-pole dynamics is chosen by the env, not an option: use cartpole (GRL's, "
                        "as the paper ran it) or cartpole-corrected")
+    route_mujoco_warnings(load=_is_mujoco_task(info.env_id))
     try:
         env = gym.make(info.env_id, **kwargs)
     except Exception as err:  # noqa: BLE001 - the task's own error, in one line
