@@ -215,9 +215,10 @@ def _mujoco_warning(message: str) -> None:
 
 
 def route_mujoco_warnings(load: bool = False) -> None:
-    """Send MuJoCo's C-level warnings through Python's ``warnings`` (once per process and message by default,
-    and filterable) instead of MuJoCo's own print to stderr at every model load: gymnasium's HalfCheetah XML
-    alone prints a deprecation line for each env a pack builds. Installs once; imports mujoco only if ``load``."""
+    """Send MuJoCo's C-level warnings through Python's ``warnings`` (the default filter shows a message once,
+    again only after a filter change; filterable) instead of MuJoCo's own print to stderr at every model load:
+    gymnasium's HalfCheetah XML alone prints a deprecation line for each env a pack builds. Installs once;
+    imports mujoco only if ``load``."""
     global _mujoco_routed
     if _mujoco_routed or ("mujoco" not in sys.modules and not load):
         return
