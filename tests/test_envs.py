@@ -271,7 +271,22 @@ def test_mujoco_warnings_go_through_python_warnings_once(capfd):
         warnings.simplefilter("default")
         for _ in range(3):
             mujoco.MjModel.from_xml_string(xml)
-    assert "settotalmass" not in capfd.readouterr().err  # not printed by MuJoCo itself any more
+    raw = capfd.readouterr()
+    assert "settotalmass" not in raw.out + raw.err  # not printed by MuJoCo itself any more
     texts = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     assert texts and all(t.startswith("MuJoCo: ") and "settotalmass" in t for t in texts)
     assert len(texts) == 1  # three loads, one warning: the default filter shows a message once per place
+
+
+def test_a_mujoco_task_loads_with_warnings_as_errors():
+    # Raising inside MuJoCo's C warning callback aborts the process (its binding turns the exception into
+    # mju_error): with warnings made errors the routed warning falls back to a stderr line instead.
+    import subprocess
+    import sys
+
+    pytest.importorskip("mujoco")
+    code = "from wqe.envs import make_env; make_env('halfcheetah').close(); print('loaded')"
+    out = subprocess.run([sys.executable, "-W", "error", "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-500:]
+    assert out.stdout.strip() == "loaded"
+    assert "warning: MuJoCo: " in out.stderr

@@ -211,7 +211,11 @@ _mujoco_routed = False
 
 
 def _mujoco_warning(message: str) -> None:
-    warnings.warn(f"MuJoCo: {message.strip()}", RuntimeWarning, stacklevel=2)
+    text = f"MuJoCo: {message.strip()}"
+    try:
+        warnings.warn(text, RuntimeWarning, stacklevel=2)
+    except Exception:  # noqa: BLE001 - warnings made errors: raising in MuJoCo's C callback aborts it
+        sys.stderr.write(f"warning: {text}\n")
 
 
 def route_mujoco_warnings(load: bool = False) -> None:
@@ -226,14 +230,15 @@ def route_mujoco_warnings(load: bool = False) -> None:
         import mujoco
     except ImportError:
         return
-    mujoco.set_mju_user_warning(_mujoco_warning)
+    if mujoco.get_mju_user_warning() is None:  # a hook someone else installed stays theirs
+        mujoco.set_mju_user_warning(_mujoco_warning)
     _mujoco_routed = True
 
 
 def _is_mujoco_task(env_id: str) -> bool:
     """Whether a registered id's entry point is one of gymnasium's MuJoCo tasks (so mujoco loads with it)."""
     try:
-        entry = gym.spec(env_id).entry_point
+        entry = gym.spec(env_id.rpartition(":")[2]).entry_point  # module:EnvId: the id its module registers
     except Exception:  # noqa: BLE001 - an unregistered id: gym.make reports it
         return False
     return isinstance(entry, str) and ".mujoco." in entry
@@ -251,6 +256,7 @@ def make_env(name: str, modules: Sequence[str] = (), **kwargs: object) -> gym.En
         env = gym.make(info.env_id, **kwargs)
     except Exception as err:  # noqa: BLE001 - the task's own error, in one line
         raise EnvError(f"env {name!r} failed to construct: {type(err).__name__}: {first_line(err)}") from None
+    route_mujoco_warnings()  # a task that loaded mujoco without naming it: its later loads are routed
     try:
         check_spaces(env, name)
         if env.spec is not None and env.spec.max_episode_steps is None:
