@@ -175,6 +175,12 @@ class RayExecutor(Executor):
         call = actor.work.remote(self.url, self.study_ids, self.device, self.pack, self.checkpoints)
         self._calls[call] = (actor, where)
 
+    def _placed(self) -> bool:
+        """Whether an actor with a pending work() call has started (answered where()): it will return."""
+        wheres = [where for _, where in self._calls.values()]
+        ready, _ = self.ray.wait(wheres, num_returns=len(wheres), timeout=0)
+        return bool(ready)
+
     def _worker_id(self, where: Any) -> str | None:
         try:
             return self.ray.get(where, timeout=10)[0]
@@ -232,8 +238,11 @@ class RayExecutor(Executor):
                                                f"{self._open_runs()} runs are not finished (see the log)")
                     if self._work_left():
                         self._start()
-                if not done and self._calls and not self._open_runs():
-                    break  # every run is over: actors still waiting for room on the cluster are not needed
+                if not done and self._calls and not self._open_runs() and not self._placed():
+                    # every run is over and no actor left is placed: those waiting for room are not needed. A
+                    # placed one is let return (its queue is empty): under load the last runs' actor is still
+                    # closing its work() when they are done, and its ended runs would go uncounted
+                    break
         except BaseException:
             self.stop()
             raise
