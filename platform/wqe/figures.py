@@ -15,7 +15,7 @@ from typing import Any
 from wqe.analysis import series
 from wqe.analysis.runs import EnsembleRecord, StudyRecords
 from wqe.rl.config import MemberConfig
-from wqe.vocab import BEST_SINGLE, ENV_TD
+from wqe.vocab import BEST_SINGLE, ENV_TD, variant_suffix
 
 FORMATS = ("svg", "png")
 COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
@@ -144,7 +144,8 @@ def fig_weights(data: StudyRecords, ensemble: EnsembleRecord, aggregation: str, 
         ax.set_xlabel("training steps")
     a.legend(fontsize=6)
     fig.suptitle(f"{ensemble.env} · {ensemble.group} · {aggregation} · {mode} (mean over {w.runs} runs)", y=1.04)
-    suffix = "-env-td" if aggregation.endswith(ENV_TD) else ""
+    levels = variant_suffix(aggregation)  # a factor level's figure beside the baseline's: its own file
+    suffix = "-env-td" if levels == ENV_TD else "-" + slug(levels[1:]) if levels else ""
     return _save(fig, out, f"fig5-weights-{slug(ensemble.env)}-{slug(ensemble.group)}{suffix}")
 
 

@@ -42,7 +42,7 @@ from wqe.analysis.runs import EnsembleRecord, StudyRecords, load_study
 from wqe.analysis.tables import SUMMARY_TABLES, pair_unit
 from wqe.store.models import Study
 from wqe.study.status import StudyStatus, study_status
-from wqe.vocab import BEST_SINGLE, ENV_TD, TUNING_PREFIXES, WEIGHTED_STRATEGIES, strategy_of
+from wqe.vocab import BEST_SINGLE, TUNING_PREFIXES, WEIGHTED_STRATEGIES, describe_factors, strategy_of
 
 #: Random-ensemble studies: Fig. 5 for this many of their ensembles.
 WEIGHT_FIGURES_PER_ENV = 6
@@ -137,14 +137,14 @@ def report_figures(data: StudyRecords, tabs: dict[str, Table], fdir: Path) -> Fi
     for env in data.spec.envs:
         for mode in modes:
             figs.append((f"Learning curves, {env}, {mode} (Fig. 4)", figures.fig_curves(data, env, mode, fdir)))
-    # The full model (Softmax TDError) where the study has it, else its first weighted aggregation; with both TD
-    # units, its env-unit variant too (same seeds), so the two W traces can be set side by side.
+    # The full model (Softmax TDError) where the study has it, else its first weighted aggregation; with factors
+    # (both TD units, W's learning rates), each of its variants too (same seeds): the W traces side by side.
     weighted: Optional[str] = FULL_MODEL if FULL_MODEL in aggs else next(
         (a for a in aggs if a in WEIGHTED_STRATEGIES), None)
     if weighted:
         for env in data.spec.envs:
             for e in weight_ensembles(data, env):
-                for agg in [weighted] + ([weighted + ENV_TD] if weighted + ENV_TD in aggs else []):
+                for agg in [a for a in aggs if strategy_of(a) == weighted]:
                     figs.append((f"W and action choices, {env} {e.group}, {agg} {modes[0]} (Fig. 5)",
                                  figures.fig_weights(data, e, agg, modes[0], fdir)))
     for mode in modes:
@@ -202,6 +202,9 @@ def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> st
              f"Spec {md_text(report.spec_name)}; created {report.created_at:%Y-%m-%d %H:%M} UTC; wqe {wqe.__version__}; "
              f"{c['done']} of {c['total']} runs done, {c['failed']} failed"
              + (f", {c['pruned']} pruned" if c["pruned"] else "") + f"; {st.steps_done} of {st.steps_total} steps.",
+             *(["", "Factors, crossed with the aggregations on common seeds: "
+                f"{md_text(describe_factors(report.data.spec.factor_levels()))}."] if report.data.spec.has_factors
+               else []),
              "", "Tables: `tables/NAME.csv` (columns in docs/studies.md) and `tables/NAME.md`. Figures: "
              "`figures/NAME.svg` and `.png` (matplotlib, Agg backend).", ""]
     for name in INDEX_TABLES:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any, Mapping, Optional, Protocol
 
-from wqe.vocab import aggregation_labels
+from wqe.vocab import ENV_TD, study_factors, variant_suffix, variants
 
 #: The tests a run's performance averages when the spec does not say (``metric_window``; paper Section 4).
 METRIC_WINDOW = 20
@@ -39,7 +39,7 @@ def _margins(value: Any, envs: tuple[str, ...]) -> Mapping[str, Optional[float]]
 
 @dataclass(frozen=True)
 class StoredTuning:
-    """A tuning study's ``[tuning]`` table (:class:`wqe.study.spec.TuningSpec`)."""
+    """A tuning study's ``[tuning]`` table (:class:`wqe.study.sources.TuningSpec`)."""
 
     tuners: tuple[str, ...]
     seeds: int
@@ -73,6 +73,8 @@ class StoredSpec:
     steps: Mapping[str, int]
     metric_window: int
     td_units: tuple[str, ...]
+    #: ``[factors]``: run settings crossed with the aggregations, name -> levels (the first the baseline).
+    factors: Mapping[str, tuple[Any, ...]]
     best_single: bool
     #: The equivalence test's margin per env in return units; None: the default (a fraction of the best single's
     #: mean, :data:`wqe.analysis.tables.EQUIVALENCE_FRACTION`).
@@ -89,6 +91,7 @@ class StoredSpec:
                    modes=tuple(d["modes"]), runs=_per_env(d.get("runs", 1), envs), steps=_per_env(d["steps"], envs),
                    metric_window=int(d.get("metric_window", METRIC_WINDOW)),
                    td_units=(units,) if isinstance(units, str) else tuple(units),
+                   factors=MappingProxyType({n: tuple(v) for n, v in (d.get("factors") or {}).items()}),
                    best_single=bool(d.get("best_single", False)),
                    equivalence_margin=_margins(d.get("equivalence_margin"), envs),
                    tuning=StoredTuning.from_dict(d["tuning"]) if d.get("tuning") else None)
@@ -108,12 +111,21 @@ class StoredSpec:
         """Whether the members are random ensembles drawn from a space (``members.source = "random"``)."""
         return self.members_source == RANDOM_SOURCE
 
+    def factor_levels(self) -> dict[str, list[Any]]:
+        """The study's factors with a ``td_units`` list among them (:func:`wqe.vocab.study_factors`)."""
+        return study_factors(self.factors, self.td_units)
+
     def aggregation_labels(self) -> list[str]:
-        """The aggregations of the study's cells, ``STRATEGY@env`` after each weighted one when it runs both TD
-        units (:func:`wqe.vocab.aggregation_labels`)."""
-        return aggregation_labels(list(self.aggregations), self.td_units)
+        """The aggregations of the study's cells: each strategy, then its factor levels' variants, e.g.
+        ``STRATEGY@env`` after each weighted one when it runs both TD units (:func:`wqe.vocab.variants`)."""
+        return [label for label, _, _ in variants(list(self.aggregations), self.factor_levels())]
+
+    @property
+    def has_factors(self) -> bool:
+        """Whether the study crosses run settings with its aggregations (labels beyond the strategies)."""
+        return any(variant_suffix(a) for a in self.aggregation_labels())
 
     @property
     def has_env_td(self) -> bool:
         """Whether the study runs its weighted aggregations in both TD units."""
-        return len(self.aggregation_labels()) > len(self.aggregations)
+        return any(a.endswith(ENV_TD) for a in self.aggregation_labels())

@@ -7,7 +7,9 @@
 - :data:`PrecisionName`: a run's matrix-product precision, or ``auto`` (bf16 only where it pays).
 - :class:`RunStatus`: a run's state in the job queue (the values stored in ``runs.status``).
 - :data:`SINGLE`: the aggregation name of a tuning study's single-member runs (its trials and retrains).
-- :data:`ENV_TD`, :func:`aggregation_labels`: the labels of weighted strategies run with env-unit TD errors.
+- :data:`FACTORS`, :data:`W_FACTORS`, :func:`variants`, :func:`aggregation_labels`, :func:`strategy_of`: a study's
+  ``[factors]`` (run settings crossed with the aggregations) and the labels of their levels (``@NAME=VALUE``;
+  :data:`ENV_TD` for TD errors in env units).
 - :data:`RANDOM_PREFIX`, :data:`TRIAL_PREFIX`, :data:`BEST_PREFIX`: group-name prefixes; :data:`TRIAL`,
   :data:`RETRAIN`: the roles of a tuning study's runs.
 """
@@ -15,7 +17,8 @@
 from __future__ import annotations
 
 import enum
-from typing import Literal, get_args
+import itertools
+from typing import Any, Literal, Mapping, Sequence, get_args
 
 Strategy = Literal["average", "softmax_average", "tderror", "softmax_tderror"]
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
@@ -25,8 +28,6 @@ SINGLE = "single"
 #: In a study that runs the weighted strategies with TD errors in both units (``td_units = ["scaled", "env"]``),
 #: the env-unit runs are labelled ``STRATEGY@env`` (their config says ``td_units = "env"``).
 ENV_TD = "@env"
-#: A run's aggregation in studies and tables: a strategy (or its env-TD variant), or a single member's runs.
-Aggregation = Literal[Strategy, "tderror@env", "softmax_tderror@env", "best_single", "single"]
 Mode = Literal["online", "alternate"]
 MODES: tuple[str, ...] = get_args(Mode)
 #: ``auto`` resolves to fp32 or bf16 when a run's pack starts, on the machine it starts on (``wqe.rl.precision``).
@@ -56,21 +57,96 @@ class RunStatus(str, enum.Enum):
         return self.value
 
 
-def aggregation_labels(strategies: list[str], td_units: str | list[str]) -> list[str]:
-    """A study's aggregation labels: its strategies, and with ``td_units = ["scaled", "env"]`` (both) the
-    weighted ones again as ``STRATEGY@env``, each right after its scaled twin."""
-    units = [td_units] if isinstance(td_units, str) else list(td_units)
-    out = []
-    for a in strategies:
-        out.append(a)
-        if a in WEIGHTED_STRATEGIES and len(units) > 1:
-            out.append(a + ENV_TD)
+#: The run settings a spec's ``[factors]`` table may cross with its aggregations: the per-run settings that runs
+#: of one lockstep pack may differ in (:data:`wqe.rl.config.PER_RUN_FIELDS`), so a factor's levels train together.
+FACTORS: tuple[str, ...] = ("weight_lr", "member_epsilon", "td_units")
+#: The factors only the weighted strategies use (W's learning rate, Eq. 10, and the units of its TD errors):
+#: average and softmax_average run once, at their first level, not once per level with identical results.
+W_FACTORS: tuple[str, ...] = ("weight_lr", "td_units")
+#: The factor only online runs use (the chance of acting with a random member's action): alternate runs once.
+ONLINE_FACTORS: tuple[str, ...] = ("member_epsilon",)
+#: The longest aggregation label a run may have (``runs.aggregation``), and the shape of every label (a strategy or
+#: a single member's runs, then factor levels), for checking one that arrives from outside (a web query).
+AGGREGATION_MAX = 200
+AGGREGATION_PATTERN = (r"^(average|softmax_average|tderror|softmax_tderror|best_single|single)"
+                       r"(@[a-z_]+(=[0-9A-Za-z.+-]+)?)*$")
+FACTOR_MARK = "@"
+
+
+def level_text(value: Any) -> str:
+    """A factor level as its label writes it: a number in its shortest form (``0.001``, ``1e-05``), else as is."""
+    if isinstance(value, float):
+        return f"{value:g}"
+    return str(value)
+
+
+def level_suffix(name: str, value: Any) -> str:
+    """The label suffix of one factor level that is not the factor's first: ``@weight_lr=0.001``; TD errors in env
+    units keep their short ``@env`` (:data:`ENV_TD`)."""
+    if name == "td_units" and value == "env":
+        return ENV_TD
+    return f"{FACTOR_MARK}{name}={level_text(value)}"
+
+
+def study_factors(factors: Mapping[str, Sequence[Any]], td_units: str | Sequence[str]) -> dict[str, list[Any]]:
+    """A spec's factors, name -> levels (first level first), with ``td_units = ["scaled", "env"]`` (the older
+    spelling of a td_units factor) among them; td_units always last, so its ``@env`` ends a label."""
+    out = {n: list(levels) for n, levels in factors.items() if n != "td_units"}
+    units = factors.get("td_units") or ([td_units] if isinstance(td_units, str) else list(td_units))
+    if len(units) > 1 or "td_units" in factors:
+        out["td_units"] = list(units)
     return out
 
 
+def variants(strategies: Sequence[str], factors: Mapping[str, Sequence[Any]],
+             mode: str | None = None) -> list[tuple[str, str, dict[str, Any]]]:
+    """Every cell variant of a study: (label, strategy, the factor settings), strategy by strategy in the spec's
+    order, then the factors' levels crossed in their order (the first factor outermost). A label is the strategy
+    followed by the suffix of each level that is not its factor's first (:func:`level_suffix`): the first levels
+    are the study's baseline and unlabelled, so a study without factors has the paper's labels. A strategy crosses
+    only the factors it uses (:data:`W_FACTORS`); with ``mode``, alternate runs cross no :data:`ONLINE_FACTORS`."""
+    names = list(factors)
+    out: list[tuple[str, str, dict[str, Any]]] = []
+    for strategy in strategies:
+        used = [n for n in names if (strategy in WEIGHTED_STRATEGIES or n not in W_FACTORS)
+                and (mode in (None, "online") or n not in ONLINE_FACTORS)]
+        for combo in itertools.product(*(factors[n] for n in used)):
+            settings = {n: factors[n][0] for n in names}
+            settings.update(zip(used, combo))
+            label = strategy + "".join(level_suffix(n, v) for n, v in zip(used, combo) if v != factors[n][0])
+            out.append((label, strategy, settings))
+    return out
+
+
+def aggregation_labels(strategies: list[str], td_units: str | list[str],
+                       factors: Mapping[str, Sequence[Any]] | None = None) -> list[str]:
+    """A study's aggregation labels (:func:`variants`, over every mode): its strategies, and with factors (or
+    ``td_units = ["scaled", "env"]``) each weighted one again per level, e.g. ``STRATEGY@env`` right after its
+    scaled twin."""
+    return [label for label, _, _ in variants(strategies, study_factors(factors or {}, td_units))]
+
+
+def describe_factors(factors: Mapping[str, Sequence[Any]]) -> str:
+    """One line naming each factor's levels and their labels, e.g. ``weight_lr: 0.0001 (baseline, unlabelled),
+    0.001 (@weight_lr=0.001)``; empty without factors."""
+    parts = []
+    for name, levels in factors.items():
+        shown = [f"{level_text(levels[0])} (baseline, unlabelled)"]
+        shown += [f"{level_text(v)} ({level_suffix(name, v)})" for v in levels[1:]]
+        only = " (weighted aggregations only)" if name in W_FACTORS else " (online runs only)" \
+            if name in ONLINE_FACTORS else ""
+        parts.append(f"{name}{only}: {', '.join(shown)}")
+    return "; ".join(parts)
+
+
 def strategy_of(label: str) -> str:
-    """The strategy a run's aggregation label runs (``softmax_tderror@env`` -> ``softmax_tderror``)."""
-    return label[: -len(ENV_TD)] if label.endswith(ENV_TD) else label
+    """The strategy a run's aggregation label runs (``softmax_tderror@weight_lr=0.001@env`` -> ``softmax_tderror``)."""
+    return label.split(FACTOR_MARK, 1)[0]
+
+
+def variant_suffix(label: str) -> str:
+    """The factor levels of a label (``softmax_tderror@env`` -> ``@env``; a strategy alone -> empty)."""
+    return label[len(strategy_of(label)):]
 
 
 def check_strategy(strategy: str) -> str:

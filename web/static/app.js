@@ -128,6 +128,9 @@ const wqe = (() => {
     const detail = await api(base);
     document.getElementById("title").textContent = `Study ${detail.summary.name}`;
     document.getElementById("description").textContent = detail.summary.description;
+    // A study with [factors]: each level's runs carry its label (@NAME=VALUE) in every table and plot below.
+    document.getElementById("factors").hidden = !detail.factors_text;
+    document.getElementById("factors").textContent = detail.factors_text ? `Factors: ${detail.factors_text}` : "";
     for (const t of ["regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups",
       "equivalence", "robust", "credit", "curves", "weights", "tuning", "trials"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;

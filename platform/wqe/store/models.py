@@ -100,7 +100,8 @@ class Run(Base):
     ensemble_id: Mapped[int] = mapped_column(ForeignKey("ensembles.id", ondelete="CASCADE"))
     env: Mapped[str] = mapped_column(String(100))
     group_name: Mapped[str] = mapped_column(String(100))
-    aggregation: Mapped[str] = mapped_column(String(50))
+    #: A label of :func:`wqe.vocab.variants` (strategy and factor levels), at most wqe.vocab.AGGREGATION_MAX long.
+    aggregation: Mapped[str] = mapped_column(String(200))
     mode: Mapped[str] = mapped_column(String(20))
     seed: Mapped[int] = mapped_column(Integer)
     replicate: Mapped[int] = mapped_column(Integer)

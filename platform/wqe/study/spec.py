@@ -17,139 +17,31 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from wqe.envs import action_half_range, env_key, internal, named_modules, resolve_env
 from wqe.rl import presets
 from wqe.rl.config import ConfigError, MemberConfig, describe_validation_error, member_from_dict
 from wqe.resources import shipped_folders
-from wqe.study.names import ENV_NAME_MAX, GROUP_NAME_MAX, name_problem, nul_field
+from wqe.study.names import ENV_NAME_MAX, nul_field
+from wqe.study.sources import InlineMembers, MemberSource, PresetMembers, RandomMembers, StrictModel, TuningSpec
 from wqe.study.seeds import SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, TUNING_STREAMS, run_seed
 from wqe.stored_spec import METRIC_WINDOW
-from wqe.vocab import (BEST_SINGLE, ENV_TD, RANDOM_PREFIX, STRATEGIES, Mode, PrecisionName, Strategy,
-                       aggregation_labels, strategy_of)
+from wqe.vocab import (AGGREGATION_MAX, BEST_SINGLE, FACTORS, RANDOM_PREFIX, STRATEGIES, Mode, PrecisionName,
+                       Strategy, level_text, study_factors, variants)
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
 
-#: Random ensembles are the groups random-00, random-01, ... of their study.
 
 
 class SpecError(ValueError):
     """A study spec is malformed; the message is one line naming the file, the field and what is allowed."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-
-class PresetMembers(_Strict):
-    """Members from the paper's preset groups (``platform presets``)."""
-
-    source: Literal["presets"]
-    #: modern and paper-good are generic (any task); the others need a task with presets.
-    groups: list[Literal["3good", "1good1bad", "1good2bad", "1good3bad", "1good7bad", "mixed", "modern",
-                         "paper-good"]] = Field(min_length=1)
-
-
-class InlineMembers(_Strict):
-    """Member groups written in the spec: ``[members.groups]`` name -> list of member tables."""
-
-    source: Literal["inline"]
-    groups: dict[str, list[dict[str, Any]]] = Field(min_length=1)
-    defaults: dict[str, Any] = Field(default_factory=dict)
-    #: The study's ``best_single`` baseline: this member alone (with the defaults), e.g. the groups' good one.
-    best_single: Optional[dict[str, Any]] = None
-
-    @field_validator("groups")
-    @classmethod
-    def _group_names(cls, v: dict[str, Any]) -> dict[str, Any]:
-        for gname in v:
-            problem = name_problem(gname, GROUP_NAME_MAX)
-            if problem:
-                raise ValueError(f"group name {gname!r}: {problem}")
-        return v
-
-
-class RandomMembers(_Strict):
-    """N random ensembles of M members drawn from the Table 1 space by an Optuna sampler."""
-
-    source: Literal["random"]
-    ensembles: int = Field(ge=1, le=10_000)
-    size: int = Field(ge=1, le=64)
-    sampler: Literal["random", "sobol", "halton"] = "random"
-    seed: int = Field(0, ge=0, lt=2**31)
-    #: replay_steps and minibatch: drawn once per ensemble (the authors' code has one pair per experiment, so
-    #: every member of an ensemble updates at the same rate), or per member.
-    batch_draw: Literal["ensemble", "member"] = "ensemble"
-    #: Replaces entries of the Table 1 space (name -> allowed values; one value: a constant), e.g. smaller
-    #: hidden layers for a scaled-down study, or ``algo = ["td3"]``. A tuning study tunes over the same space.
-    space: dict[str, list[Any]] = Field(default_factory=dict)
-
-    @field_validator("space")
-    @classmethod
-    def _space(cls, v: dict[str, list[Any]]) -> dict[str, list[Any]]:
-        for name, values in v.items():
-            if name in ("label", "role"):
-                raise ValueError(f"space.{name}: not a hyperparameter")
-            if not isinstance(values, list) or not values:
-                raise ValueError(f"space.{name}: give a non-empty list of allowed values")
-            for value in values:
-                try:
-                    member_from_dict({name: value}, f"space.{name}")
-                except ConfigError as err:
-                    raise ValueError(str(err).split(": ", 1)[-1]) from None
-        return v
-
-
-#: A tuner is a sampler, optionally with a pruner on the intermediate test returns: ``tpe``, ``random``,
-#: ``tpe+hyperband``, ``random+successive_halving``...
-TUNER_SAMPLERS = ("tpe", "random")
-TUNER_PRUNERS = ("hyperband", "successive_halving")
-
-
-class TuningSpec(_Strict):
-    """How a tuning study tunes one member over its space with Optuna (``kind = "tuning"``)."""
-
-    tuners: list[str] = Field(min_length=1)
-    #: Independent tuner seeds per tuner: the CI of a tuning curve is over them.
-    seeds: int = Field(5, ge=1, le=20)
-    #: Trials each tuner seed runs (its budget, in runs of ``steps`` environment steps).
-    trials: int = Field(ge=1, le=1000)
-    #: Trials of one tuner seed in flight at once: it asks a batch of this many, and the next batch once all
-    #: are told (TPE's constant liar spreads a batch).
-    parallel: int = Field(1, ge=1, le=64)
-    #: Fresh seeds the best configuration of each tuner seed is retrained on (selection bias).
-    retrain: int = Field(5, ge=0, le=100)
-    #: TPE's random trials before it models (Optuna's default is 10; None: min(10, max(2, trials // 3))).
-    startup_trials: Optional[int] = Field(None, ge=0)
-    #: Pruners: the environment steps before the first rung (None: steps // 9), and the reduction factor.
-    min_resource: Optional[int] = Field(None, ge=1)
-    reduction_factor: int = Field(3, ge=2)
-
-    @field_validator("tuners")
-    @classmethod
-    def _tuners(cls, v: list[str]) -> list[str]:
-        for t in v:
-            sampler, _, pruner = t.partition("+")
-            if sampler not in TUNER_SAMPLERS or (pruner and pruner not in TUNER_PRUNERS):
-                raise ValueError(f"unknown tuner {t!r}: a sampler ({', '.join(TUNER_SAMPLERS)}), optionally "
-                                 f"'+' a pruner ({', '.join(TUNER_PRUNERS)}), e.g. tpe+hyperband")
-        if len(set(v)) != len(v):
-            raise ValueError("each tuner may appear only once")
-        return v
-
-    def startup(self) -> int:
-        """TPE's random startup trials."""
-        return self.startup_trials if self.startup_trials is not None else min(10, max(2, self.trials // 3))
-
-
-MemberSource = Annotated[Union[PresetMembers, InlineMembers, RandomMembers], Field(discriminator="source")]
-
-
-class StudySpec(_Strict):
+class StudySpec(StrictModel):
     """A validated study spec."""
 
     description: str = ""
@@ -187,12 +79,63 @@ class StudySpec(_Strict):
             raise ValueError('td_units: list "scaled" first (the paper\'s), then "env"')
         return v[0] if isinstance(v, list) and len(v) == 1 else v
 
-    def aggregation_labels(self) -> list[str]:
-        """The aggregations of the study's cells, with the env-TD variants (:func:`wqe.vocab.aggregation_labels`)."""
-        return aggregation_labels(list(self.aggregations), self.td_units)
     weight_lr: float = Field(1e-4, gt=0)
     member_epsilon: float = Field(0.0, ge=0.0, le=1.0)
     env_options: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    #: Run settings crossed with the aggregations on common seeds: name -> levels, e.g. ``weight_lr = [1e-4, 1e-3]``
+    #: (:data:`wqe.vocab.FACTORS`). The first level is the baseline, unlabelled; each other level's runs are
+    #: labelled ``STRATEGY@NAME=VALUE`` in every table (:func:`wqe.vocab.variants`).
+    factors: dict[str, list[Any]] = Field(default_factory=dict)
+
+    @field_validator("factors")
+    @classmethod
+    def _factors(cls, v: dict[str, Any]) -> dict[str, list[Any]]:
+        out: dict[str, list[Any]] = {}
+        for name, levels in v.items():
+            if name not in FACTORS:
+                raise ValueError(f"factors.{name}: not a factor; a factor is one of {', '.join(FACTORS)} (the run "
+                                 "settings that runs of one pack may differ in)")
+            if not isinstance(levels, list) or not levels:
+                raise ValueError(f"factors.{name}: give a non-empty list of levels")
+            out[name] = [_factor_level(name, x) for x in levels]
+            if len({level_text(x) for x in out[name]}) != len(out[name]):
+                raise ValueError(f"factors.{name}: give each level once")
+            if name == "td_units" and len(out[name]) > 1 and out[name][0] != "scaled":
+                raise ValueError('factors.td_units: list "scaled" first (the paper\'s), then "env"')
+        return out
+
+    def factor_levels(self) -> dict[str, list[Any]]:
+        """The study's factors, name -> levels, the first the baseline (a td_units list among them, last)."""
+        return study_factors(self.factors, self.td_units)
+
+    def variants(self, mode: str | None = None) -> list[tuple[str, str, dict[str, Any]]]:
+        """(label, strategy, factor settings) of every cell variant (in ``mode``: :func:`wqe.vocab.variants`)."""
+        return variants(list(self.aggregations), self.factor_levels(), mode)
+
+    def aggregation_labels(self) -> list[str]:
+        """The aggregation labels of the study's cells: the strategies, and each factor level's variants."""
+        return [label for label, _, _ in self.variants()]
+
+    def baseline(self) -> dict[str, Any]:
+        """The run settings the factors vary, at the baseline (each factor's first level: :meth:`_baselines`)."""
+        return {n: getattr(self, n) for n in FACTORS}
+
+    @model_validator(mode="before")
+    @classmethod
+    def _baselines(cls, data: Any) -> Any:
+        # A factor's field is its first level, so a stored spec (every field dumped) reads back the same; a field
+        # the spec sets to anything else as well is a contradiction. Malformed factors: the field validator's.
+        if not isinstance(data, dict) or not isinstance(data.get("factors"), dict):
+            return data
+        data = dict(data)
+        for name, levels in data["factors"].items():
+            if name not in FACTORS or not isinstance(levels, list) or not levels:
+                continue
+            if name in data and data[name] != levels[0]:
+                raise ValueError(f"{name} = {data[name]!r} contradicts factors.{name} = {levels!r}: a factor's first "
+                                 "level is the baseline; give the levels in [factors] only")
+            data[name] = levels[0]
+        return data
 
     @field_validator("envs")
     @classmethod
@@ -270,6 +213,9 @@ class StudySpec(_Strict):
                 raise ValueError("a tuning study tunes on one env")
             if self.best_single:
                 raise ValueError("best_single is for preset groups, not tuning studies")
+            if self.factors:
+                raise ValueError("factors cross run settings with the aggregations of ensemble studies; a tuning "
+                                 "study tunes one member (give weight_lr, member_epsilon, td_units as fields)")
             t = self.tuning
             if len(t.tuners) * t.seeds > TUNING_STREAMS or t.trials >= SEED_BLOCK:
                 raise ValueError(f"tuners x seeds must be at most {TUNING_STREAMS} and trials below {SEED_BLOCK} "
@@ -278,6 +224,9 @@ class StudySpec(_Strict):
                 raise ValueError(f"random ensembles x runs must be at most {TRIAL_SEEDS} in a tuning study")
         elif self.tuning is not None:
             raise ValueError("a [tuning] table needs kind = \"tuning\"")
+        long = [a for a in self.aggregation_labels() if len(a) > AGGREGATION_MAX]
+        if long:
+            raise ValueError(f"aggregation label {long[0]!r}: {len(long[0])} characters, at most {AGGREGATION_MAX}")
         bad_opts = [e for e in self.env_options if e not in self.envs]
         if bad_opts:
             raise ValueError(f"env_options names envs not in the study: {bad_opts}")
@@ -290,6 +239,21 @@ class StudySpec(_Strict):
     def steps_for(self, env: str) -> int:
         """Training steps per run for ``env``."""
         return self.steps[env] if isinstance(self.steps, dict) else self.steps
+
+
+def _factor_level(name: str, value: Any) -> Any:
+    """One level of factor ``name``, checked as the run setting it is (a ValueError naming what is allowed)."""
+    if name == "td_units":
+        if value not in ("scaled", "env"):
+            raise ValueError(f"factors.td_units: {value!r} is not a TD unit (scaled or env)")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value or abs(value) == float("inf"):
+        raise ValueError(f"factors.{name}: {value!r} is not a finite number")
+    if name == "weight_lr" and not value > 0:
+        raise ValueError(f"factors.weight_lr: {value!r} must be above 0")
+    if name == "member_epsilon" and not 0 <= value <= 1:
+        raise ValueError(f"factors.member_epsilon: {value!r} must be within [0, 1]")
+    return float(value)
 
 
 def parse_spec(text: str, where: str = "study spec", allow_env_modules: bool = False) -> StudySpec:
@@ -396,14 +360,21 @@ class RunPlan:
 
 
 def run_config(spec: StudySpec, env: str, aggregation: str, mode: str, seed: int) -> dict[str, Any]:
-    """The TrainConfig fields of one of the study's runs (a single member's runs: ``best_single``/``single``)."""
-    strategy = strategy_of(aggregation)
-    units = "env" if aggregation.endswith(ENV_TD) else spec.td_units if isinstance(spec.td_units, str) else "scaled"
-    return dict(env=env, aggregation=strategy if strategy in STRATEGIES else "softmax_tderror",
-                mode=mode, steps=spec.steps_for(env), seed=seed, test_interval=spec.test_interval,
-                test_steps=spec.test_steps, env_modules=tuple(spec.env_modules), precision=spec.precision,
-                metric_window=spec.metric_window, weight_lr=spec.weight_lr, td_units=units,
-                member_epsilon=spec.member_epsilon, env_options=spec.env_options.get(env, {}))
+    """The TrainConfig fields of one of the study's runs (a single member's runs: ``best_single``/``single``, at the
+    baseline); ``aggregation`` is a label of :meth:`StudySpec.variants`, its factor levels applied."""
+    settings, strategy = spec.baseline(), "softmax_tderror"  # a single member's runs: no vote, W unused
+    for label, strat, levels in spec.variants(mode):
+        if label == aggregation:
+            settings, strategy = {**settings, **levels}, strat
+            break
+    else:
+        if aggregation in STRATEGIES:  # not a cell of this study's (a caller's own): the baseline settings
+            strategy = aggregation
+    return dict(env=env, aggregation=strategy, mode=mode, steps=spec.steps_for(env), seed=seed,
+                test_interval=spec.test_interval, test_steps=spec.test_steps, env_modules=tuple(spec.env_modules),
+                precision=spec.precision, metric_window=spec.metric_window, weight_lr=settings["weight_lr"],
+                td_units=settings["td_units"], member_epsilon=settings["member_epsilon"],
+                env_options=spec.env_options.get(env, {}))
 
 
 def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
@@ -442,10 +413,11 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
             runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
 
     n_main = len(ensembles)
+    cells = [(label, mode) for label in spec.aggregation_labels() for mode in spec.modes
+             if label in {v[0] for v in spec.variants(mode)}]  # an online-only factor's levels: online runs only
     for ix in range(n_main):
-        for aggregation in spec.aggregation_labels():
-            for mode in spec.modes:
-                add(ix, ensembles[ix], aggregation, mode)
+        for aggregation, mode in cells:
+            add(ix, ensembles[ix], aggregation, mode)
     if spec.best_single:
         for env in spec.envs:
             if isinstance(m, InlineMembers):

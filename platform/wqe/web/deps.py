@@ -16,6 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from wqe.store.models import Ensemble, Run, Study
+from wqe.vocab import AGGREGATION_MAX, AGGREGATION_PATTERN
 from wqe.web import schemas as S  # noqa: N812
 
 #: Largest id or cursor a database integer column holds; larger values are a 422, not a driver overflow.
@@ -107,6 +108,10 @@ def ensemble_of(session: Session, study: Study, ensemble_id: int) -> Ensemble:
     return ens
 
 
+#: An aggregation label of a study's cells (a strategy, ``best_single``, or a factor level's ``STRATEGY@NAME=VALUE``).
+AggregationLabel = Annotated[str, Query(max_length=AGGREGATION_MAX, pattern=AGGREGATION_PATTERN,
+                                        description="an aggregation label of the study (its detail's aggregations, "
+                                                    "or best_single)")]
 MaxPoints = Annotated[int, Query(ge=2, le=5000, description="downsample to at most this many points")]
 
 

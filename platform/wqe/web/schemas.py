@@ -149,8 +149,12 @@ class StudyDetail(BaseModel):
     overrides: dict[str, Any]
     envs: list[str]
     groups: list[str]
-    aggregations: list[str]
+    aggregations: list[str] = Field(description="the cells' aggregation labels: each strategy, then its factor "
+                                    "levels' variants (STRATEGY@NAME=VALUE, STRATEGY@env)")
     modes: list[str]
+    factors: dict[str, list[Any]] = Field(default_factory=dict, description="run settings crossed with the "
+                                          "aggregations: name -> levels, the first the unlabelled baseline")
+    factors_text: str = Field("", description="the factors and their labels in one line (empty without factors)")
     ensembles: list[EnsembleInfo]
     cells: list[CellCoverage]
     failed: list[FailedRun]

@@ -19,10 +19,10 @@ from wqe.store.models import Ensemble, Run, Study, TestPoint
 from wqe.stored_spec import StoredSpec
 from wqe.study.estimate.record import latest_estimate
 from wqe.study.status import counts, coverage, study_status
-from wqe.vocab import Aggregation, Mode
+from wqe.vocab import Mode, describe_factors
 from wqe.web import schemas as S  # noqa: N812
-from wqe.web.deps import (BUSY, DB_INT, HEAVY, MAX_POINTS, NOT_FOUND, MaxPoints, SessionDep, StudyDep, ensemble_of,
-                          not_found)
+from wqe.web.deps import (BUSY, DB_INT, HEAVY, MAX_POINTS, NOT_FOUND, AggregationLabel, MaxPoints, SessionDep,
+                          StudyDep, ensemble_of, not_found)
 from wqe.web.serialize import (CSV_CONTENT, CSVResponse, csv_response, estimate_info, finite, finite_rows, interval,
                                member_infos, summary)
 
@@ -44,6 +44,8 @@ def get_study(study: StudyDep, session: SessionDep) -> S.StudyDetail:
     return S.StudyDetail(summary=summary(status), spec=study.spec, overrides=study.overrides or {},
                          envs=list(spec.envs), groups=list(dict.fromkeys(e.group_name for e in ens)),
                          aggregations=spec.aggregation_labels(), modes=list(spec.modes),
+                         factors=spec.factor_levels() if spec.has_factors else {},
+                         factors_text=describe_factors(spec.factor_levels()) if spec.has_factors else "",
                          ensembles=[S.EnsembleInfo(id=e.id, env=e.env, group=e.group_name, members=member_infos(e))
                                     for e in ens],
                          cells=[S.CellCoverage(**c) for c in coverage(session, study)],
@@ -112,7 +114,7 @@ def table_csv(study: StudyDep, session: SessionDep,
 
 @router.get("/{name}/curves", response_model=list[S.CellCurve], responses=NOT_FOUND, tags=["analysis"])
 def curves(study: StudyDep, session: SessionDep, env: Optional[str] = None, group: Optional[str] = None,
-           aggregation: Optional[Aggregation] = None, mode: Optional[Mode] = None,
+           aggregation: Optional[AggregationLabel] = None, mode: Optional[Mode] = None,
            max_points: MaxPoints = MAX_POINTS) -> list[S.CellCurve]:
     """Mean test return and 95% CI per test point over each matching cell's runs (Fig. 4); runs=0: no points yet."""
     cells = RunQuery(study.id, env=env, group=group, aggregation=aggregation, mode=mode)
@@ -127,7 +129,7 @@ def curves(study: StudyDep, session: SessionDep, env: Optional[str] = None, grou
 @router.get("/{name}/weights", response_model=S.WeightTrace, responses=NOT_FOUND, tags=["analysis"])
 def weights(study: StudyDep, session: SessionDep,
             ensemble_id: Annotated[int, Query(ge=0, le=DB_INT, description="an ensemble of the study")],
-            aggregation: Aggregation, mode: Mode, max_points: MaxPoints = MAX_POINTS) -> S.WeightTrace:
+            aggregation: AggregationLabel, mode: Mode, max_points: MaxPoints = MAX_POINTS) -> S.WeightTrace:
     """Mean W and action-choice fractions per member over training for one ensemble (Fig. 5); runs=0: none yet."""
     ensemble = ensemble_of(session, study, ensemble_id)
     runs = RunQuery(study.id, series.LIVE, ensemble_id=ensemble.id, aggregation=aggregation, mode=mode)
@@ -140,7 +142,7 @@ def weights(study: StudyDep, session: SessionDep,
 
 
 @router.get("/{name}/pairs", response_model=S.Pairs, responses=NOT_FOUND, tags=["analysis"])
-def pairs(study: StudyDep, session: SessionDep, a: Aggregation, b: Aggregation,
+def pairs(study: StudyDep, session: SessionDep, a: AggregationLabel, b: AggregationLabel,
           env: Annotated[str, Query(description="an env of the study")], mode: Mode) -> S.Pairs:
     """Aggregations a and b on the same units (the paired table's definition and row, with its points)."""
     c = paired_comparison(load_performances(session, study), env, mode, a, b, pair_unit(StoredSpec.of(study)))
