@@ -253,6 +253,7 @@ def test_credit_and_paired_groups_hand_computed(tmp_path):
             run.status = "done"
         s.commit()
         _, credit = export_table(s, study, "credit")
+        _, curve = export_table(s, study, "credit_curve")
         _, pairs = export_table(s, study, "paired_groups")
     assert [(r["group"], r["aggregation"]) for r in credit] == [("one-scale", "softmax_tderror"),
                                                                  ("three", "softmax_tderror")]  # average has no W
@@ -266,6 +267,14 @@ def test_credit_and_paired_groups_hand_computed(tmp_path):
     assert three["choice_min_scale"] == pytest.approx((2 / 8 + 4 / 8) / 2)
     assert one["w_good"] == pytest.approx(0.6) and one["choice_good"] == pytest.approx((6 / 8 + 6 / 8) / 2)
     assert one["w_min_scale"] != one["w_min_scale"]  # NaN: every member has the smallest scale
+    # The same shares at every test (step 0 included): three's good member 1/3, then (0.5+0.4)/2, (0.6+0.4)/2;
+    # its rs0.01 member 1/3, then (0.3+0.4)/2, (0.3+0.5)/2; the last test is the credit table's final W.
+    three_curve = [r for r in curve if r["group"] == "three"]
+    assert [(r["test"], r["step"], r["n"]) for r in three_curve] == [(0, 0, 2), (1, 100, 2), (2, 200, 2)]
+    assert [r["w_good"] for r in three_curve] == pytest.approx([1 / 3, 0.45, 0.5])
+    assert [r["w_min_scale"] for r in three_curve] == pytest.approx([1 / 3, 0.35, 0.4])
+    assert three_curve[-1]["w_good_ci_high"] == pytest.approx(three["w_good_ci_high"])
+    assert {r["aggregation"] for r in curve} == {"softmax_tderror"} and len(curve) == 6
     by = {(r["group"], r["a"], r["b"]): r for r in pairs}
     assert set(by) == {("three", "average", "softmax_tderror"), ("one-scale", "average", "softmax_tderror")}
     t = by[("three", "average", "softmax_tderror")]

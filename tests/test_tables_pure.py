@@ -10,7 +10,8 @@ import pytest
 from wqe.analysis import tuning
 from wqe.analysis.exports import export_rows
 from wqe.analysis.runs import EnsembleRecord, PointRecord, RunRecord, StudyRecords, TrialRecord, run_performances
-from wqe.analysis.tables import credit_table, summary_tables
+from wqe.analysis.credit import credit_table
+from wqe.analysis.tables import summary_tables
 from wqe.stored_spec import METRIC_WINDOW, StoredSpec
 
 SPEC = {"envs": ["pendulum"], "members": {"source": "inline"}, "aggregations": ["average", "softmax_tderror"],

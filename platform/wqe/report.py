@@ -113,7 +113,7 @@ def report_tables(data: StudyRecords) -> dict[str, Table]:
     names = [n for n in SUMMARY_TABLES if n != "equivalence" or spec.best_single] + \
         (["regret_env", "regret_groups_env"] if spec.has_env_td else []) + \
         (["paired_groups"] if pair_unit(spec) == "run" else []) + \
-        (["credit"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in aggs) else []) + \
+        (["credit", "credit_curve"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in aggs) else []) + \
         (["tuning", "trials"] if spec.is_tuning else [])
     return {name: export_rows(data, name) for name in names}
 
@@ -190,7 +190,8 @@ CAPTIONS = {"regret": "Average relative regret (Eq. 11, Table 2), with each sum'
             "tuning": "Tuning curves and comparisons",
             "trials": "Tuning trials",
             "credit": "Where W puts the credit: final W and test-action shares of the good members and of the "
-                      "smallest reward scale"}
+                      "smallest reward scale",
+            "credit_curve": "The credit's W shares at every test, over training"}
 #: The tables the index shows inline, in this order (the others are linked).
 INDEX_TABLES = ("regret", "regret_env", "final", "paired", "equivalence", "robust", "regret_groups", "credit", "tuning")
 
@@ -212,6 +213,8 @@ def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> st
             lines += [f"## {CAPTIONS[name]}", "", markdown_table(*tabs[name]), ""]
     if "paired_groups" in tabs:
         lines += [f"{CAPTIONS['paired_groups']}: [tables/paired_groups.md](tables/paired_groups.md).", ""]
+    if "credit_curve" in tabs:
+        lines += [f"{CAPTIONS['credit_curve']}: [tables/credit_curve.md](tables/credit_curve.md).", ""]
     if "trials" in tabs:
         lines += ["Trials with their hyperparameters: [tables/trials.csv](tables/trials.csv).", ""]
     lines += ["## Figures", ""]

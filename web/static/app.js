@@ -132,7 +132,7 @@ const wqe = (() => {
     document.getElementById("factors").hidden = !detail.factors_text;
     document.getElementById("factors").textContent = detail.factors_text ? `Factors: ${detail.factors_text}` : "";
     for (const t of ["regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups",
-      "equivalence", "robust", "credit", "curves", "weights", "tuning", "trials"])
+      "equivalence", "robust", "credit", "credit_curve", "curves", "weights", "tuning", "trials"])
       document.getElementById(`${t}-csv`).href = `${base}/tables/${t}.csv`;
     // A study running both TD units also has Table 2 with the weighted aggregations in env units.
     document.getElementById("env-td-links").hidden = !detail.aggregations.some((a) => a.endsWith("@env"));

@@ -16,11 +16,12 @@ from typing import IO, Any, Iterable, Iterator, Sequence
 
 from sqlalchemy.orm import Session
 
-from wqe.analysis import tables, tuning
+from wqe.analysis import credit, tables, tuning
 from wqe.analysis.runs import (DONE, RunQuery, StudyRecords, iter_episodes, iter_points, load_ensembles,
                                load_performances, load_runs, load_study, run_performances)
 from wqe.analysis.regret import regret_stat_columns
-from wqe.analysis.tables import (CREDIT_COLUMNS, CURVE_COLUMNS, EQUIVALENCE_COLUMNS, FINAL_COLUMNS, PAIRED_COLUMNS,
+from wqe.analysis.credit import CREDIT_COLUMNS, CREDIT_CURVE_COLUMNS
+from wqe.analysis.tables import (CURVE_COLUMNS, EQUIVALENCE_COLUMNS, FINAL_COLUMNS, PAIRED_COLUMNS,
                                  PAIRED_GROUP_COLUMNS, ROBUST_COLUMNS, SUMMARY_TABLES, WEIGHT_COLUMNS,
                                  regret_aggregations)
 from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
@@ -28,11 +29,13 @@ from wqe.store.models import Study
 from wqe.stored_spec import StoredSpec
 
 EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups",
-           "equivalence", "robust", "credit", "curves", "weights", "tuning", "trials")
+           "equivalence", "robust", "credit", "credit_curve", "curves", "weights", "tuning", "trials")
 #: The tables computed from the done runs' performances alone (:func:`wqe.analysis.tables.summary_tables`).
 PERFORMANCE_TABLES = ("final", "regret", "regret_groups", "regret_env", "regret_groups_env", "paired",
                       "paired_groups", "equivalence", "robust")
 Table = tuple[list[str], list[dict[str, Any]]]
+#: The tables of where W puts the credit (:mod:`wqe.analysis.credit`): the done runs' points and their members.
+CREDIT_TABLES = ("credit", "credit_curve")
 #: The long tables (a row per test point or episode, per member): streamed from the store in chunks.
 STREAMED = ("curves", "weights")
 #: A text cell starting with one of these is a formula to a spreadsheet (OWASP's list, with the full-width forms
@@ -51,7 +54,7 @@ def table_columns(spec: StoredSpec, table: str) -> list[str]:
     plain, env = [*plain, *regret_stat_columns(plain)], [*env, *regret_stat_columns(env)]
     columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS,
                "paired_groups": PAIRED_GROUP_COLUMNS, "equivalence": EQUIVALENCE_COLUMNS, "credit": CREDIT_COLUMNS,
-               "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
+               "credit_curve": CREDIT_CURVE_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
                "regret": ["mode", *plain], "regret_groups": ["env", "group", "mode", *plain],
                "regret_env": ["mode", *env], "regret_groups_env": ["env", "group", "mode", *env]}
     if table not in columns:
@@ -72,7 +75,9 @@ def export_rows(data: StudyRecords, table: str) -> Table:
     if table == "weights":
         return columns, list(tables.weight_rows(data))
     if table == "credit":
-        return columns, tables.credit_table(data)
+        return columns, credit.credit_table(data)
+    if table == "credit_curve":
+        return columns, credit.credit_curve_table(data)
     perfs = run_performances(data.runs, data.points, data.spec.metric_window)
     return columns, tables.summary_tables(data.spec, perfs, (table,))[table]
 
@@ -84,8 +89,8 @@ def load_for(session: Session, study: Study, table: str) -> StudyRecords:
     if table in ("tuning", "trials"):
         spec = StoredSpec.of(study)
         return load_study(session, study, None if spec.is_tuning else (), ensembles=False)
-    return load_study(session, study, DONE if table in (*PERFORMANCE_TABLES, "credit") else None,
-                      ensembles=table in ("credit", "weights"), trials=False, episodes=table == "curves")
+    return load_study(session, study, DONE if table in (*PERFORMANCE_TABLES, *CREDIT_TABLES) else None,
+                      ensembles=table in (*CREDIT_TABLES, "weights"), trials=False, episodes=table == "curves")
 
 
 def export_table(session: Session, study: Study, table: str) -> Table:

@@ -22,9 +22,8 @@ Column names are stable (they are the CSV exports' headers):
 - ``equivalence``: env, group, aggregation, mode, n, mean, n_best, mean_best, diff, margin, margin_source,
   ci90_low, ci90_high, ci_low, ci_high, p_tost, p_value, verdict: each ensemble cell against the best single
   member's runs (:func:`equivalence_table`; empty without ``best_single``).
-- ``credit``: env, group, aggregation, mode, n, members, good, uniform_good, w_good, w_good_ci_low,
-  w_good_ci_high, choice_good, min_scale, w_min_scale, w_min_scale_ci_low, w_min_scale_ci_high, choice_min_scale:
-  where the weighted aggregations put their credit (:func:`credit_table`).
+- ``credit`` and ``credit_curve``: where the weighted aggregations put their credit, at the end and over
+  training (:mod:`wqe.analysis.credit`).
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average (strata: env x group;
   random-ensemble studies: env, every random ensemble pooled).
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
@@ -50,17 +49,12 @@ from wqe.analysis.regret import regret_groups_table, regret_table
 from wqe.analysis.runs import EnsembleRecord, EpisodeRecord, PointRecord, RunPerf, RunRecord, StudyRecords
 from wqe.analysis.stats import (Estimate, finite_sd, holm, mean_ci, paired_difference, probability_of_improvement,
                                 stratified_bootstrap_ci, t_test_p, tost_welch)
-from wqe.measure import performance_window
 from wqe.stored_spec import StoredSpec
-from wqe.vocab import (BEST_SINGLE, ENV_TD, RANDOM_POOL, RANDOM_PREFIX, WEIGHTED_STRATEGIES, RunStatus,
-                       strategy_of)
+from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_POOL, RANDOM_PREFIX, WEIGHTED_STRATEGIES
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_GROUP_COLUMNS = ["env", "group", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low",
                         "ci_high", "sd_diff", "p_value", "p_holm"]
-CREDIT_COLUMNS = ["env", "group", "aggregation", "mode", "n", "members", "good", "uniform_good", "w_good", "w_good_ci_low",
-                  "w_good_ci_high", "choice_good", "min_scale", "w_min_scale", "w_min_scale_ci_low",
-                  "w_min_scale_ci_high", "choice_min_scale"]
 PAIRED_COLUMNS = ["env", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high", "sd_diff",
                   "p_value", "p_holm"]
 EQUIVALENCE_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "n_best", "mean_best", "diff", "margin",
@@ -207,9 +201,6 @@ def paired_groups_table(perfs: list[RunPerf], aggregations: list[str]) -> list[d
     return with_holm(sorted(rows, key=lambda r: (r["env"], r["group"], r["mode"])))
 
 
-CreditKey = tuple[str, str, str, str]  # env, group, aggregation, mode
-
-
 def equivalence_table(perfs: list[RunPerf], margins: Mapping[str, Optional[float]],
                       alpha: float = EQUIVALENCE_ALPHA) -> list[dict[str, Any]]:
     """Each ensemble cell (env, group, aggregation, mode) against its env's best single member: does it reach it?
@@ -221,7 +212,7 @@ def equivalence_table(perfs: list[RunPerf], margins: Mapping[str, Optional[float
     single's mean| in that env ("default"). No best single runs in an env: no rows for it.
     """
     best: dict[str, list[float]] = defaultdict(list)
-    cells: dict[CreditKey, list[float]] = defaultdict(list)
+    cells: dict[tuple[str, str, str, str], list[float]] = defaultdict(list)  # env, group, aggregation, mode
     for p in perfs:
         if p.aggregation == BEST_SINGLE:
             best[p.env].append(p.performance)
@@ -241,71 +232,6 @@ def equivalence_table(perfs: list[RunPerf], margins: Mapping[str, Optional[float
                          ci90_high=e.ci90_high, ci_low=e.ci_low, ci_high=e.ci_high, p_tost=e.p_tost,
                          p_value=e.p_value, verdict=e.verdict))
     return rows
-
-
-#: A cell's ensemble shape: members, good members, the smallest reward scale, whether not all share it.
-CreditShape = tuple[int, int, float, bool]
-
-
-def credit_table(data: StudyRecords) -> list[dict[str, Any]]:
-    """Where W puts the credit, per (env, group, aggregation, mode) of the weighted aggregations.
-
-    Per done run, from its last test point: ``w_good``, the final W (Eq. 8) summed over the members whose role
-    is good; ``w_min_scale``, the same over the members with the group's smallest reward scale (empty when all
-    members share it, where it is 1 by definition). ``choice_good`` / ``choice_min_scale``: the fraction of the
-    greedy test actions (Eq. 9's argmax member) those members chose over the performance window
-    (:func:`wqe.measure.performance_window`). Means and 95% t-intervals over runs; ``uniform_good`` is the good
-    members' share under a uniform W (n_good / n), the no-learning reference. The two shares tell "W finds the
-    good member" from "W finds the smallest reward scale" where the two differ (a bad member with the smallest
-    scale).
-    """
-    cells: dict[CreditKey, list[tuple[float, float, float, float]]] = defaultdict(list)
-    shape: dict[CreditKey, CreditShape] = {}
-    for r in data.runs:
-        if r.status != RunStatus.done or strategy_of(r.aggregation) not in WEIGHTED_STRATEGIES:
-            continue
-        ensemble = data.ensembles.get(r.ensemble_id)
-        cfgs, pts = (ensemble.members if ensemble else ()), data.points_of(r.id)
-        if not cfgs or not pts:
-            continue
-        key = (r.env, r.group, r.aggregation, r.mode)
-        shape[key], credit = _run_credit(cfgs, pts, data.spec.metric_window)
-        cells[key].append(credit)
-    return [_credit_row(key, vals, shape[key]) for key, vals in sorted(cells.items())]
-
-
-def _run_credit(cfgs: Sequence[Mapping[str, Any]], pts: Sequence[PointRecord],
-                window: int) -> tuple[CreditShape, tuple[float, float, float, float]]:
-    """One run's ensemble shape, and its final W and window action shares of the good members and of the
-    members with the smallest reward scale."""
-    good = [i for i, c in enumerate(cfgs) if c.get("role") == "good"]
-    scales = [float(c.get("reward_scale", 1.0)) for c in cfgs]
-    smallest = min(scales)
-    low = [i for i, sc in enumerate(scales) if sc == smallest]
-    last = pts[-1].weights
-    tail = performance_window(pts, window)  # the tests the run's performance averages
-    total = sum(sum(p.choices) for p in tail)
-
-    def chose(idx: list[int]) -> float:
-        return sum(p.choices[i] for p in tail for i in idx) / total if total else float("nan")
-
-    return ((len(cfgs), len(good), smallest, len(low) < len(cfgs)),
-            (sum(last[i] for i in good), chose(good), sum(last[i] for i in low), chose(low)))
-
-
-def _credit_row(key: CreditKey, vals: list[tuple[float, float, float, float]], shape: CreditShape) -> dict[str, Any]:
-    """A credit row: means and 95% t-intervals over the cell's runs (NaN where the share is undefined)."""
-    n_members, n_good, min_scale, distinct = shape
-    wg, wl = mean_ci([v[0] for v in vals]), mean_ci([v[2] for v in vals])
-    nan = float("nan")
-    return dict(zip(("env", "group", "aggregation", "mode"), key), n=len(vals), members=n_members,
-                good=n_good, uniform_good=n_good / n_members,
-                w_good=wg.mean if n_good else nan, w_good_ci_low=wg.ci_low if n_good else nan,
-                w_good_ci_high=wg.ci_high if n_good else nan,
-                choice_good=sum(v[1] for v in vals) / len(vals) if n_good else nan, min_scale=min_scale,
-                w_min_scale=wl.mean if distinct else nan, w_min_scale_ci_low=wl.ci_low if distinct else nan,
-                w_min_scale_ci_high=wl.ci_high if distinct else nan,
-                choice_min_scale=sum(v[3] for v in vals) / len(vals) if distinct else nan)
 
 
 def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str],
