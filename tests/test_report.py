@@ -76,3 +76,31 @@ def test_report_command(trained, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "wqe.cli", "study", "report", "nope", "--db", trained, "--out",
                           str(tmp_path / "r")], capture_output=True, text=True, env=SUBPROCESS_ENV)
     assert bad.returncode != 0 and "no study 'nope'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_figures_list_groups_in_the_papers_order_with_legends_clear_of_the_data(tmp_path, monkeypatch):
+    # Fig. 3's groups along x in the paper's order (3good, 1good1bad, 1good3bad, 1good7bad), then the others by
+    # name, whatever order the table has; and its legend outside every panel (no overlap with an axes' area).
+    from wqe import figures
+
+    drawn = []
+    monkeypatch.setattr(figures, "_save", lambda fig, out, name: drawn.append(fig) or [])
+    groups = ["zeta-control", "1good7bad", "3good", "1good3bad-one-scale", "1good1bad", "1good3bad"]
+    rows = [dict(env=env, group=g, aggregation=a, mode="online", n=3, mean=-100.0 * (i + 1) - 10 * j,
+                 ci_low=-100.0 * (i + 1) - 10 * j - 5, ci_high=-100.0 * (i + 1) - 10 * j + 5)
+            for env in ("cartpole", "pendulum") for i, g in enumerate(groups)
+            for j, a in enumerate(["average", "softmax_tderror"])]
+    rows += [dict(env=env, group="best_single", aggregation="best_single", mode="online", n=3, mean=-150.0,
+                  ci_low=-160.0, ci_high=-140.0) for env in ("cartpole", "pendulum")]
+    figures.fig_final(rows, "online", ["average", "softmax_tderror"], tmp_path)
+    fig = drawn[0]
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        assert [t.get_text() for t in ax.get_xticklabels()] == ["3good", "1good1bad", "1good3bad", "1good7bad",
+                                                                 "1good3bad-one-scale", "zeta-control"]
+    legends = [leg for ax in fig.axes for leg in [ax.get_legend()] if leg is not None]
+    assert legends
+    for leg in legends:
+        box = leg.get_window_extent(renderer)
+        assert not any(box.overlaps(ax.get_window_extent(renderer)) for ax in fig.axes)

@@ -15,7 +15,7 @@ from typing import Any
 from wqe.analysis import series
 from wqe.analysis.runs import EnsembleRecord, StudyRecords
 from wqe.rl.config import MemberConfig
-from wqe.vocab import BEST_SINGLE, ENV_TD, variant_suffix
+from wqe.vocab import BEST_SINGLE, ENV_TD, group_order, variant_suffix
 
 FORMATS = ("svg", "png")
 COLORS = ["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
@@ -58,7 +58,7 @@ def fig_final(final: list[dict[str, Any]], mode: str, aggregations: list[str], o
     fig, axes = plt.subplots(1, len(envs), figsize=(max(4.5, 3.2 * len(envs)) * 1.3, 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs):
         mine = [r for r in rows if r["env"] == env]
-        groups = sorted({r["group"] for r in mine if r["aggregation"] != BEST_SINGLE})
+        groups = group_order([r["group"] for r in mine if r["aggregation"] != BEST_SINGLE])
         width = 0.8 / max(1, len(aggregations))
         for j, agg in enumerate(aggregations):
             pts = [next((r for r in mine if r["group"] == g and r["aggregation"] == agg), None) for g in groups]
@@ -75,7 +75,8 @@ def fig_final(final: list[dict[str, Any]], mode: str, aggregations: list[str], o
         ax.set_xticks(range(len(groups)), groups, rotation=30 if len(groups) > 3 else 0, ha="right" if len(groups) > 3 else "center")
         ax.set_title(env)
         ax.set_ylabel("final performance (mean, 95% CI)")
-    axes[0][-1].legend(fontsize=7, loc="best")
+    # Outside the panels, right of the last: a legend inside would cover bars or the best single's band.
+    axes[0][-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     fig.suptitle(f"Final performance, {mode} mode", y=1.03)
     return _save(fig, out, f"fig3-final-{mode}")
 
@@ -87,7 +88,7 @@ def fig_curves(data: StudyRecords, env: str, mode: str, out: Path) -> list[Path]
              if c.curve.runs]
     cells += [c for c in series.cell_curves(data.runs, data.points, env=env, aggregation=BEST_SINGLE, max_points=200)
               if c.curve.runs and mode != "online"]
-    groups = sorted({c.group for c in cells if c.group != BEST_SINGLE})
+    groups = group_order([c.group for c in cells if c.group != BEST_SINGLE])
     if not groups:
         return []
     if len(groups) > 8:  # random studies: one panel of every ensemble's runs pooled would hide the cells
@@ -97,7 +98,9 @@ def fig_curves(data: StudyRecords, env: str, mode: str, out: Path) -> list[Path]
     rows_n = -(-len(groups) // cols)
     fig, axes = plt.subplots(rows_n, cols, figsize=(3.3 * cols, 2.6 * rows_n), squeeze=False, sharex=True)
     best = [c for c in cells if c.aggregation == BEST_SINGLE]
+    handles: dict[str, Any] = {}
     for ax, g in zip(axes.flat, groups):
+        ns = sorted({c.curve.runs for c in cells if c.group == g})
         for j, agg in enumerate(aggs):
             c = next((c for c in cells if c.group == g and c.aggregation == agg), None)
             if c is None:
@@ -106,11 +109,14 @@ def fig_curves(data: StudyRecords, env: str, mode: str, out: Path) -> list[Path]
             lo = [e.ci_low if math.isfinite(e.ci_low) else e.mean for e in c.curve.estimates]
             hi = [e.ci_high if math.isfinite(e.ci_high) else e.mean for e in c.curve.estimates]
             ax.fill_between(c.curve.step, lo, hi, color=COLORS[j % len(COLORS)], alpha=0.2, lw=0)
-            ax.plot(c.curve.step, m, color=COLORS[j % len(COLORS)], lw=1.2, label=f"{agg} (n={c.curve.runs})")
+            handles[agg], = ax.plot(c.curve.step, m, color=COLORS[j % len(COLORS)], lw=1.2, label=agg)
         for c in best[:1]:
-            ax.plot(c.curve.step, [e.mean for e in c.curve.estimates], color="k", lw=1, ls="--", label="best single")
-        ax.set_title(g, fontsize=8)
-        ax.legend(fontsize=6)
+            handles["best single"], = ax.plot(c.curve.step, [e.mean for e in c.curve.estimates], color="k", lw=1,
+                                              ls="--", label="best single")
+        ax.set_title(f"{g} (n={ns[0] if len(ns) == 1 else f'{ns[0]}-{ns[-1]}'} per cell)", fontsize=8)
+    # One legend for every panel, under them: inside, it would cover the curves of some panel.
+    fig.legend(list(handles.values()), list(handles), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=min(4, len(handles)))
     for ax in list(axes.flat)[len(groups):]:
         ax.axis("off")
     for ax in axes[-1]:
@@ -142,7 +148,8 @@ def fig_weights(data: StudyRecords, ensemble: EnsembleRecord, aggregation: str, 
     b.set_title("fraction of test steps its action was chosen")
     for ax in (a, b):
         ax.set_xlabel("training steps")
-    a.legend(fontsize=6)
+    fig.legend(*a.get_legend_handles_labels(), fontsize=6, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=2)  # under the panels: W traces near 0 or 1 would run under a legend inside
     fig.suptitle(f"{ensemble.env} · {ensemble.group} · {aggregation} · {mode} (mean over {w.runs} runs)", y=1.04)
     levels = variant_suffix(aggregation)  # a factor level's figure beside the baseline's: its own file
     suffix = "-env-td" if levels == ENV_TD else "-" + slug(levels[1:]) if levels else ""
@@ -221,7 +228,7 @@ def fig_tuning(rows: list[dict[str, Any]], out: Path) -> list[Path]:
                     label=f"ensemble {r['method']} (n={r['n']})")
     ax.set_xlabel("environment steps spent")
     ax.set_ylabel("performance (mean, 95% CI over seeds)")
-    ax.legend(fontsize=6)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)  # clear of the curves
     ax.set_title("Tuning one member vs an ensemble of random members")
     return _save(fig, out, "tuning")
 

@@ -32,6 +32,9 @@ Mode = Literal["online", "alternate"]
 MODES: tuple[str, ...] = get_args(Mode)
 #: ``auto`` resolves to fp32 or bf16 when a run's pack starts, on the machine it starts on (``wqe.rl.precision``).
 PrecisionName = Literal["fp32", "bf16", "auto"]
+#: The paper's preset groups in its order (Table 2, Figs. 3-4): figures and tables list groups in this order, then
+#: any others by name (:func:`group_order`).
+PAPER_GROUPS: tuple[str, ...] = ("3good", "1good1bad", "1good3bad", "1good7bad")
 #: Group names: a random study's drawn ensembles are ``random-K``; a tuning study's trials are in group
 #: ``tune-TUNER`` and the retrains of each stream's pick in ``best-TUNER``.
 RANDOM_PREFIX = "random-"
@@ -71,6 +74,11 @@ AGGREGATION_MAX = 200
 AGGREGATION_PATTERN = (r"^(average|softmax_average|tderror|softmax_tderror|best_single|single)"
                        r"(@[a-z_]+(=[0-9A-Za-z.+-]+)?)*$")
 FACTOR_MARK = "@"
+
+
+def group_order(groups: Sequence[str]) -> list[str]:
+    """``groups`` once each in the paper's order (:data:`PAPER_GROUPS`), then the others by name."""
+    return sorted(set(groups), key=lambda g: (PAPER_GROUPS.index(g) if g in PAPER_GROUPS else len(PAPER_GROUPS), g))
 
 
 def level_text(value: Any) -> str:
