@@ -143,6 +143,13 @@ def test_a_factor_level_changes_its_runs_and_nothing_else(tmp_path):
             assert spread(label) > 10 * spread("softmax_tderror")
         _, final = export_table(s, f, "final")
         assert [r["aggregation"] for r in final] == ["average", "softmax_tderror", label]
+        # the runs export: one row per run, whose performances recompute every final mean
+        _, per_run = export_table(s, f, "runs")
+        assert [r["run_id"] for r in per_run] == sorted(r.id for r in runs if r.study_id == f.id)
+        for row in final:
+            mine = [r["performance"] for r in per_run if r["aggregation"] == row["aggregation"]]
+            assert len(mine) == row["n"] == 2 and sum(mine) / 2 == pytest.approx(row["mean"], rel=1e-12)
+        assert {(r["replicate"], r["seed"]) for r in per_run} == {(0, 0), (1, 1)}
         _, paired = export_table(s, f, "paired")
         assert {(r["a"], r["b"]) for r in paired} == {("average", "softmax_tderror"), ("average", label),
                                                      ("softmax_tderror", label)}

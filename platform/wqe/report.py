@@ -114,7 +114,7 @@ def report_tables(data: StudyRecords) -> dict[str, Table]:
         (["regret_env", "regret_groups_env"] if spec.has_env_td else []) + \
         (["paired_groups"] if pair_unit(spec) == "run" else []) + \
         (["credit", "credit_curve"] if any(strategy_of(a) in WEIGHTED_STRATEGIES for a in aggs) else []) + \
-        (["tuning", "trials"] if spec.is_tuning else [])
+        (["tuning", "trials"] if spec.is_tuning else []) + ["runs"]
     return {name: export_rows(data, name) for name in names}
 
 
@@ -165,8 +165,10 @@ def write_loaded_report(report: ReportInput, out: Path) -> list[Path]:
     for name, (cols, rows) in tabs.items():
         with open(out / "tables" / f"{name}.csv", "w", newline="") as fh:
             write_csv(fh, cols, rows)
-        (out / "tables" / f"{name}.md").write_text(markdown_table(cols, rows))
-        written += [out / "tables" / f"{name}.csv", out / "tables" / f"{name}.md"]
+        written.append(out / "tables" / f"{name}.csv")
+        if name not in CSV_ONLY:  # a row per run: a spreadsheet's, not a page's
+            (out / "tables" / f"{name}.md").write_text(markdown_table(cols, rows))
+            written.append(out / "tables" / f"{name}.md")
     figs = report_figures(report.data, tabs, out / "figures")
     for _, paths in figs:
         written += paths
@@ -192,6 +194,8 @@ CAPTIONS = {"regret": "Average relative regret (Eq. 11, Table 2), with each sum'
             "credit": "Where W puts the credit: final W and test-action shares of the good members and of the "
                       "smallest reward scale",
             "credit_curve": "The credit's W shares at every test, over training"}
+#: The report's tables written as CSV only.
+CSV_ONLY = ("runs",)
 #: The tables the index shows inline, in this order (the others are linked).
 INDEX_TABLES = ("regret", "regret_env", "final", "paired", "equivalence", "robust", "regret_groups", "credit", "tuning")
 
@@ -215,6 +219,8 @@ def index_text(report: ReportInput, tabs: dict[str, Table], figs: Figures) -> st
         lines += [f"{CAPTIONS['paired_groups']}: [tables/paired_groups.md](tables/paired_groups.md).", ""]
     if "credit_curve" in tabs:
         lines += [f"{CAPTIONS['credit_curve']}: [tables/credit_curve.md](tables/credit_curve.md).", ""]
+    lines += ["Every run with its performance (recompute any pooled number from it): [tables/runs.csv](tables/runs.csv).",
+              ""]
     if "trials" in tabs:
         lines += ["Trials with their hyperparameters: [tables/trials.csv](tables/trials.csv).", ""]
     lines += ["## Figures", ""]

@@ -21,7 +21,7 @@ from wqe.analysis.runs import (DONE, RunQuery, StudyRecords, iter_episodes, iter
                                load_performances, load_runs, load_study, run_performances)
 from wqe.analysis.regret import regret_stat_columns
 from wqe.analysis.credit import CREDIT_COLUMNS, CREDIT_CURVE_COLUMNS
-from wqe.analysis.tables import (CURVE_COLUMNS, EQUIVALENCE_COLUMNS, FINAL_COLUMNS, PAIRED_COLUMNS,
+from wqe.analysis.tables import (CURVE_COLUMNS, RUN_TABLE_COLUMNS, EQUIVALENCE_COLUMNS, FINAL_COLUMNS, PAIRED_COLUMNS,
                                  PAIRED_GROUP_COLUMNS, ROBUST_COLUMNS, SUMMARY_TABLES, WEIGHT_COLUMNS,
                                  regret_aggregations)
 from wqe.analysis.tuning import TRIAL_COLUMNS, TUNING_COLUMNS
@@ -29,7 +29,7 @@ from wqe.store.models import Study
 from wqe.stored_spec import StoredSpec
 
 EXPORTS = ("regret", "regret_groups", "regret_env", "regret_groups_env", "final", "paired", "paired_groups",
-           "equivalence", "robust", "credit", "credit_curve", "curves", "weights", "tuning", "trials")
+           "equivalence", "robust", "credit", "credit_curve", "runs", "curves", "weights", "tuning", "trials")
 #: The tables computed from the done runs' performances alone (:func:`wqe.analysis.tables.summary_tables`).
 PERFORMANCE_TABLES = ("final", "regret", "regret_groups", "regret_env", "regret_groups_env", "paired",
                       "paired_groups", "equivalence", "robust")
@@ -54,7 +54,7 @@ def table_columns(spec: StoredSpec, table: str) -> list[str]:
     plain, env = [*plain, *regret_stat_columns(plain)], [*env, *regret_stat_columns(env)]
     columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS,
                "paired_groups": PAIRED_GROUP_COLUMNS, "equivalence": EQUIVALENCE_COLUMNS, "credit": CREDIT_COLUMNS,
-               "credit_curve": CREDIT_CURVE_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
+               "credit_curve": CREDIT_CURVE_COLUMNS, "runs": RUN_TABLE_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
                "regret": ["mode", *plain], "regret_groups": ["env", "group", "mode", *plain],
                "regret_env": ["mode", *env], "regret_groups_env": ["env", "group", "mode", *env]}
     if table not in columns:
@@ -74,6 +74,8 @@ def export_rows(data: StudyRecords, table: str) -> Table:
         return columns, list(tables.curve_rows(data))
     if table == "weights":
         return columns, list(tables.weight_rows(data))
+    if table == "runs":
+        return columns, tables.run_rows(data)
     if table == "credit":
         return columns, credit.credit_table(data)
     if table == "credit_curve":
@@ -89,7 +91,7 @@ def load_for(session: Session, study: Study, table: str) -> StudyRecords:
     if table in ("tuning", "trials"):
         spec = StoredSpec.of(study)
         return load_study(session, study, None if spec.is_tuning else (), ensembles=False)
-    return load_study(session, study, DONE if table in (*PERFORMANCE_TABLES, *CREDIT_TABLES) else None,
+    return load_study(session, study, DONE if table in (*PERFORMANCE_TABLES, *CREDIT_TABLES, "runs") else None,
                       ensembles=table in (*CREDIT_TABLES, "weights"), trials=False, episodes=table == "curves")
 
 

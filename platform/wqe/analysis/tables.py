@@ -26,6 +26,9 @@ Column names are stable (they are the CSV exports' headers):
   training (:mod:`wqe.analysis.credit`).
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average (strata: env x group;
   random-ensemble studies: env, every random ensemble pooled).
+- ``runs``: run_id, env, group, aggregation, mode, replicate, seed, status, steps, performance, compute_seconds:
+  every run of the study, its performance as every table above computes it (empty unless done), so that any
+  pooled number can be recomputed from the per-run numbers (:func:`run_rows`).
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
 - ``weights``: run_id, env, group, aggregation, mode, seed, step, member, algo, weight, choices, mean_abs_td.
 - ``tuning`` and ``trials``: a tuning study's tuning curves and trials (:mod:`wqe.analysis.tuning`; empty for
@@ -46,7 +49,8 @@ from dataclasses import dataclass
 from typing import Any, Iterator, Literal, Mapping, Optional, Sequence
 
 from wqe.analysis.regret import regret_groups_table, regret_table
-from wqe.analysis.runs import EnsembleRecord, EpisodeRecord, PointRecord, RunPerf, RunRecord, StudyRecords
+from wqe.analysis.runs import (EnsembleRecord, EpisodeRecord, PointRecord, RunPerf, RunRecord, StudyRecords,
+                               run_performances)
 from wqe.analysis.stats import (Estimate, finite_sd, holm, mean_ci, paired_difference, probability_of_improvement,
                                 stratified_bootstrap_ci, t_test_p, tost_welch)
 from wqe.stored_spec import StoredSpec
@@ -64,6 +68,8 @@ EQUIVALENCE_FRACTION = 0.1
 #: The level of the equivalence tests (TOST: a 90% interval inside the margin) and of better / worse (95%).
 EQUIVALENCE_ALPHA = 0.05
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
+RUN_TABLE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "replicate", "seed", "status", "steps",
+                     "performance", "compute_seconds"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
 WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "algo", "weight", "choices",
                   "mean_abs_td"]
@@ -283,6 +289,15 @@ def curve_test_row(meta: dict[str, Any], tp: PointRecord) -> dict[str, Any]:
 def curve_train_row(meta: dict[str, Any], er: EpisodeRecord) -> dict[str, Any]:
     """One training episode as a row of the curves table."""
     return {**meta, "kind": "train", "episode": er.episode, "step": er.step, "return": er.ret}
+
+
+def run_rows(data: StudyRecords) -> list[dict[str, Any]]:
+    """One row per run in id order: its cell, replicate and seed, state, length, and its performance (the mean of
+    its last ``metric_window`` tests, as the summary tables compute it; NaN unless done)."""
+    perf = {p.run_id: p.performance for p in run_performances(data.runs, data.points, data.spec.metric_window)}
+    return [dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode, replicate=r.replicate,
+                 seed=r.seed, status=r.status, steps=r.steps_total, performance=perf.get(r.id, math.nan),
+                 compute_seconds=r.compute_seconds) for r in sorted(data.runs, key=lambda r: r.id)]
 
 
 def curve_rows(data: StudyRecords) -> Iterator[dict[str, Any]]:
