@@ -71,6 +71,16 @@ def test_a_td_units_factor_is_the_td_units_list():
                                                                            "softmax_tderror@env"]
     assert [(r.aggregation, r.seed, r.config) for r in expand(factor)[1]] == \
         [(r.aggregation, r.seed, r.config) for r in expand(listed)[1]]
+    # with the best single member: its runs train at the baseline ("scaled"), in both spellings
+    best = 'best_single = true\n'
+    member = '[members.best_single]\nlearning_rate = 1e-3\nreward_scale = 0.1\n'
+    listed = parse_spec(best + BOTH_UNITS + member)
+    factor = parse_spec(best + BOTH_UNITS.replace('td_units = ["scaled", "env"]', "") + member +
+                        '\n[factors]\ntd_units = ["scaled", "env"]\n')
+    runs = expand(listed)[1]
+    assert [r.config["td_units"] for r in runs if r.aggregation == "best_single"] == ["scaled", "scaled"]
+    assert [(r.aggregation, r.seed, r.config) for r in expand(factor)[1]] == [(r.aggregation, r.seed, r.config)
+                                                                              for r in runs]
     both = parse_spec(BOTH_UNITS.replace('td_units = ["scaled", "env"]', "") +
                       '\n[factors]\nweight_lr = [1e-4, 1e-3]\ntd_units = ["scaled", "env"]\n')
     assert both.aggregation_labels() == ["average", "softmax_tderror", "softmax_tderror@env",
@@ -173,6 +183,37 @@ def test_a_factor_level_changes_its_runs_and_nothing_else(tmp_path):
                                                       "mode": "online"}).json()
     assert pairs["n"] == 2
     assert client.get("/api/studies/f/curves", params={"aggregation": "average;drop"}).status_code == 422
+
+
+def test_a_label_names_its_level_exactly_and_run_config_refuses_a_stranger():
+    from wqe.study.spec import run_config
+
+    spec = parse_spec(FACTORS.replace("[1e-4, 1e-3, 1e-2]", "[1e-4, 1.23456789e-3, 1e-05]"))
+    labels = spec.aggregation_labels()
+    assert "softmax_tderror@weight_lr=0.00123456789" in labels and "softmax_tderror@weight_lr=1e-05" in labels
+    cfg = run_config(spec, "pendulum", "softmax_tderror@weight_lr=0.00123456789", "online", 7)
+    assert (cfg["weight_lr"], cfg["seed"]) == (1.23456789e-3, 7)
+    assert run_config(spec, "pendulum", "best_single", "online", 0)["weight_lr"] == 1e-4
+    for stranger, mode in (("average@member_epsilon=0.05", "alternate"), ("tderror", "online"),
+                           ("softmax_tderror@weight_lr=0.5", "online")):
+        with pytest.raises(ValueError, match="not a cell of this study"):
+            run_config(spec, "pendulum", stranger, mode, 0)
+
+
+def test_robust_has_no_row_for_a_level_a_mode_does_not_run():
+    from wqe.analysis.runs import RunPerf
+    from wqe.analysis.tables import summary_tables
+    from wqe.stored_spec import StoredSpec
+
+    spec = StoredSpec.from_dict(parse_spec(FACTORS).model_dump(mode="json"))
+    perfs = [RunPerf(i, "pendulum", "pair", a, m, r, r, float(i)) for i, (a, m, r) in enumerate(
+        (a, m, r) for m in ("online", "alternate") for a in spec.mode_labels(m) for r in range(2))]
+    robust = summary_tables(spec, perfs, ("robust",))["robust"]
+    assert [(r["mode"], r["aggregation"]) for r in robust] == \
+        [("online", a) for a in spec.aggregation_labels()] + \
+        [("alternate", a) for a in ("average", "softmax_tderror", "softmax_tderror@weight_lr=0.001",
+                                     "softmax_tderror@weight_lr=0.01")]
+    assert all(r["n"] == 2 for r in robust)
 
 
 def test_factor_labels_fit_the_store():

@@ -120,6 +120,10 @@ class StoredSpec:
         ``STRATEGY@env`` after each weighted one when it runs both TD units (:func:`wqe.vocab.variants`)."""
         return [label for label, _, _ in variants(list(self.aggregations), self.factor_levels())]
 
+    def mode_labels(self, mode: str) -> list[str]:
+        """The aggregation labels with runs in ``mode`` (an online-only factor's levels: online only)."""
+        return [label for label, _, _ in variants(list(self.aggregations), self.factor_levels(), mode)]
+
     @property
     def has_factors(self) -> bool:
         """Whether the study crosses run settings with its aggregations (labels beyond the strategies)."""

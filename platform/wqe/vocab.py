@@ -82,9 +82,10 @@ def group_order(groups: Sequence[str]) -> list[str]:
 
 
 def level_text(value: Any) -> str:
-    """A factor level as its label writes it: a number in its shortest form (``0.001``, ``1e-05``), else as is."""
+    """A factor level as its label writes it: a number in the shortest form that reads back exactly (``0.001``,
+    ``1e-05``: Python's repr), else as is."""
     if isinstance(value, float):
-        return f"{value:g}"
+        return repr(value)
     return str(value)
 
 

@@ -54,7 +54,8 @@ def table_columns(spec: StoredSpec, table: str) -> list[str]:
     plain, env = [*plain, *regret_stat_columns(plain)], [*env, *regret_stat_columns(env)]
     columns = {"tuning": TUNING_COLUMNS, "trials": TRIAL_COLUMNS, "final": FINAL_COLUMNS, "paired": PAIRED_COLUMNS,
                "paired_groups": PAIRED_GROUP_COLUMNS, "equivalence": EQUIVALENCE_COLUMNS, "credit": CREDIT_COLUMNS,
-               "credit_curve": CREDIT_CURVE_COLUMNS, "runs": RUN_TABLE_COLUMNS, "robust": ROBUST_COLUMNS, "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
+               "credit_curve": CREDIT_CURVE_COLUMNS, "runs": RUN_TABLE_COLUMNS, "robust": ROBUST_COLUMNS,
+               "curves": CURVE_COLUMNS, "weights": WEIGHT_COLUMNS,
                "regret": ["mode", *plain], "regret_groups": ["env", "group", "mode", *plain],
                "regret_env": ["mode", *env], "regret_groups_env": ["env", "group", "mode", *env]}
     if table not in columns:

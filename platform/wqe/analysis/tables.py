@@ -241,12 +241,15 @@ def equivalence_table(perfs: list[RunPerf], margins: Mapping[str, Optional[float
 
 
 def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str],
-                 pool_random: bool = False) -> list[dict[str, Any]]:
+                 pool_random: bool = False,
+                 mode_labels: Optional[Mapping[str, Sequence[str]]] = None) -> list[dict[str, Any]]:
     """IQM with a stratified-bootstrap CI (strata: env x group) and P(improvement over average).
 
     ``pool_random``: random ensembles are draws from one distribution, so their strata are the envs (every
     ``random-*`` group of an env pooled, as the ``random`` rows of the final table); per ensemble, a stratum
-    would hold one run per aggregation and normalise every score to 0 or 1."""
+    would hold one run per aggregation and normalise every score to 0 or 1. ``mode_labels``: the labels each mode
+    has runs of (the others get no row there). A stratum is normalised over every run in it, every label's, so
+    a study's factor levels also set its baseline's scale."""
     def key(p: RunPerf) -> tuple[str, str]:
         return (p.env, RANDOM_POOL) if pool_random and p.group.startswith(RANDOM_PREFIX) else (p.env, p.group)
 
@@ -268,6 +271,8 @@ def robust_table(perfs: list[RunPerf], modes: list[str], aggregations: list[str]
 
         base = strata("average") if "average" in aggregations else None
         for agg in aggregations:
+            if mode_labels is not None and agg not in mode_labels.get(mode, aggregations):
+                continue  # a factor level without runs in this mode by design (member_epsilon: online only)
             s = strata(agg)
             est = stratified_bootstrap_ci(s)
             poi = probability_of_improvement(s, base) if base is not None and agg != "average" else float("nan")
@@ -374,5 +379,6 @@ def summary_tables(spec: StoredSpec, perfs: list[RunPerf],
     if "equivalence" in names:
         out["equivalence"] = equivalence_table(perfs, spec.equivalence_margin)
     if "robust" in names:  # the bootstrap: the costly one
-        out["robust"] = robust_table(perfs, modes, aggs, pool_random=unit == "ensemble")
+        out["robust"] = robust_table(perfs, modes, aggs, pool_random=unit == "ensemble",
+                                     mode_labels={m: spec.mode_labels(m) for m in modes})
     return {k: out[k] for k in names}

@@ -346,8 +346,8 @@ def study_copy(
 def study_export(
     name: str = typer.Argument(..., help="study name"),
     table: str = typer.Option(..., help="one of the export tables (docs/studies.md): regret, regret_groups, "
-                              "final, paired, paired_groups, equivalence, robust, credit, curves, weights, tuning, "
-                              "trials (tuning studies)"),
+                              "regret_env, regret_groups_env, final, paired, paired_groups, equivalence, robust, "
+                              "credit, credit_curve, runs, curves, weights, tuning, trials (tuning studies)"),
     out: str = typer.Option(..., help="CSV file to write, or - for stdout"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),
 ) -> None:

@@ -27,14 +27,13 @@ from wqe.study.names import ENV_NAME_MAX, nul_field
 from wqe.study.sources import InlineMembers, MemberSource, PresetMembers, RandomMembers, StrictModel, TuningSpec
 from wqe.study.seeds import SEED_BLOCK, SEED_STRIDE, TRIAL_SEEDS, TUNING_STREAMS, run_seed
 from wqe.stored_spec import METRIC_WINDOW
-from wqe.vocab import (AGGREGATION_MAX, BEST_SINGLE, FACTORS, RANDOM_PREFIX, STRATEGIES, Mode, PrecisionName,
-                       Strategy, level_text, study_factors, variants)
+from wqe.vocab import (AGGREGATION_MAX, BEST_SINGLE, FACTORS, RANDOM_PREFIX, SINGLE, Mode, PrecisionName, Strategy,
+                       level_text, study_factors, variants)
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
-
 
 
 class SpecError(ValueError):
@@ -117,8 +116,10 @@ class StudySpec(StrictModel):
         return [label for label, _, _ in self.variants()]
 
     def baseline(self) -> dict[str, Any]:
-        """The run settings the factors vary, at the baseline (each factor's first level: :meth:`_baselines`)."""
-        return {n: getattr(self, n) for n in FACTORS}
+        """The run settings the factors vary, at the baseline: each factor's first level (a td_units list's
+        "scaled"), else the spec's field."""
+        levels = self.factor_levels()
+        return {n: levels[n][0] if n in levels else getattr(self, n) for n in FACTORS}
 
     @model_validator(mode="before")
     @classmethod
@@ -368,8 +369,9 @@ def run_config(spec: StudySpec, env: str, aggregation: str, mode: str, seed: int
             settings, strategy = {**settings, **levels}, strat
             break
     else:
-        if aggregation in STRATEGIES:  # not a cell of this study's (a caller's own): the baseline settings
-            strategy = aggregation
+        if aggregation not in (BEST_SINGLE, SINGLE):
+            raise ValueError(f"{aggregation!r} in mode {mode!r} is not a cell of this study: one of "
+                             f"{', '.join(v[0] for v in spec.variants(mode))}, {BEST_SINGLE} or {SINGLE}")
     return dict(env=env, aggregation=strategy, mode=mode, steps=spec.steps_for(env), seed=seed,
                 test_interval=spec.test_interval, test_steps=spec.test_steps, env_modules=tuple(spec.env_modules),
                 precision=spec.precision, metric_window=spec.metric_window, weight_lr=settings["weight_lr"],
