@@ -225,3 +225,48 @@ def test_factor_labels_fit_the_store():
     longest = max(spec.aggregation_labels(), key=len)
     assert longest == "softmax_tderror@weight_lr=0.001@member_epsilon=0.05@env"
     assert len(longest) < AGGREGATION_MAX == Run.__table__.c.aggregation.type.length
+
+
+def test_schema_0006_keeps_every_stored_row_of_an_sqlite_study(tmp_path):
+    # An SQLite store at 0005 with a study, its runs and their test points is upgraded in place: the declared
+    # type changes, no row is lost (a table rebuild would have cascaded the drop of runs to its points).
+    import sqlite3
+
+    from alembic import command
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+    from sqlalchemy import func, select
+
+    from helpers import tiny_spec
+    from wqe.store.engine import VERSION_TABLE, _alembic_config, make_engine, sessions
+    from wqe.store.models import Base, Run, TestPoint
+    from wqe.study.create import create_study
+
+    path = tmp_path / "old.db"
+    engine = make_engine(f"sqlite:///{path}")
+    command.upgrade(_alembic_config(engine), "0005")
+    with sessions(engine)() as s:
+        study = create_study(s, "old", "old", tiny_spec(2, 100), parse_spec(tiny_spec(2, 100)), {})
+        ids = s.scalars(select(Run.id).where(Run.study_id == study.id)).all()
+        for i in ids:
+            s.add(TestPoint(run_id=i, idx=0, step=0, episode=0, ret=-1.0, weights=[0.5, 0.5], choices=[1, 1],
+                            mean_abs_td=[0.0, 0.0]))
+        s.commit()
+    command.upgrade(_alembic_config(engine), "head")
+    with sessions(engine)() as s:
+        assert s.scalars(select(Run.id).where(Run.study_id == study.id)).all() == ids
+        assert s.scalar(select(func.count()).select_from(TestPoint)) == len(ids) > 0
+        run = s.get(Run, ids[0])
+        run.aggregation = "softmax_tderror@weight_lr=0.001@member_epsilon=0.05@env"  # 55 characters
+        s.commit()
+    with engine.connect() as conn:
+        assert compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True,
+                                                                       "version_table": VERSION_TABLE}),
+                                Base.metadata) == []
+    engine.dispose()
+    con = sqlite3.connect(path)
+    assert con.execute("PRAGMA integrity_check").fetchone() == ("ok",)
+    assert con.execute("PRAGMA foreign_key_check").fetchall() == []
+    assert "aggregation VARCHAR(200) NOT NULL" in con.execute(
+        "SELECT sql FROM sqlite_master WHERE name = 'runs'").fetchone()[0]
+    con.close()
