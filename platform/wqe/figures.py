@@ -115,7 +115,7 @@ def fig_curves(data: StudyRecords, env: str, mode: str, out: Path) -> list[Path]
                                               ls="--", label="best single")
         ax.set_title(f"{g} (n={ns[0] if len(ns) == 1 else f'{ns[0]}-{ns[-1]}'} per cell)", fontsize=8)
     # One legend for every panel, under them: inside, it would cover the curves of some panel.
-    fig.legend(list(handles.values()), list(handles), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+    fig.legend(list(handles.values()), list(handles), fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.04),
                ncol=min(4, len(handles)))
     for ax in list(axes.flat)[len(groups):]:
         ax.axis("off")
@@ -148,7 +148,7 @@ def fig_weights(data: StudyRecords, ensemble: EnsembleRecord, aggregation: str, 
     b.set_title("fraction of test steps its action was chosen")
     for ax in (a, b):
         ax.set_xlabel("training steps")
-    fig.legend(*a.get_legend_handles_labels(), fontsize=6, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+    fig.legend(*a.get_legend_handles_labels(), fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.04),
                ncol=2)  # under the panels: W traces near 0 or 1 would run under a legend inside
     fig.suptitle(f"{ensemble.env} · {ensemble.group} · {aggregation} · {mode} (mean over {w.runs} runs)", y=1.04)
     levels = variant_suffix(aggregation)  # a factor level's figure beside the baseline's: its own file
