@@ -14,7 +14,7 @@ Pure functions of records (:mod:`wqe.analysis.runs`), as :mod:`wqe.analysis.tabl
 from __future__ import annotations
 
 from collections import defaultdict
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 from wqe.analysis.runs import PointRecord, StudyRecords
 from wqe.analysis.stats import mean_ci
@@ -32,6 +32,18 @@ CreditKey = tuple[str, str, str, str]  # env, group, aggregation, mode
 CreditShape = tuple[int, int, float, bool]
 
 
+def _weighted_runs(data: StudyRecords) -> Iterator[tuple[CreditKey, Sequence[Mapping[str, Any]],
+                                                       Sequence[PointRecord]]]:
+    """Each done run of a weighted aggregation with members and test points: its cell, members and points."""
+    for r in data.runs:
+        if r.status != RunStatus.done or strategy_of(r.aggregation) not in WEIGHTED_STRATEGIES:
+            continue
+        ensemble = data.ensembles.get(r.ensemble_id)
+        cfgs, pts = (ensemble.members if ensemble else ()), data.points_of(r.id)
+        if cfgs and pts:
+            yield (r.env, r.group, r.aggregation, r.mode), cfgs, pts
+
+
 def credit_table(data: StudyRecords) -> list[dict[str, Any]]:
     """Where W puts the credit, per (env, group, aggregation, mode) of the weighted aggregations.
 
@@ -46,14 +58,7 @@ def credit_table(data: StudyRecords) -> list[dict[str, Any]]:
     """
     cells: dict[CreditKey, list[tuple[float, float, float, float]]] = defaultdict(list)
     shape: dict[CreditKey, CreditShape] = {}
-    for r in data.runs:
-        if r.status != RunStatus.done or strategy_of(r.aggregation) not in WEIGHTED_STRATEGIES:
-            continue
-        ensemble = data.ensembles.get(r.ensemble_id)
-        cfgs, pts = (ensemble.members if ensemble else ()), data.points_of(r.id)
-        if not cfgs or not pts:
-            continue
-        key = (r.env, r.group, r.aggregation, r.mode)
+    for key, cfgs, pts in _weighted_runs(data):
         shape[key], credit = _run_credit(cfgs, pts, data.spec.metric_window)
         cells[key].append(credit)
     return [_credit_row(key, vals, shape[key]) for key, vals in sorted(cells.items())]
@@ -91,14 +96,7 @@ def credit_curve_table(data: StudyRecords) -> list[dict[str, Any]]:
     runs with that test. Means and 95% t-intervals over those runs, as in ``credit``."""
     cells: dict[tuple[CreditKey, int], list[tuple[int, float, float]]] = defaultdict(list)
     shape: dict[CreditKey, CreditShape] = {}
-    for r in data.runs:
-        if r.status != RunStatus.done or strategy_of(r.aggregation) not in WEIGHTED_STRATEGIES:
-            continue
-        ensemble = data.ensembles.get(r.ensemble_id)
-        cfgs, pts = (ensemble.members if ensemble else ()), data.points_of(r.id)
-        if not cfgs or not pts:
-            continue
-        key = (r.env, r.group, r.aggregation, r.mode)
+    for key, cfgs, pts in _weighted_runs(data):
         shape[key], good, low = _credit_members(cfgs)
         for k, p in enumerate(pts):
             cells[(key, k)].append((p.step, sum(p.weights[i] for i in good), sum(p.weights[i] for i in low)))

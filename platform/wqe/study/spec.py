@@ -415,8 +415,8 @@ def expand(spec: StudySpec) -> tuple[list[EnsemblePlan], list[RunPlan]]:
             runs.append(RunPlan(ix, plan.env, plan.group, aggregation, mode, r, seed, cfg))
 
     n_main = len(ensembles)
-    cells = [(label, mode) for label in spec.aggregation_labels() for mode in spec.modes
-             if label in {v[0] for v in spec.variants(mode)}]  # an online-only factor's levels: online runs only
+    in_mode = {mode: {v[0] for v in spec.variants(mode)} for mode in spec.modes}  # online-only levels: online
+    cells = [(label, mode) for label in spec.aggregation_labels() for mode in spec.modes if label in in_mode[mode]]
     for ix in range(n_main):
         for aggregation, mode in cells:
             add(ix, ensembles[ix], aggregation, mode)
