@@ -431,6 +431,7 @@ def test_pairs_endpoint_is_the_paired_table(states, client):
             assert (p["unit"], p["n"]) == (row["unit"], row["n"])
             assert [p["mean_a"], p["mean_b"], p["mean_diff"], *p["ci_diff"]] == pytest.approx(
                 [row["mean_a"], row["mean_b"], row["mean_diff"], row["ci_low"], row["ci_high"]])
+            assert p["p_value"] == pytest.approx(row["p_value"], nan_ok=True)
             assert len(p["points"]) == p["n"]
             checked += 1
     assert checked == 3
@@ -445,6 +446,9 @@ def test_random_study_pairs_by_ensemble_hand_computed(states):
     assert [(x["group"], x["replicate"], x["runs"], x["a"], x["b"]) for x in p["points"]] == [
         ("random-0", None, 3, 12.0, 10.0), ("random-1", None, 3, 22.0, 18.0), ("random-2", None, 3, 30.0, 30.0)]
     assert p["mean_diff"] == pytest.approx(2.0) and p["ci_diff"] == pytest.approx([-2.968276, 6.968276], abs=1e-5)
+    # t = 2 / (2 / sqrt 3) = sqrt 3 on 2 df, whose tail is closed-form: P(T > t) = (1 - t / sqrt(t^2 + 2)) / 2,
+    # so p = 1 - sqrt(3 / 5) = 0.225403
+    assert p["p_value"] == pytest.approx(1 - (3 / 5) ** 0.5, abs=1e-9)
     assert p["mean_a"] == pytest.approx(64 / 3) and p["mean_b"] == pytest.approx(58 / 3)
     (row,) = states.get("/api/studies/random/tables").json()["paired"]
     assert (row["unit"], row["n"]) == ("ensemble", 3)  # not 9 runs: replicates of one ensemble are one unit
@@ -494,6 +498,11 @@ def test_browser_says_what_is_missing(states_db, tmp_path):
         page.wait_for_function("() => document.querySelectorAll('#regret-groups-online .hm').length == 1")
         assert "Sums over the 1 of 2 env × group × mode cells" in note("regret")
         page.screenshot(path=str(tmp_path / "partial.png"), full_page=True)
+
+        page.goto(f"{base}/studies/random")  # the pairs chart's text carries the row's p (hand-worked above)
+        page.wait_for_function("() => document.getElementById('pairs-text').textContent.includes('p = ')")
+        assert "paired difference softmax_tderror - average: 2.0 [-3.0, 7.0], paired t-test p = 0.2254" \
+            in page.locator("#pairs-text").inner_text()
 
         page.goto(f"{base}/runs/{pending}")
         assert "No training episodes or test points yet: the run is pending" in note("returns-plot")

@@ -346,7 +346,8 @@ const wqe = (() => {
           yaxis: { title: { text: "performance" } }, margin: { t: 40 } });
         $("pairs-text").textContent = `n = ${p.n} ${p.unit === "ensemble" ? "ensembles" : "run pairs"}. ${p.a}: ${fmt(p.mean_a)} ` +
           `[${fmt(p.ci_a[0])}, ${fmt(p.ci_a[1])}]; ${p.b}: ${fmt(p.mean_b)} [${fmt(p.ci_b[0])}, ${fmt(p.ci_b[1])}]; ` +
-          `paired difference ${p.a} - ${p.b}: ${fmt(p.mean_diff)} [${fmt(p.ci_diff[0])}, ${fmt(p.ci_diff[1])}]`;
+          `paired difference ${p.a} - ${p.b}: ${fmt(p.mean_diff)} [${fmt(p.ci_diff[0])}, ${fmt(p.ci_diff[1])}], ` +
+          `paired t-test p = ${fmt(p.p_value, 4)} (uncorrected: the paired table's p_holm adjusts over its rows)`;
       };
       for (const s of [sa, sb, se, sm]) s.addEventListener("change", state.renderPairs);
     }

@@ -222,6 +222,8 @@ class Pairs(BaseModel):
     ci_b: list[Optional[float]]
     mean_diff: Optional[float]
     ci_diff: list[Optional[float]]
+    p_value: Optional[float] = Field(description="the paired t-test behind ci_diff (two-sided); Holm's adjustment "
+                                     "belongs to the paired table's family of rows, its p_holm")
 
 
 class RunRow(Cell):

@@ -150,4 +150,5 @@ def pairs(study: StudyDep, session: SessionDep, a: AggregationLabel, b: Aggregat
                    points=[S.PairPoint(group=p.group, replicate=p.replicate, runs=p.runs, a=p.a, b=p.b)
                            for p in c.points],
                    mean_a=finite(c.est_a.mean), ci_a=interval(c.est_a), mean_b=finite(c.est_b.mean),
-                   ci_b=interval(c.est_b), mean_diff=finite(c.diff.mean), ci_diff=interval(c.diff))
+                   ci_b=interval(c.est_b), mean_diff=finite(c.diff.mean), ci_diff=interval(c.diff),
+                   p_value=finite(c.p_value))
