@@ -16,7 +16,7 @@ from wqe.rl import trainer as trainer_mod
 from wqe.rl.config import ConfigError, train_config
 from wqe.rl.ensemble import EnsemblePack
 from wqe.rl.replay import ReplayBuffer
-from wqe.rl.trainer import _stream_seeds, train, train_runs
+from wqe.rl.trainer import stream_seeds, train, train_runs
 
 from helpers import SUBPROCESS_ENV, small_member
 
@@ -154,7 +154,7 @@ def _seeds_with(failing: int, total: int) -> list[int]:
     # on that copy's 40th step), computed from the documented streams; ``failing`` of ``total`` such seeds.
     fail, ok = [], []
     for seed in range(100):
-        s = _stream_seeds(seed)
+        s = stream_seeds(seed)
         (fail if s[4] % 4 == 1 or s[5] % 4 == 1 else ok).append(seed)
     return fail[:failing] + ok[:total - failing]
 
@@ -203,7 +203,7 @@ pair = [{ learning_rate = 1e-3 }, { activation = "softmax" }]
     status = json.loads(cli("study", "status", "mine", "--json").stdout)
     # Flaky raises only where a first-reset seed is 1 mod 4: the runs of seed 0 and 1 (both aggregations)
     # fail or not as their documented streams say; RandomStop's four runs are done.
-    flaky = [s for s in (0, 1) if _stream_seeds(s)[4] % 4 == 1 or _stream_seeds(s)[5] % 4 == 1]
+    flaky = [s for s in (0, 1) if stream_seeds(s)[4] % 4 == 1 or stream_seeds(s)[5] % 4 == 1]
     assert status["runs"]["done"] == 8 - 2 * len(flaky) and status["runs"]["failed"] == 2 * len(flaky)
     assert all("sensor died" in f["error"] for f in status["failed"])
     bad = subprocess.run([sys.executable, "-m", "wqe.cli", "train", "--env", "my_tasks:WqeTest/RandomStop-v0",

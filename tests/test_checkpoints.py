@@ -507,10 +507,10 @@ def test_the_migration_gives_existing_studies_keys_of_their_own(tmp_path):
     from alembic import command
     from sqlalchemy import text
 
-    from wqe.store.engine import _alembic_config, check_schema, upgrade
+    from wqe.store.engine import alembic_config, check_schema, upgrade
 
     engine = make_engine(f"sqlite:///{tmp_path / 'old.db'}")
-    command.upgrade(_alembic_config(engine), "0003")
+    command.upgrade(alembic_config(engine), "0003")
     with engine.begin() as conn:
         for name in ("a", "b"):
             conn.execute(text("INSERT INTO wqe_studies (name, spec_name, spec_text, spec, overrides, created_at) "

@@ -238,13 +238,13 @@ def test_schema_0006_keeps_every_stored_row_of_an_sqlite_study(tmp_path):
     from sqlalchemy import func, select
 
     from helpers import tiny_spec
-    from wqe.store.engine import VERSION_TABLE, _alembic_config, make_engine, sessions
+    from wqe.store.engine import VERSION_TABLE, alembic_config, make_engine, sessions
     from wqe.store.models import Base, Run, TestPoint
     from wqe.study.create import create_study
 
     path = tmp_path / "old.db"
     engine = make_engine(f"sqlite:///{path}")
-    command.upgrade(_alembic_config(engine), "0005")
+    command.upgrade(alembic_config(engine), "0005")
     with sessions(engine)() as s:
         study = create_study(s, "old", "old", tiny_spec(2, 100), parse_spec(tiny_spec(2, 100)), {})
         ids = s.scalars(select(Run.id).where(Run.study_id == study.id)).all()
@@ -252,7 +252,7 @@ def test_schema_0006_keeps_every_stored_row_of_an_sqlite_study(tmp_path):
             s.add(TestPoint(run_id=i, idx=0, step=0, episode=0, ret=-1.0, weights=[0.5, 0.5], choices=[1, 1],
                             mean_abs_td=[0.0, 0.0]))
         s.commit()
-    command.upgrade(_alembic_config(engine), "head")
+    command.upgrade(alembic_config(engine), "head")
     with sessions(engine)() as s:
         assert s.scalars(select(Run.id).where(Run.study_id == study.id)).all() == ids
         assert s.scalar(select(func.count()).select_from(TestPoint)) == len(ids) > 0

@@ -174,10 +174,10 @@ def test_stored_cartpole_runs_are_renamed_to_what_they_ran(tmp_path):
     # Before schema 0002 the key "cartpole" ran the textbook physics unless env_options set grl_quirk.
     from alembic import command
 
-    from wqe.store.engine import _alembic_config, make_engine
+    from wqe.store.engine import alembic_config, make_engine
 
     engine = make_engine(f"sqlite:///{tmp_path / 'old.db'}")
-    command.upgrade(_alembic_config(engine), "0001")
+    command.upgrade(alembic_config(engine), "0001")
     spec = {"envs": ["cartpole", "pendulum"], "steps": {"cartpole": 10, "pendulum": 10}, "runs": 1,
             "env_options": {}}
     grl_spec = {"envs": ["cartpole"], "steps": 10, "runs": 1, "env_options": {"cartpole": {"grl_quirk": True}}}
@@ -195,7 +195,7 @@ def test_stored_cartpole_runs_are_renamed_to_what_they_ran(tmp_path):
                               "replicate, config, status, attempts, progress_step, steps_total) VALUES "
                               "(:r, :s, :e, :env, 'g', 'average', 'online', 0, 0, :c, 'done', 1, 0, 10)"),
                       {"r": rid, "s": sid, "e": eid, "env": env, "c": json.dumps(cfg)})
-    command.upgrade(_alembic_config(engine), "head")
+    command.upgrade(alembic_config(engine), "head")
     with engine.connect() as c:
         runs = {r.id: (r.env, json.loads(r.config)) for r in c.execute(sa.text("SELECT id, env, config FROM runs"))}
         ens = dict(c.execute(sa.text("SELECT id, env FROM ensembles")).all())

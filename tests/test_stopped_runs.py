@@ -14,7 +14,7 @@ import pytest
 import wqe_test_tasks  # noqa: F401 - registers the test tasks
 from wqe.rl import trainer as trainer_mod
 from wqe.rl.config import train_config
-from wqe.rl.trainer import Checkpointing, _stream_seeds, train_runs
+from wqe.rl.trainer import Checkpointing, stream_seeds, train_runs
 
 from helpers import small_member
 from test_pack import ENSEMBLES
@@ -47,7 +47,7 @@ def _seeds():
     # (its first-reset seed, the documented train-env stream, is 1 mod 4) and whose test copy does not.
     ok, bad = [], []
     for seed in range(200):
-        s = _stream_seeds(seed)
+        s = stream_seeds(seed)
         if s[5] % 4 != 1:
             (bad if s[4] % 4 == 1 else ok).append(seed)
     return ok[:3] + bad[:1]

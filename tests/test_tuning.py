@@ -391,11 +391,11 @@ def test_an_old_database_upgrades_beside_optuna(tmp_path):
     # Schema 0001/0002 kept its revision in Alembic's default table, which Optuna's storage also uses.
     from alembic import command
 
-    from wqe.store.engine import VERSION_TABLE, _alembic_config, check_schema, current_revision, make_engine, upgrade
+    from wqe.store.engine import VERSION_TABLE, alembic_config, check_schema, current_revision, make_engine, upgrade
 
     url = f"sqlite:///{tmp_path / 'old.db'}"
     engine = make_engine(url)
-    cfg = _alembic_config(engine)
+    cfg = alembic_config(engine)
     cfg.attributes["version_table"] = "alembic_version"
     command.upgrade(cfg, "0002")
     assert current_revision(engine) == "0002"
@@ -450,12 +450,12 @@ def test_the_migrations_build_the_models_schema(backend, tmp_path, request):
     from alembic.autogenerate import compare_metadata
     from alembic.runtime.migration import MigrationContext
 
-    from wqe.store.engine import VERSION_TABLE, _alembic_config, make_engine
+    from wqe.store.engine import VERSION_TABLE, alembic_config, make_engine
     from wqe.store.models import Base
 
     url = f"sqlite:///{tmp_path / 'm.db'}" if backend == "sqlite" else request.getfixturevalue("pg_url")
     engine = make_engine(url)
-    command.upgrade(_alembic_config(engine), "head")
+    command.upgrade(alembic_config(engine), "head")
     with engine.connect() as conn:
         diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True, "version_table": VERSION_TABLE}), Base.metadata)
     assert diff == []

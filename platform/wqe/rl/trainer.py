@@ -136,7 +136,8 @@ def denormals_flushed() -> bool:
     return bool((tiny * 1e-10).item() == 0.0)
 
 
-def _stream_seeds(seed: int) -> list[int]:
+def stream_seeds(seed: int) -> list[int]:
+    """The nine random streams' seeds of a run with ``seed``, in their fixed order."""
     # Nine independent streams per run: init, replay, noise, random policy, train env, test env, the
     # online-mode member epsilon, the TD3/SAC learners' noise, and SAC's samples when it acts alone.
     # SeedSequence children depend only on their index, so streams added later left the earlier ones as
@@ -150,7 +151,7 @@ def _train(configs: list[TrainConfig], members: list[list[MemberConfig]], device
     dev = resolve_device(device)
     cfg0, runs = configs[0], len(configs)
     info = resolve_env(cfg0.env, cfg0.env_modules)
-    streams = tuple(zip(*(_stream_seeds(c.seed) for c in configs)))
+    streams = tuple(zip(*(stream_seeds(c.seed) for c in configs)))
 
     env = make_vector(info.env_id, runs, cfg0.env_modules, cfg0.vector_env, **cfg0.env_options)
     try:

@@ -10,12 +10,16 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 from urllib.parse import quote
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import URL, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
+
+if TYPE_CHECKING:  # alembic is imported only where migrations run
+    from alembic.config import Config
 
 DEFAULT_URL = "sqlite:///wqe.db"
 MIGRATIONS = Path(__file__).with_name("migrations")
@@ -121,7 +125,8 @@ def make_engine(url: str | None = None, read_only: bool = False) -> Engine:
     return engine
 
 
-def _alembic_config(engine: Engine):  # noqa: ANN202
+def alembic_config(engine: Engine) -> Config:
+    """Alembic's configuration for wqe's migrations on ``engine``, with wqe's own version table."""
     from alembic.config import Config
 
     cfg = Config()
@@ -194,7 +199,7 @@ def upgrade(engine: Engine) -> None:
         from wqe.store.models import Base
 
         Base.metadata.create_all(engine)
-        command.stamp(_alembic_config(engine), "head")
+        command.stamp(alembic_config(engine), "head")
         return
     with engine.begin() as conn:
         if _legacy_revision(conn):  # schema 0001/0002 kept its revision in Alembic's default table: move it
@@ -202,7 +207,7 @@ def upgrade(engine: Engine) -> None:
             if conn.dialect.name == "postgresql":  # its key's name would block Optuna's table of that name
                 conn.execute(text(f"ALTER TABLE {VERSION_TABLE} RENAME CONSTRAINT alembic_version_pkc "
                                   f"TO {VERSION_TABLE}_pkc"))
-    command.upgrade(_alembic_config(engine), "head")
+    command.upgrade(alembic_config(engine), "head")
 
 
 def check_schema(engine: Engine) -> None:
