@@ -101,30 +101,31 @@ def credit_curve_table(data: StudyRecords) -> list[dict[str, Any]]:
         for k, p in enumerate(pts):
             cells[(key, k)].append((p.step, sum(p.weights[i] for i in good), sum(p.weights[i] for i in low)))
     rows = []
-    nan = float("nan")
     for (key, k), vals in sorted(cells.items()):
         n_members, n_good, min_scale, distinct = shape[key]
-        wg, wl = mean_ci([v[1] for v in vals]), mean_ci([v[2] for v in vals])
         rows.append(dict(zip(("env", "group", "aggregation", "mode"), key), test=k,
                          step=round(sum(v[0] for v in vals) / len(vals)), n=len(vals), members=n_members,
-                         good=n_good, uniform_good=n_good / n_members, w_good=wg.mean if n_good else nan,
-                         w_good_ci_low=wg.ci_low if n_good else nan, w_good_ci_high=wg.ci_high if n_good else nan,
-                         min_scale=min_scale, w_min_scale=wl.mean if distinct else nan,
-                         w_min_scale_ci_low=wl.ci_low if distinct else nan,
-                         w_min_scale_ci_high=wl.ci_high if distinct else nan))
+                         good=n_good, uniform_good=n_good / n_members,
+                         **_share("w_good", [v[1] for v in vals], n_good > 0), min_scale=min_scale,
+                         **_share("w_min_scale", [v[2] for v in vals], distinct)))
     return rows
+
+
+def _share(name: str, values: list[float], defined: bool) -> dict[str, float]:
+    """``name``, ``name_ci_low``, ``name_ci_high``: the runs' mean W share with its 95% t-interval, NaN where the
+    share is undefined (no good member; every member at the smallest reward scale)."""
+    ci = mean_ci(values)
+    nan = float("nan")
+    return {name: ci.mean if defined else nan, f"{name}_ci_low": ci.ci_low if defined else nan,
+            f"{name}_ci_high": ci.ci_high if defined else nan}
 
 
 def _credit_row(key: CreditKey, vals: list[tuple[float, float, float, float]], shape: CreditShape) -> dict[str, Any]:
     """A credit row: means and 95% t-intervals over the cell's runs (NaN where the share is undefined)."""
     n_members, n_good, min_scale, distinct = shape
-    wg, wl = mean_ci([v[0] for v in vals]), mean_ci([v[2] for v in vals])
     nan = float("nan")
     return dict(zip(("env", "group", "aggregation", "mode"), key), n=len(vals), members=n_members,
-                good=n_good, uniform_good=n_good / n_members,
-                w_good=wg.mean if n_good else nan, w_good_ci_low=wg.ci_low if n_good else nan,
-                w_good_ci_high=wg.ci_high if n_good else nan,
+                good=n_good, uniform_good=n_good / n_members, **_share("w_good", [v[0] for v in vals], n_good > 0),
                 choice_good=sum(v[1] for v in vals) / len(vals) if n_good else nan, min_scale=min_scale,
-                w_min_scale=wl.mean if distinct else nan, w_min_scale_ci_low=wl.ci_low if distinct else nan,
-                w_min_scale_ci_high=wl.ci_high if distinct else nan,
+                **_share("w_min_scale", [v[2] for v in vals], distinct),
                 choice_min_scale=sum(v[3] for v in vals) / len(vals) if distinct else nan)
