@@ -227,9 +227,11 @@ def test_factor_labels_fit_the_store():
     assert len(longest) < AGGREGATION_MAX == Run.__table__.c.aggregation.type.length
 
 
-def test_schema_0006_keeps_every_stored_row_of_an_sqlite_study(tmp_path):
-    # An SQLite store at 0005 with a study, its runs and their test points is upgraded in place: the declared
-    # type changes, no row is lost (a table rebuild would have cascaded the drop of runs to its points).
+def test_schema_0006_and_0007_keep_every_stored_row_of_an_sqlite_study(tmp_path):
+    # An SQLite store with a study, its runs and their test points goes down to 0005 and up again in place:
+    # the declared type changes, runs.precision goes and comes back empty, no row is lost (a table rebuild
+    # would have cascaded the drop of runs to its points). The rows are written at head (the models' schema),
+    # then migrated down: the models can no longer write an old schema's rows.
     import sqlite3
 
     from alembic import command
@@ -237,25 +239,33 @@ def test_schema_0006_keeps_every_stored_row_of_an_sqlite_study(tmp_path):
     from alembic.runtime.migration import MigrationContext
     from sqlalchemy import func, select
 
-    from helpers import tiny_spec
+    from helpers import new_study, tiny_spec
     from wqe.store.engine import VERSION_TABLE, alembic_config, make_engine, sessions
     from wqe.store.models import Base, Run, TestPoint
-    from wqe.study.create import create_study
 
     path = tmp_path / "old.db"
-    engine = make_engine(f"sqlite:///{path}")
-    command.upgrade(alembic_config(engine), "0005")
+    url = f"sqlite:///{path}"
+    study_id = new_study(url, tiny_spec(2, 100), "old")
+    engine = make_engine(url)
     with sessions(engine)() as s:
-        study = create_study(s, "old", "old", tiny_spec(2, 100), parse_spec(tiny_spec(2, 100)), {})
-        ids = s.scalars(select(Run.id).where(Run.study_id == study.id)).all()
+        ids = s.scalars(select(Run.id).where(Run.study_id == study_id)).all()
         for i in ids:
             s.add(TestPoint(run_id=i, idx=0, step=0, episode=0, ret=-1.0, weights=[0.5, 0.5], choices=[1, 1],
                             mean_abs_td=[0.0, 0.0]))
+        s.get(Run, ids[0]).precision = "bf16"
         s.commit()
+    command.downgrade(alembic_config(engine), "0005")
+    engine.dispose()
+    con = sqlite3.connect(path)
+    sql = con.execute("SELECT sql FROM sqlite_master WHERE name = 'runs'").fetchone()[0]
+    assert "aggregation VARCHAR(50) NOT NULL" in sql and "precision" not in sql
+    assert con.execute("SELECT count(*) FROM test_points").fetchone()[0] == len(ids) > 0
+    con.close()
     command.upgrade(alembic_config(engine), "head")
     with sessions(engine)() as s:
-        assert s.scalars(select(Run.id).where(Run.study_id == study.id)).all() == ids
+        assert s.scalars(select(Run.id).where(Run.study_id == study_id)).all() == ids
         assert s.scalar(select(func.count()).select_from(TestPoint)) == len(ids) > 0
+        assert s.scalars(select(Run.precision)).all() == [None] * len(ids)  # rows from before 0007: unknown
         run = s.get(Run, ids[0])
         run.aggregation = "softmax_tderror@weight_lr=0.001@member_epsilon=0.05@env"  # 55 characters
         s.commit()

@@ -249,15 +249,23 @@ def test_auto_where_bf16_is_native_takes_the_pilots_decision_once(monkeypatch, t
     assert precision.resolve_precision("auto", "cpu", "shape A", never) == "bf16"  # remembered in-process
     assert len(calls) == 1
     cached = json.loads(auto_cache.read_text())
-    key = f"{hardware.machine_description('cpu')} | shape A"
+    key = f"{hardware.machine_description('cpu')} | {torch.get_num_threads()} threads | shape A"
     assert list(cached) == [key] and cached[key]["precision"] == "bf16" and cached[key]["fp32_s"] == 1.0
     monkeypatch.setattr(precision, "decisions", {})  # a new process on this machine: the file decides
     assert precision.resolve_precision("auto", "cpu", "shape A", never) == "bf16"
     # bf16 must win by the margin: 5% faster is timing noise, fp32 stays; another shape pilots on its own.
     assert precision.resolve_precision("auto", "cpu", "shape B", pilot(1.0, 0.95)) == "fp32"
     assert len(calls) == 2 and len(json.loads(auto_cache.read_text())) == 2
+    # the same machine and shape at another thread count: bf16's gain changes with the threads, so it pilots
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(threads + 1)
+        assert precision.resolve_precision("auto", "cpu", "shape A", pilot(1.0, 2.0)) == "fp32" and len(calls) == 3
+    finally:
+        torch.set_num_threads(threads)
+    assert precision.resolve_precision("auto", "cpu", "shape A", never) == "bf16"  # back at its count: remembered
     fake_cpu(monkeypatch, tmp_path, "AVX512_BF16", [])  # another machine (model, capability): its own decision
-    assert precision.resolve_precision("auto", "cpu", "shape A", pilot(1.0, 2.0)) == "fp32" and len(calls) == 3
+    assert precision.resolve_precision("auto", "cpu", "shape A", pilot(1.0, 2.0)) == "fp32" and len(calls) == 4
 
 
 def test_an_auto_run_is_the_run_of_its_resolved_precision(monkeypatch, tmp_path, auto_cache):
@@ -305,3 +313,33 @@ def test_a_worker_warns_once_for_all_its_bf16_packs(monkeypatch, tmp_path, sqlit
     with caplog.at_level("WARNING"):
         assert worker.work(sqlite_url, [sid], pack=1, checkpoints=worker.CheckpointSettings(None, 0.0)) == 4
     assert len(emulation_lines(caplog)) == 1
+
+
+def test_a_study_stores_the_precision_each_run_computed_in(monkeypatch, tmp_path, sqlite_url, auto_cache):
+    # "auto" resolves per pack on the machine that trains it (here one that says bf16 pays): the store keeps
+    # each run's answer when it ends (schema 0007) and the runs export shows it; a fp32 study's runs say fp32.
+    import helpers
+    from sqlalchemy import select
+
+    from wqe.analysis.exports import export_table
+    from wqe.rl import trainer
+    from wqe.store.engine import make_engine, sessions
+    from wqe.store.models import Run
+    from wqe.study import worker
+    from wqe.study.queue import get_study
+
+    fake_cpu(monkeypatch, tmp_path, "AVX512", ["amx_bf16"])
+    pilots = []
+    monkeypatch.setattr(trainer, "pilot_seconds", lambda *a, **k: pilots.append(1) or {"fp32": 1.0, "bf16": 0.1})
+    spec = helpers.tiny_spec(1, 150)
+    helpers.new_study(sqlite_url, spec.replace("metric_window = 2", 'metric_window = 2\nprecision = "auto"'), "auto")
+    helpers.new_study(sqlite_url, spec, "plain")
+    with sessions(make_engine(sqlite_url))() as s:
+        assert s.scalars(select(Run.precision)).all() == [None] * 8  # nothing resolved before a run ends
+    assert worker.work(sqlite_url, None, pack=1, checkpoints=worker.CheckpointSettings(None, 0.0)) == 8
+    assert len(pilots) == 1  # one pack shape: piloted once, then remembered
+    with sessions(make_engine(sqlite_url))() as s:
+        for name, want in (("auto", "bf16"), ("plain", "fp32")):
+            _, rows = export_table(s, get_study(s, name), "runs")
+            assert len(rows) == 4 and [r["precision"] for r in rows] == [want] * 4
+            assert {r["status"] for r in rows} == {"done"}

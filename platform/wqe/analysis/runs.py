@@ -45,6 +45,7 @@ class RunRecord:
     steps_total: int
     progress_step: int
     compute_seconds: Optional[float]
+    precision: Optional[str] = None  # what it computed in (fp32/bf16), once it ended (schema 0007)
 
 
 @dataclass(frozen=True)
@@ -136,7 +137,7 @@ def load_runs(session: Session, query: RunQuery) -> list[RunRecord]:
     """The runs the query selects, in id order."""
     rows = session.execute(select(Run.id, Run.env, Run.group_name, Run.aggregation, Run.mode, Run.seed, Run.replicate,
                                   Run.ensemble_id, Run.status, Run.steps_total, Run.progress_step,
-                                  Run.compute_seconds).where(*query.where()).order_by(Run.id))
+                                  Run.compute_seconds, Run.precision).where(*query.where()).order_by(Run.id))
     return [RunRecord(*row) for row in rows]
 
 

@@ -26,9 +26,10 @@ Column names are stable (they are the CSV exports' headers):
   training (:mod:`wqe.analysis.credit`).
 - ``robust``: mode, aggregation, n, iqm, iqm_ci_low, iqm_ci_high, p_improve_vs_average (strata: env x group;
   random-ensemble studies: env, every random ensemble pooled).
-- ``runs``: run_id, env, group, aggregation, mode, replicate, seed, status, steps, performance, compute_seconds:
-  every run of the study, its performance as every table above computes it (empty unless done), so that any
-  pooled number can be recomputed from the per-run numbers (:func:`run_rows`).
+- ``runs``: run_id, env, group, aggregation, mode, replicate, seed, status, steps, performance, compute_seconds,
+  precision: every run of the study, its performance as every table above computes it (empty unless done), so
+  that any pooled number can be recomputed from the per-run numbers (:func:`run_rows`), and the precision it
+  computed in (``auto`` resolved; empty until it ends).
 - ``curves``: run_id, env, group, aggregation, mode, seed, kind (test|train), episode, step, return.
 - ``weights``: run_id, env, group, aggregation, mode, seed, step, member, algo, weight, choices, mean_abs_td.
 - ``tuning`` and ``trials``: a tuning study's tuning curves and trials (:mod:`wqe.analysis.tuning`; empty for
@@ -69,7 +70,7 @@ EQUIVALENCE_FRACTION = 0.1
 EQUIVALENCE_ALPHA = 0.05
 ROBUST_COLUMNS = ["mode", "aggregation", "n", "iqm", "iqm_ci_low", "iqm_ci_high", "p_improve_vs_average"]
 RUN_TABLE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "replicate", "seed", "status", "steps",
-                     "performance", "compute_seconds"]
+                     "performance", "compute_seconds", "precision"]
 CURVE_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "kind", "episode", "step", "return"]
 WEIGHT_COLUMNS = ["run_id", "env", "group", "aggregation", "mode", "seed", "step", "member", "algo", "weight", "choices",
                   "mean_abs_td"]
@@ -302,7 +303,7 @@ def run_rows(data: StudyRecords) -> list[dict[str, Any]]:
     perf = {p.run_id: p.performance for p in run_performances(data.runs, data.points, data.spec.metric_window)}
     return [dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode, replicate=r.replicate,
                  seed=r.seed, status=r.status, steps=r.steps_total, performance=perf.get(r.id, math.nan),
-                 compute_seconds=r.compute_seconds) for r in sorted(data.runs, key=lambda r: r.id)]
+                 compute_seconds=r.compute_seconds, precision=r.precision) for r in sorted(data.runs, key=lambda r: r.id)]
 
 
 def curve_rows(data: StudyRecords) -> Iterator[dict[str, Any]]:

@@ -4,7 +4,9 @@ Where bf16 is emulated (:func:`wqe.rl.hardware.native_bf16` is False) "auto" is 
 Where it is native, a short pilot times a few pack steps (acting and every update due) of the pack's own
 shape in fp32 and in bf16, side by side, and "auto" is bf16 only if bf16 is faster by :data:`BF16_MARGIN`.
 The decision is remembered in this process and in a small JSON file (:func:`cache_path`), keyed by the
-machine (:func:`wqe.rl.hardware.machine_description`) and the shape, so a machine pilots each shape once.
+machine (:func:`wqe.rl.hardware.machine_description`), torch's intra-op thread count and the shape, so a
+machine pilots each shape once per thread count (bf16's gain over fp32 changes with how many threads share a
+matmul, so a decision timed on one thread does not carry to eight).
 
 "auto" makes results machine-dependent: fp32 and bf16 runs of one seed differ (to bf16 rounding, then by
 chaos), and which one a run gets depends on the machine it starts on. So fp32 stays the default. A run
@@ -32,7 +34,7 @@ from wqe.rl.hardware import machine_description, native_bf16
 from wqe.rl.layout import shape_key
 from wqe.rl.replay import ReplayBuffer
 
-__all__ = ["BF16_MARGIN", "PILOT_SECONDS", "cache_path", "decisions", "pack_shape", "pilot_seconds",
+__all__ = ["BF16_MARGIN", "PILOT_SECONDS", "cache_path", "decision_key", "decisions", "pack_shape", "pilot_seconds",
            "resolve_precision"]
 
 #: bf16 is chosen only if its pilot step is this many times faster than fp32's (timing noise must not flip it).
@@ -90,6 +92,11 @@ def _write_cache(path: Path, key: str, entry: dict) -> None:
         log.info("precision auto: decision not cached in %s: %s", path, err)
 
 
+def decision_key(device: torch.device | str, shape: str) -> str:
+    """The cache key of an "auto" decision: the machine, torch's intra-op thread count now, and the shape."""
+    return f"{machine_description(torch.device(device))} | {torch.get_num_threads()} threads | {shape}"
+
+
 def resolve_precision(asked: str, device: torch.device | str, shape: str,
                       measure: Callable[[], Mapping[str, float]]) -> str:
     """The precision a pack computes in: ``fp32`` and ``bf16`` as asked; ``auto`` fp32 where bf16 is not
@@ -101,7 +108,7 @@ def resolve_precision(asked: str, device: torch.device | str, shape: str,
     dev = torch.device(device)
     if not native_bf16(dev):
         return "fp32"
-    key = f"{machine_description(dev)} | {shape}"
+    key = decision_key(dev, shape)
     if key in decisions:
         return decisions[key]
     path = cache_path()

@@ -119,6 +119,9 @@ class Run(Base):
     #: Seconds of one single-threaded worker process the run took, its pack's time shared equally among the
     #: pack's runs (a tuning study's compute cost); None for runs that ended before schema 0003.
     compute_seconds: Mapped[Optional[float]] = mapped_column(Float, nullable=True)
+    #: The precision its matrix products used (``fp32``/``bf16``: what ``"auto"`` resolved to on the machine that
+    #: trained it, ``wqe.rl.precision``), stored when it ends; None before it ends or if it ended before 0007.
+    precision: Mapped[Optional[str]] = mapped_column(String(10), nullable=True)
     __table_args__ = (Index("ix_runs_study_status", "study_id", "status"),)
 
 

@@ -232,15 +232,15 @@ def renew(session: Session, c: Claim, worker: str, progress_step: int | None = N
 
 
 def finish(session: Session, c: Claim, worker: str, performance: float | None, error: str | None = None,
-           pruned_at: int | None = None, compute_seconds: float | None = None) -> bool:
+           pruned_at: int | None = None, compute_seconds: float | None = None, precision: str | None = None) -> bool:
     """Mark the run done (or failed with ``error``, or pruned at step ``pruned_at``), with the worker seconds
-    it took; False if the lease was lost meanwhile."""
+    it took and the precision it computed in (None: it did not train); False if the lease was lost meanwhile."""
     status = RunStatus.failed if error else RunStatus.pruned if pruned_at is not None else RunStatus.done
     extra: dict[str, Any] = {"progress_step": pruned_at} if pruned_at is not None else {}
     if compute_seconds is not None:
         extra["compute_seconds"] = compute_seconds
     return RUN_LEASE.end(session, c.run_id, worker, *_attempt(c), keep_owner=True, status=status,
-                         performance=performance, error=error, finished_at=utcnow(), **extra)
+                         performance=performance, error=error, finished_at=utcnow(), precision=precision, **extra)
 
 
 def release(session: Session, c: Claim, worker: str) -> None:

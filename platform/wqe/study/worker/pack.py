@@ -88,10 +88,11 @@ def train_part(session_factory: Callable[[], Session], part: Part, worker: str, 
 
 
 def finish(session_factory: Callable[[], Session], c: queue.Claim, worker: str, perf: float | None,
-           error: str | None, pruned_at: int | None = None, cost: float | None = None, what: str = "") -> None:
+           error: str | None, pruned_at: int | None = None, cost: float | None = None, what: str = "",
+           precision: str | None = None) -> None:
     """Record a run's end in one transaction that a Ctrl-C cannot cut in half (it is raised once committed)."""
     with interrupts_deferred():
-        transaction(session_factory, queue.finish, c, worker, perf, error, pruned_at, cost,
+        transaction(session_factory, queue.finish, c, worker, perf, error, pruned_at, cost, precision,
                     what=what or f"finishing run {c.run_id}")
 
 
@@ -102,14 +103,14 @@ def record(session_factory: Callable[[], Session], c: queue.Claim, worker: str, 
     error = res.error or stop_error  # a member that diverged (at the last test too) fails its trial
     if error is not None:  # its task failed mid-run (or its member diverged); its pack-mates trained on
         log.error("run %d failed: %s", c.run_id, error)
-        finish(session_factory, c, worker, None, error, None, cost, "recording a failure")
+        finish(session_factory, c, worker, None, error, None, cost, "recording a failure", res.precision)
         return
     perf = res.performance if math.isfinite(res.performance) else None
     if res.pruned_at is not None:
         log.info("run %d pruned at step %d: performance so far %s", c.run_id, res.pruned_at, perf)
     else:
         log.info("run %d done: performance %s", c.run_id, perf)
-    finish(session_factory, c, worker, perf, None, res.pruned_at, cost)
+    finish(session_factory, c, worker, perf, None, res.pruned_at, cost, precision=res.precision)
 
 
 def fail_all(session_factory: Callable[[], Session], claims: list[queue.Claim], guards: list[RunGuard | None],
