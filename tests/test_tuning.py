@@ -531,6 +531,9 @@ def test_pruned_trials_stop_early_are_stored_pruned_and_told_pruned(tmp_path, mo
         assert t.finished and t.note.startswith("no trial completed")
     streams = [r for r in _export(url, "p", "tuning") if r["kind"] == "stream"]
     assert [(r["trials"], r["env_steps"]) for r in streams] == [("1", "100"), ("2", "200")]
+    # the runs export gives a pruned trial's length as the steps it trained (100), not the 400 it was to train
+    trials = [r for r in _export(url, "p", "runs") if r["status"] == "pruned"]
+    assert [(r["steps"], r["performance"]) for r in trials] == [("100", "")] * 2
 
 
 def test_a_tuning_study_on_postgresql_beside_optuna(pg_url):

@@ -55,7 +55,7 @@ from wqe.analysis.runs import (EnsembleRecord, EpisodeRecord, PointRecord, RunPe
 from wqe.analysis.stats import (Estimate, finite_sd, holm, mean_ci, paired_difference, probability_of_improvement,
                                 stratified_bootstrap_ci, t_test_p, tost_welch)
 from wqe.stored_spec import StoredSpec
-from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_POOL, RANDOM_PREFIX, WEIGHTED_STRATEGIES
+from wqe.vocab import BEST_SINGLE, ENV_TD, RANDOM_POOL, RANDOM_PREFIX, WEIGHTED_STRATEGIES, RunStatus
 
 FINAL_COLUMNS = ["env", "group", "aggregation", "mode", "n", "mean", "ci_low", "ci_high"]
 PAIRED_GROUP_COLUMNS = ["env", "group", "mode", "a", "b", "unit", "n", "mean_a", "mean_b", "mean_diff", "ci_low",
@@ -298,11 +298,13 @@ def curve_train_row(meta: dict[str, Any], er: EpisodeRecord) -> dict[str, Any]:
 
 
 def run_rows(data: StudyRecords) -> list[dict[str, Any]]:
-    """One row per run in id order: its cell, replicate and seed, state, length, and its performance (the mean of
-    its last ``metric_window`` tests, as the summary tables compute it; NaN unless done)."""
+    """One row per run in id order: its cell, replicate and seed, state, length (the steps it was to train; a
+    pruned run's: the steps it trained), and its performance (the mean of its last ``metric_window`` tests, as
+    the summary tables compute it; NaN unless done)."""
     perf = {p.run_id: p.performance for p in run_performances(data.runs, data.points, data.spec.metric_window)}
     return [dict(run_id=r.id, env=r.env, group=r.group, aggregation=r.aggregation, mode=r.mode, replicate=r.replicate,
-                 seed=r.seed, status=r.status, steps=r.steps_total, performance=perf.get(r.id, math.nan),
+                 seed=r.seed, status=r.status, performance=perf.get(r.id, math.nan),
+                 steps=r.progress_step if r.status == RunStatus.pruned else r.steps_total,
                  compute_seconds=r.compute_seconds, precision=r.precision) for r in sorted(data.runs, key=lambda r: r.id)]
 
 
