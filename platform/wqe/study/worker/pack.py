@@ -103,7 +103,8 @@ def record(session_factory: Callable[[], Session], c: queue.Claim, worker: str, 
     error = res.error or stop_error  # a member that diverged (at the last test too) fails its trial
     if error is not None:  # its task failed mid-run (or its member diverged); its pack-mates trained on
         log.error("run %d failed: %s", c.run_id, error)
-        finish(session_factory, c, worker, None, error, None, cost, "recording a failure", res.precision)
+        finish(session_factory, c, worker, None, error, None, cost, what="recording a failure",
+               precision=res.precision)
         return
     perf = res.performance if math.isfinite(res.performance) else None
     if res.pruned_at is not None:
