@@ -30,10 +30,42 @@ OFF = CheckpointSettings(None, 0.0)
 
 @pytest.fixture(scope="module")
 def local_ray():
-    # address="local": a cluster of its own, never one that another process on this machine started
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # address="local": a cluster of its own, never one that another process on this machine started; its
+    # workers at niceness 0, as RayExecutor's own local cluster, so that a busy machine does not starve them
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
+             _system_config={"worker_niceness": 0})
     yield
     ray.shutdown()
+
+
+#: Starts a RayExecutor in a process of its own, with no address, and prints its cluster's CPUs, its actor's
+#: niceness and the driver's.
+NICENESS_PROBE = """
+import os, sys
+from wqe.study.ray_executor import RayExecutor
+from wqe.study.worker import CheckpointSettings
+ex = RayExecutor(sys.argv[1], None, workers=1, checkpoints=CheckpointSettings(None, 0.0), init_kwargs={"num_cpus": 1})
+try:
+    wid, _ = ex.ray.get(ex.actor_class.remote().where.remote(), timeout=240)
+    pid = int(wid.rsplit(":", 1)[1])
+    print(ex.ray.cluster_resources()["CPU"], os.getpriority(os.PRIO_PROCESS, pid), os.getpriority(os.PRIO_PROCESS, os.getpid()))
+finally:
+    ex.close()
+"""
+
+
+def test_a_local_cluster_s_actors_run_at_the_driver_s_niceness(local_ray, sqlite_url):
+    # Ray's workers run at niceness 15 by default: beside two busy nice-0 processes such an actor got about 4% of
+    # a core here. The local cluster RayExecutor starts must give its actors the driver's priority, as the
+    # local pool's processes have; and it must be its own cluster (1 CPU), not this module's (2 CPUs).
+    helpers.new_study(sqlite_url, tiny_spec(runs=1, steps=200))
+    env = {k: v for k, v in SUBPROCESS_ENV.items() if k != "RAY_ADDRESS"}
+    out = subprocess.run([sys.executable, "-c", NICENESS_PROBE, sqlite_url], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    cpus, actor, driver = out.stdout.split()[-3:]
+    assert float(cpus) == 1.0
+    assert int(actor) == int(driver)
 
 
 def test_actors_drain_a_study_exactly_once(local_ray, sqlite_url, capsys):
@@ -188,7 +220,7 @@ def test_a_lost_node_s_runs_resume_from_their_checkpoints(pg_url, tmp_path, monk
         ray.shutdown()  # this test needs a cluster of its own
     monkeypatch.setenv("WQE_LEASE_SECONDS", "10")  # the actors' reapers, should a lost worker's id be unknown
     helpers.new_study(pg_url, tiny_spec(runs=1, steps=STOP_STEPS))  # the stop tests' study: 4 runs of 10 episodes
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "_system_config": {"worker_niceness": 0}})
     node = cluster.add_node(num_cpus=1)
     folder = tmp_path / "ckpt"
     try:

@@ -204,7 +204,7 @@ def study_run(
     executor: Literal["local", "ray"] = typer.Option("local", help="local: worker processes on this machine; "
                                                      "ray: Ray actors on a Ray cluster (the ray extra)"),
     address: Optional[str] = typer.Option(None, help="Ray cluster to join (auto, ray://host:10001); default: "
-                                          "start a local one (--executor ray)"),
+                                          "$RAY_ADDRESS if set, else start a local one (--executor ray)"),
     gpus_per_worker: float = typer.Option(0.0, min=0, help="GPUs (a fraction shares one) each Ray worker asks "
                                           "for; above 0 the workers train on cuda (--executor ray)"),
     db: Optional[str] = typer.Option(None, "--db", help=DB_HELP),

@@ -1,7 +1,8 @@
 """Running a study's workers as Ray actors (the optional ``ray`` extra): ``study run NAME --executor ray``.
 
 Ray places the workers (one CPU each by default, a fraction of a GPU with ``gpus_per_worker``) on a cluster
-that already exists (``address``: ``auto``, ``ray://host:port``) or on a local one it starts. Each actor runs
+that already exists (``address``: ``auto``, ``ray://host:port``, else ``$RAY_ADDRESS``) or on a local one it
+starts, whose workers run at niceness 0 (Ray's default is 15). Each actor runs
 the ordinary worker loop (:func:`wqe.study.worker.work`): it claims packs from the same database queue, with
 the same leases, heartbeats, reaper and checkpoints as a ``platform worker`` anywhere, so Ray workers, plain
 workers and ``study run`` can share one study safely. The database stays the single source of truth.
@@ -118,10 +119,15 @@ class RayExecutor(Executor):
         self.ray = ray
         self.owns_ray = not ray.is_initialized()  # a local cluster this executor started, or a connection
         if self.owns_ray:
-            kwargs = {"include_dashboard": False, "log_to_driver": True, **(init_kwargs or {})}
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": True}
             if address:
                 kwargs["address"] = address
-            ray.init(**kwargs)
+            elif not os.environ.get("RAY_ADDRESS"):
+                # A local cluster of its own. Ray starts its workers at niceness 15, so that any other busy
+                # process on the host starves the actors (about 4% of a core each beside two nice-0 trainers,
+                # measured here): they train at the priority of the local pool's worker processes instead.
+                kwargs.update(address="local", _system_config={"worker_niceness": 0})
+            ray.init(**{**kwargs, **(init_kwargs or {})})
             # ray.init makes SIGTERM exit the driver at once (leaving the actors' runs running): make it, and
             # SIGHUP, the graceful stop of Ctrl-C again (the driver's main thread only; no-op elsewhere).
             stop_signals_as_ctrl_c()
