@@ -23,7 +23,7 @@ from test_reliability import check_exactly_once, record, uninterrupted  # noqa: 
 
 ray = pytest.importorskip("ray", reason="the ray extra is not installed (pip install -e '.[ray]')")
 
-from wqe.study.ray_executor import RayExecutor  # noqa: E402
+from wqe.study.ray_executor import LOCAL_SYSTEM_CONFIG, RayExecutor  # noqa: E402
 
 OFF = CheckpointSettings(None, 0.0)
 
@@ -33,7 +33,7 @@ def local_ray():
     # address="local": a cluster of its own, never one that another process on this machine started; its
     # workers at niceness 0, as RayExecutor's own local cluster, so that a busy machine does not starve them
     ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
-             _system_config={"worker_niceness": 0})
+             _system_config=LOCAL_SYSTEM_CONFIG)
     yield
     ray.shutdown()
 
@@ -220,7 +220,7 @@ def test_a_lost_node_s_runs_resume_from_their_checkpoints(pg_url, tmp_path, monk
         ray.shutdown()  # this test needs a cluster of its own
     monkeypatch.setenv("WQE_LEASE_SECONDS", "10")  # the actors' reapers, should a lost worker's id be unknown
     helpers.new_study(pg_url, tiny_spec(runs=1, steps=STOP_STEPS))  # the stop tests' study: 4 runs of 10 episodes
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "_system_config": {"worker_niceness": 0}})
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "_system_config": LOCAL_SYSTEM_CONFIG})
     node = cluster.add_node(num_cpus=1)
     folder = tmp_path / "ckpt"
     try:

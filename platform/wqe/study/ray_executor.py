@@ -38,6 +38,9 @@ from wqe.study.worker.signals import stop_signals_as_ctrl_c
 MAX_RESTARTS = 3
 #: Seconds the driver waits for stopped actors to checkpoint and give their runs back before killing them.
 STOP_GRACE_S = 60.0
+#: Ray settings of a local cluster this executor starts: its workers at niceness 0, not Ray's 15, at which any
+#: other busy process on the host starves the actors (about 4% of a core each beside two nice-0 trainers).
+LOCAL_SYSTEM_CONFIG = {"worker_niceness": 0}
 log = logging.getLogger(__name__)
 
 
@@ -123,10 +126,8 @@ class RayExecutor(Executor):
             if address:
                 kwargs["address"] = address
             elif not os.environ.get("RAY_ADDRESS"):
-                # A local cluster of its own. Ray starts its workers at niceness 15, so that any other busy
-                # process on the host starves the actors (about 4% of a core each beside two nice-0 trainers,
-                # measured here): they train at the priority of the local pool's worker processes instead.
-                kwargs.update(address="local", _system_config={"worker_niceness": 0})
+                # A local cluster of its own, its actors at the priority of the local pool's processes.
+                kwargs.update(address="local", _system_config=LOCAL_SYSTEM_CONFIG)
             ray.init(**{**kwargs, **(init_kwargs or {})})
             # ray.init makes SIGTERM exit the driver at once (leaving the actors' runs running): make it, and
             # SIGHUP, the graceful stop of Ctrl-C again (the driver's main thread only; no-op elsewhere).
